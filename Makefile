@@ -1,0 +1,110 @@
+# E-MASS Bench. Two set-up commands on a fresh machine: `make demo` and `make test`.
+# Everything they need is installed from here: Debian packages (as root) and a Python virtualenv.
+
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+PIP := $(VENV)/bin/pip
+BUILD := build
+JOBS ?= 2
+
+APT_PACKAGES := gcc-avr avr-libc arduino-core-avr simavr libsimavr-dev libelf-dev \
+                clang libclang-rt-14-dev libgtest-dev cmake g++ make socat avrdude python3-venv
+
+.PHONY: all help deps apt venv demo test test-py test-cpp test-slow lint firmware emulator cpp \
+        fuzz fuzz-short bench clean
+
+all: test
+
+help:
+	@echo "make demo      install what is needed, run the four malfunction scenarios on the simulated backend"
+	@echo "make test      install what is needed, run every test (pytest, C++ tests, firmware build + size budget)"
+	@echo "make bench     run every benchmark; figures in build/bench/*.json (or make bench-NAME)"
+	@echo "make fuzz      long libFuzzer run of the C++ frame decoder"
+	@echo "make test-slow long soak / full emulator runs"
+	@echo "make firmware  build firmware_arduino/build/emass_fw.{elf,hex}"
+
+# ---------------------------------------------------------------- dependencies
+APT_STAMP := $(BUILD)/.apt-stamp
+$(APT_STAMP):
+	@mkdir -p $(BUILD)
+	@missing=$$(for p in $(APT_PACKAGES); do dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "ok installed" || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    echo "installing Debian packages: $$missing"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; \
+	  else \
+	    echo "error: missing Debian packages: $$missing"; \
+	    echo "       run as root: apt-get install -y $$missing"; exit 1; \
+	  fi; \
+	fi
+	@touch $@
+apt: $(APT_STAMP)
+
+VENV_STAMP := $(VENV)/.stamp
+$(VENV_STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@$(PIP) install -q --upgrade pip >/dev/null
+	$(PIP) install -q -e '.[test]'
+	@touch $@
+venv: $(VENV_STAMP)
+
+deps: apt venv
+
+# ---------------------------------------------------------------- builds
+CPP_BUILD := $(BUILD)/host
+cpp: apt
+	@cmake -S . -B $(CPP_BUILD) -DCMAKE_BUILD_TYPE=RelWithDebInfo >/dev/null
+	@cmake --build $(CPP_BUILD) -j $(JOBS)
+
+firmware: apt
+	@if [ -f firmware_arduino/Makefile ]; then $(MAKE) -s -C firmware_arduino all size-check; \
+	 else echo "firmware: not yet present"; fi
+
+emulator: apt firmware
+	@if [ -f firmware_arduino/emulator/Makefile ]; then $(MAKE) -s -C firmware_arduino/emulator; fi
+
+# ---------------------------------------------------------------- tests
+test: deps cpp firmware emulator
+	@echo "== ruff"; $(VENV)/bin/ruff check .
+	@echo "== C++ tests"; cd $(CPP_BUILD) && ctest --output-on-failure -j $(JOBS)
+	@$(MAKE) -s fuzz-short
+	@echo "== pytest"; $(VENV)/bin/pytest -q -m "not slow" -p no:cacheprovider
+
+test-slow: deps cpp firmware emulator
+	$(VENV)/bin/pytest -q -m slow -p no:cacheprovider
+
+lint: venv
+	$(VENV)/bin/ruff check .
+
+FUZZ_BIN := $(BUILD)/fuzz/fuzz_frame_decoder
+$(FUZZ_BIN): apt $(wildcard protocol/cpp/*.cpp protocol/cpp/*.h tests/protocol/fuzz/*.cpp)
+	@if [ -f tests/protocol/fuzz/fuzz_frame_decoder.cpp ]; then mkdir -p $(BUILD)/fuzz; \
+	  clang++ -std=c++17 -O1 -g -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all \
+	    -Iprotocol/cpp protocol/cpp/*.cpp tests/protocol/fuzz/fuzz_frame_decoder.cpp -o $@; fi
+
+fuzz-short: $(FUZZ_BIN)
+	@if [ -x $(FUZZ_BIN) ]; then echo "== libFuzzer (60 s)"; mkdir -p $(BUILD)/fuzz/corpus; \
+	  $(FUZZ_BIN) -max_total_time=60 -max_len=512 -print_final_stats=0 $(BUILD)/fuzz/corpus protocol/vectors/corpus 2>&1 | tail -3; fi
+
+fuzz: $(FUZZ_BIN)
+	mkdir -p $(BUILD)/fuzz/corpus
+	$(FUZZ_BIN) -max_total_time=$${FUZZ_SECONDS:-1800} -max_len=512 $(BUILD)/fuzz/corpus protocol/vectors/corpus
+
+# ---------------------------------------------------------------- demo
+demo: deps
+	@if $(PY) -c "import emass.sim_backend.demo" 2>/dev/null; then $(PY) -m emass.sim_backend.demo; \
+	 else $(VENV)/bin/emass --help; fi
+
+# ---------------------------------------------------------------- benchmarks
+BENCHES := $(patsubst tests/bench/bench_%.py,%,$(wildcard tests/bench/bench_*.py))
+bench: $(addprefix bench-,$(BENCHES))
+	@echo "figures in $(BUILD)/bench/"
+
+bench-%: deps cpp firmware emulator
+	@mkdir -p $(BUILD)/bench
+	$(PY) tests/bench/bench_$*.py --out $(BUILD)/bench/$*.json
+
+clean:
+	rm -rf $(BUILD) firmware_arduino/build

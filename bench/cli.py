@@ -1,0 +1,67 @@
+"""The ``emass`` command line: one entry point, subcommands registered by each part of the product.
+
+Each subcommand lives in the module of the part it belongs to and registers itself through
+``register(subparsers)``; this module only wires them together, so ``emass --help`` lists what exists.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from emass import __version__
+
+# (module, attribute): modules that define `register(subparsers)`. Missing modules are skipped so that a
+# partial checkout still runs; an import *error* inside an existing module is reported, not hidden.
+SUBCOMMAND_MODULES: list[str] = [
+    "emass.protocol.cli",
+    "emass.sim_backend.cli",
+    "emass.bench.commands",
+    "emass.bench.mavlink_cli",
+    "emass.analysis.cli",
+]
+
+
+class CliError(Exception):
+    """A user-facing error: printed as ``emass: error: ...`` with exit status 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="emass",
+        description="E-MASS Bench: drive, simulate, log and analyse the electromagnetic CoG-shifting "
+        "mechanism of Kondratiuk et al. (32 coils, two 40 g magnets, optical gates).",
+    )
+    parser.add_argument("--version", action="version", version=f"emass {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in SUBCOMMAND_MODULES:
+        try:
+            mod = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:
+                continue
+            raise
+        mod.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 0
+    try:
+        rc = args.func(args)
+    except CliError as exc:
+        print(f"emass: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("emass: interrupted", file=sys.stderr)
+        return 130
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,3 @@
+from emass.bench.cli import main
+
+raise SystemExit(main())

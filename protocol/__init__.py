@@ -1,0 +1,1 @@
+"""emass.protocol"""
