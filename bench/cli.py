@@ -19,6 +19,7 @@ SUBCOMMAND_MODULES: list[str] = [
     "emass.sim_backend.cli",
     "emass.bench.commands",
     "emass.bench.mavlink_cli",
+    "emass.bench.flash",
     "emass.analysis.cli",
 ]
 

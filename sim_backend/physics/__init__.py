@@ -1,0 +1,1 @@
+"""Physics of the E-MASS mechanism (paper eqs. 1-13)."""
