@@ -98,13 +98,13 @@ demo: deps
 	 else $(VENV)/bin/emass --help; fi
 
 # ---------------------------------------------------------------- benchmarks
-BENCHES := $(patsubst tests/bench/bench_%.py,%,$(wildcard tests/bench/bench_*.py))
+BENCHES := $(patsubst tests/benchmarks/bench_%.py,%,$(wildcard tests/benchmarks/bench_*.py))
 bench: $(addprefix bench-,$(BENCHES))
 	@echo "figures in $(BUILD)/bench/"
 
 bench-%: deps cpp firmware emulator
 	@mkdir -p $(BUILD)/bench
-	$(PY) tests/bench/bench_$*.py --out $(BUILD)/bench/$*.json
+	$(PY) tests/benchmarks/bench_$*.py --out $(BUILD)/bench/$*.json
 
 clean:
 	rm -rf $(BUILD) firmware_arduino/build
