@@ -1,0 +1,1 @@
+"""The real firmware binary in the loop: simavr co-simulation with the physics (issue 6)."""
