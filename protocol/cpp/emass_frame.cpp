@@ -1,0 +1,230 @@
+// Frame encoder and incremental decoder (SPEC section 2 and 2.1).
+#include "emass_frame.h"
+
+#include <string.h>
+
+#include "emass_bytes.h"
+
+#ifdef __AVR__
+#include <avr/pgmspace.h>
+#define EMASS_PROGMEM PROGMEM
+#define EMASS_READ_TABLE(p) pgm_read_byte(p)
+#else
+#define EMASS_PROGMEM
+#define EMASS_READ_TABLE(p) (*(p))
+#endif
+
+namespace emass {
+
+// The encoder below never has to split a COBS block (a code byte of 0xFF) because a frame is shorter
+// than 254 bytes; the decoder handles 0xFF codes anyway since they can arrive from the wire.
+typedef char emass_frame_fits_one_cobs_block[kMaxFrame < 254 ? 1 : -1];
+
+namespace {
+
+const uint8_t kUnknown = 0xFF;
+
+// Minimum payload length (the fixed part) per known type; kUnknown for types this direction does not know.
+// Tables instead of a switch: 27 bytes of flash, shared by every type.
+const uint8_t kToDeviceFirst = 0x01;
+const uint8_t kToDeviceMinLen[] EMASS_PROGMEM = {
+    1,  // 0x01 HELLO
+    4,  // 0x02 HEARTBEAT (host layout)
+    0,  // 0x03 ARM
+    0,  // 0x04 DISARM
+    0,  // 0x05 ESTOP
+    5,  // 0x06 SET_PARAM
+    1,  // 0x07 GET_PARAM
+    5,  // 0x08 SET_COIL
+    9,  // 0x09 RUN_SCENARIO (+ n1 + n2)
+    0,  // 0x0A STOP_SCENARIO
+    0,  // 0x0B TARE_TILT
+    2,  // 0x0C STEP_MAGNET
+    4,  // 0x0D SET_ESTIMATE
+    0,  // 0x0E CLEAR_FAULTS
+};
+const uint8_t kToHostFirst = 0x41;
+const uint8_t kToHostMinLen[] EMASS_PROGMEM = {
+    23,  // 0x41 HELLO_REPLY
+    3,   // 0x42 ACK
+    4,   // 0x43 NACK
+    5,   // 0x44 PARAM_VALUE
+    17,  // 0x45 SCENARIO_STATUS
+    8,   // 0x46 GATE_EVENT
+    10,  // 0x47 TILT_SAMPLE
+    10,  // 0x48 COIL_STATE (+ 2 * popcount(energised))
+    15,  // 0x49 MAGNET_STATE
+    6,   // 0x4A FAULT
+    1,   // 0x4B TEXT (+ 0..95 bytes of text)
+};
+const uint8_t kDeviceHeartbeatLen = 13;
+const int kMaxCoilsInScenario = 64;  // n1 + n2 of RUN_SCENARIO (SPEC 3.3)
+
+uint8_t min_payload_len(Direction dir, uint8_t type) {
+  if (dir == kToDevice) {
+    uint8_t i = static_cast<uint8_t>(type - kToDeviceFirst);
+    return i < sizeof kToDeviceMinLen ? EMASS_READ_TABLE(&kToDeviceMinLen[i]) : kUnknown;
+  }
+  if (type == kHeartbeat) return kDeviceHeartbeatLen;
+  uint8_t i = static_cast<uint8_t>(type - kToHostFirst);
+  return i < sizeof kToHostMinLen ? EMASS_READ_TABLE(&kToHostMinLen[i]) : kUnknown;
+}
+
+}  // namespace
+
+bool is_known_type(Direction dir, uint8_t type) { return min_payload_len(dir, type) != kUnknown; }
+
+bool payload_length_ok(Direction dir, uint8_t type, const uint8_t* payload, uint8_t len) {
+  uint8_t min_len = min_payload_len(dir, type);
+  if (min_len == kUnknown || len < min_len) return false;
+  // The two messages whose variable part has a count in the fixed part; bytes after the counted part are
+  // accepted (SPEC section 7), like trailing bytes of fixed-size messages.
+  if (dir == kToHost && type == kCoilState) {
+    return len >= 10 + 2 * popcount32(get_u32(payload + 6));
+  }
+  if (dir == kToDevice && type == kRunScenario) {
+    const uint8_t n = static_cast<uint8_t>(payload[7] + payload[8]);
+    return payload[7] + payload[8] <= kMaxCoilsInScenario && len >= 9 + n;
+  }
+  return true;
+}
+
+size_t encode_frame(uint8_t type, uint16_t seq, const uint8_t* payload, uint8_t len, uint8_t* out,
+                    size_t out_cap) {
+  if (len > kMaxPayload || out == 0 || (len != 0 && payload == 0) || out_cap < wire_len(len)) return 0;
+  // COBS on the fly: `code_at` is where the current block's code byte goes, `code` its value so far.
+  uint8_t code_at = 0;
+  uint8_t code = 1;
+  uint8_t pos = 1;
+  uint16_t crc = 0;
+  const uint8_t n = static_cast<uint8_t>(len + kMinFrame);
+  for (uint8_t i = 0; i < n; ++i) {
+    uint8_t b;
+    if (i == 0) {
+      b = kProtocolVersion;
+    } else if (i == 1) {
+      b = type;
+    } else if (i == 2) {
+      b = static_cast<uint8_t>(seq);
+    } else if (i == 3) {
+      b = static_cast<uint8_t>(seq >> 8);
+    } else if (i < n - kCrcLen) {
+      b = payload[i - kHeaderLen];
+    } else if (i == n - kCrcLen) {
+      b = static_cast<uint8_t>(crc);
+    } else {
+      b = static_cast<uint8_t>(crc >> 8);
+    }
+    if (i < n - kCrcLen) crc = crc16_update(crc, b);
+    if (b == 0) {
+      out[code_at] = code;
+      code_at = pos++;
+      code = 1;
+    } else {
+      out[pos++] = b;
+      ++code;
+    }
+  }
+  out[code_at] = code;
+  out[pos++] = 0;
+  return pos;
+}
+
+FrameDecoder::FrameDecoder(Direction dir) : flags_(dir == kToDevice ? kFlagToDevice : 0) { reset(); }
+
+void FrameDecoder::reset() {
+  memset(buf_, 0, sizeof buf_);
+  enc_count_ = 0;
+  len_ = 0;
+  code_left_ = 0;
+  flags_ &= kFlagToDevice;
+  memset(&rejection_, 0, sizeof rejection_);
+  memset(&stats_, 0, sizeof stats_);
+}
+
+void FrameDecoder::drop(uint8_t reason, uint16_t* counter) {
+  ++*counter;
+  rejection_.reason = reason;
+  len_ = 0;
+}
+
+bool FrameDecoder::push(uint8_t byte) {
+  rejection_.reason = kRejectNone;
+  if (byte != 0) {
+    if (flags_ & kFlagSkipping) {  // inside an oversize frame: count, do not buffer
+      ++stats_.bytes_discarded;
+      return false;
+    }
+    if (enc_count_ == 0) {  // first byte of a frame: forget the previous one
+      len_ = 0;
+      code_left_ = 0;
+    } else if (enc_count_ == kMaxEncoded) {
+      // The 104th encoded byte: no valid frame is this long (SPEC 2.1). Drop now, skip to the delimiter.
+      stats_.bytes_discarded += static_cast<uint32_t>(enc_count_) + 1;
+      drop(kRejectOversize, &stats_.oversize);
+      enc_count_ = 0;
+      flags_ |= kFlagSkipping;
+      return false;
+    }
+    ++enc_count_;
+    if (code_left_ == 0) {
+      // A code byte. The block before it (if any) ended in a zero unless its code was 0xFF.
+      if (enc_count_ > 1 && !(flags_ & kFlagLastCodeFF)) buf_[len_++] = 0;
+      code_left_ = static_cast<uint8_t>(byte - 1);
+      if (byte == 0xFF) {
+        flags_ |= kFlagLastCodeFF;
+      } else {
+        flags_ &= static_cast<uint8_t>(~kFlagLastCodeFF);
+      }
+    } else {
+      buf_[len_++] = byte;
+      --code_left_;
+    }
+    // len_ <= enc_count_ - 1 <= kMaxFrame: every encoded byte yields at most one decoded byte and the first
+    // yields none, so buf_ cannot overflow.
+    return false;
+  }
+
+  // Delimiter.
+  if (flags_ & kFlagSkipping) {
+    flags_ &= static_cast<uint8_t>(~kFlagSkipping);
+    return false;
+  }
+  if (enc_count_ == 0) return false;  // delimiter run / leading delimiter: ignored, not an error
+  bool ok = finish_frame();
+  enc_count_ = 0;
+  code_left_ = 0;
+  return ok;
+}
+
+bool FrameDecoder::finish_frame() {
+  const uint8_t encoded = enc_count_;
+  rejection_.type = 0;
+  rejection_.seq = 0;
+  if (code_left_ != 0) {
+    drop(kRejectBadCobs, &stats_.bad_cobs);  // the last code byte points past the delimiter
+  } else if (len_ < kMinFrame) {
+    drop(kRejectTooShort, &stats_.too_short);
+  } else if (crc16(buf_, len_ - kCrcLen) != get_u16(buf_ + len_ - kCrcLen)) {
+    drop(kRejectBadCrc, &stats_.bad_crc);
+  } else {
+    const uint8_t plen = static_cast<uint8_t>(len_ - kMinFrame);
+    const uint8_t type = buf_[1];
+    rejection_.type = type;
+    rejection_.seq = get_u16(buf_ + 2);
+    if (buf_[0] != kProtocolVersion) {
+      drop(kRejectBadVersion, &stats_.bad_version);
+    } else if (!is_known_type(direction(), type)) {
+      drop(kRejectUnknownType, &stats_.unknown_type);
+    } else if (!payload_length_ok(direction(), type, buf_ + kHeaderLen, plen)) {
+      drop(kRejectBadLength, &stats_.bad_length);
+    } else {
+      ++stats_.frames;
+      return true;
+    }
+  }
+  stats_.bytes_discarded += encoded;
+  return false;
+}
+
+}  // namespace emass
