@@ -1,0 +1,340 @@
+"""Magnet position estimator from the optical gates, as the coil-driver firmware does it.
+
+The device's controller never sees the true magnet positions: it sees gate edges (gate index, blocked or
+cleared, device time) and its own coil commands. This module turns those edges into an angle and an angular
+velocity per magnet (paper convention: degrees from the y axis towards the x axis).
+
+Geometry (ARCHITECTURE.md, paper Section 3.3): 0-based gate ``g`` sits at ``g·11.25° + 5.625°``, between
+coil ``g`` and coil ``g+1``. A magnet body 30 mm long covers 8.594° of arc at r = 0.2 m, less than the
+11.25° between two gates, so a magnet blocks at most one gate at a time and a magnet resting at a coil centre
+blocks none. What the gates tell:
+
+* a gate going *blocked*: a magnet's leading face is at the beam, so its centre is half a body length before
+  the gate in the direction it came from (the only neighbouring slot a magnet can come from);
+* a gate *cleared*: its trailing face is at the beam; whether it went through or turned back inside the beam
+  is decided from the device's own coil commands (only a braking coil can turn a magnet back) and the time
+  the beam stayed blocked (see :meth:`GateEstimator._on_cleared`);
+* speed: a body length divided by the time the beam stayed blocked, and the gate pitch divided by the time
+  between blocking two neighbouring gates.
+
+Between edges the estimate is dead-reckoned with a friction-like velocity decay and clamped to the interval
+in which no gate would be blocked (the slot's coil centre ± 1.33°), because a magnet cannot leave a slot
+without blocking a gate. A blocked gate that neither magnet can have reached from its slot is inconsistent
+with the estimate: that magnet is *lost* (SPEC §3.6 fault ``MAGNET_LOST``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+COIL_COUNT = 32
+RADIUS_M = 0.2
+MAGNET_LENGTH_M = 0.030
+
+
+def wrap_deg(angle_deg: float) -> float:
+    """Angle in [0, 360)."""
+    a = math.fmod(angle_deg, 360.0)
+    return a + 360.0 if a < 0 else a
+
+
+def signed_diff_deg(a_deg: float, b_deg: float) -> float:
+    """Shortest signed arc a − b in (−180, 180]."""
+    d = math.fmod(a_deg - b_deg, 360.0)
+    if d > 180.0:
+        d -= 360.0
+    elif d <= -180.0:
+        d += 360.0
+    return d
+
+
+@dataclass(slots=True)
+class EstimatorConfig:
+    """Geometry and tuning of the gate estimator (SI units; angles in degrees)."""
+
+    coil_count: int = COIL_COUNT
+    radius_m: float = RADIUS_M
+    magnet_length_m: float = MAGNET_LENGTH_M
+    # Dead reckoning between edges lets the estimated speed decay with this time constant: with no gate edge
+    # the magnet is being braked (friction, the holding coil), so a constant-speed guess would overshoot.
+    velocity_decay_s: float = 0.5
+    # With the speed decayed below this, the best position guess in a slot is its coil centre: a magnet at
+    # rest between two gates is held there by the coil it was driven to (eqs. 12-13 keep that coil on).
+    rest_speed_deg_s: float = 2.0
+    rest_relax_s: float = 0.2
+
+    @property
+    def pitch_deg(self) -> float:
+        return 360.0 / self.coil_count
+
+    @property
+    def half_body_deg(self) -> float:
+        """Half the magnet's length as an arc (4.297° for 30 mm at r = 0.2 m)."""
+        return math.degrees(self.magnet_length_m / self.radius_m) / 2.0
+
+    def gate_deg(self, gate: int) -> float:
+        """Angle of 0-based gate ``gate`` (between coil ``gate`` and coil ``gate+1``)."""
+        return (gate % self.coil_count) * self.pitch_deg + self.pitch_deg / 2.0
+
+    def slot_of(self, angle_deg: float) -> int:
+        """Index of the coil whose slot (between its two gates) contains ``angle_deg``."""
+        return int(math.floor(wrap_deg(angle_deg) / self.pitch_deg + 0.5)) % self.coil_count
+
+
+@dataclass(slots=True)
+class MagnetEstimate:
+    """What the estimator believes about one magnet."""
+
+    angle_deg: float
+    velocity_deg_s: float = 0.0
+    valid: bool = True
+    lost: bool = False
+    # gate currently blocked by this magnet, or None; with the direction it entered (+1 / −1) and when
+    in_gate: int | None = None
+    entry_dir: int = 0
+    entry_time_s: float = 0.0
+    entry_speed_deg_s: float = 0.0
+    # last gate this magnet blocked and when (for the pitch / transit-time speed)
+    last_block_gate: int | None = None
+    last_block_time_s: float = -math.inf
+    last_update_s: float = 0.0
+    # the last clear was taken for a pass although a reversal was possible
+    ambiguous_clear: bool = False
+
+
+@dataclass(slots=True)
+class EstimatorStats:
+    """Counters of what the estimator has seen (for logs and tests)."""
+
+    edges: int = 0
+    passes: int = 0
+    reversals: int = 0
+    inconsistent: int = 0
+
+
+@dataclass(slots=True)
+class LostEvent:
+    """A gate edge no magnet can explain: ``magnet`` (0 or 1) is declared lost."""
+
+    magnet: int
+    gate: int
+    time_s: float
+
+
+class GateEstimator:
+    """Two-magnet estimator fed with debounced gate edges (see the module docstring)."""
+
+    def __init__(self, initial_deg: tuple[float, float], config: EstimatorConfig | None = None,
+                 time_s: float = 0.0) -> None:
+        self.config = config or EstimatorConfig()
+        self.stats = EstimatorStats()
+        self.magnets: list[MagnetEstimate] = []
+        self.reset(initial_deg, time_s)
+
+    # ------------------------------------------------------------------ state
+
+    def reset(self, angles_deg: tuple[float, float], time_s: float) -> None:
+        """Set both estimates (park positions at start, or SET_ESTIMATE): valid, at rest, not lost."""
+        self.magnets = [MagnetEstimate(angle_deg=wrap_deg(a), last_update_s=time_s) for a in angles_deg]
+
+    def angles_deg(self) -> tuple[float, float]:
+        return (self.magnets[0].angle_deg, self.magnets[1].angle_deg)
+
+    def velocities_deg_s(self) -> tuple[float, float]:
+        return (self.magnets[0].velocity_deg_s, self.magnets[1].velocity_deg_s)
+
+    def flags(self) -> int:
+        """MAGNET_STATE.flags (SPEC §3.2): bit0/1 estimate valid, bit2/3 magnet lost."""
+        f = 0
+        for i, m in enumerate(self.magnets):
+            if m.valid and not m.lost:
+                f |= 1 << i
+            if m.lost:
+                f |= 1 << (2 + i)
+        return f
+
+    # ------------------------------------------------------------------ time
+
+    def predict(self, time_s: float) -> None:
+        """Dead-reckon both magnets up to ``time_s`` (call before using the estimate)."""
+        cfg = self.config
+        for m in self.magnets:
+            dt = time_s - m.last_update_s
+            if dt <= 0:
+                continue
+            m.last_update_s = time_s
+            if m.lost or not m.valid:
+                continue
+            decay = math.exp(-dt / cfg.velocity_decay_s)
+            # distance travelled while the speed decays exponentially: v·τ·(1 − e^(−dt/τ))
+            travel = m.velocity_deg_s * cfg.velocity_decay_s * (1.0 - decay)
+            m.velocity_deg_s *= decay
+            angle = m.angle_deg + travel
+            if m.in_gate is not None:
+                # inside a beam the centre is within half a body length of the gate
+                g = cfg.gate_deg(m.in_gate)
+                lim = cfg.half_body_deg
+                off = max(-lim, min(lim, signed_diff_deg(angle, g)))
+                m.angle_deg = wrap_deg(g + off)
+            else:
+                centre = cfg.slot_of(m.angle_deg) * cfg.pitch_deg
+                off = signed_diff_deg(angle, centre)
+                lim = cfg.pitch_deg / 2.0 - cfg.half_body_deg
+                if abs(off) > lim:
+                    # it would have blocked a gate by now, and none did: it stopped (or turned) before
+                    off = math.copysign(lim, off)
+                    m.velocity_deg_s = 0.0
+                if abs(m.velocity_deg_s) < cfg.rest_speed_deg_s:
+                    off *= math.exp(-dt / cfg.rest_relax_s)
+                m.angle_deg = wrap_deg(centre + off)
+
+    # ------------------------------------------------------------------ edges
+
+    def on_edge(self, gate: int, blocked: bool, time_s: float,
+                drive_signs: tuple[int, int] = (0, 0)) -> LostEvent | None:
+        """Feed one debounced gate edge; returns a :class:`LostEvent` if no magnet can explain it.
+
+        ``drive_signs`` is, per magnet, the sign of the force the device's own coil commands exert on it
+        (+1 towards increasing angle, 0 none / unknown): see :func:`drive_sign`.
+        """
+        self.predict(time_s)
+        self.stats.edges += 1
+        if blocked:
+            return self._on_blocked(gate, time_s)
+        owner = next((i for i, m in enumerate(self.magnets) if m.in_gate == gate % self.config.coil_count), 0)
+        return self._on_cleared(gate, time_s, drive_signs[owner])
+
+    def _candidates(self, gate: int) -> list[tuple[float, int, int]]:
+        """Magnets that can block ``gate`` now: (distance, magnet index, direction of approach)."""
+        cfg = self.config
+        g_deg = cfg.gate_deg(gate)
+        out: list[tuple[float, int, int]] = []
+        for i, m in enumerate(self.magnets):
+            if m.lost or m.in_gate is not None:
+                continue
+            slot = cfg.slot_of(m.angle_deg)
+            # slot k is bounded by gate k−1 (below) and gate k (above)
+            if slot == gate % cfg.coil_count:
+                direction = +1
+            elif slot == (gate + 1) % cfg.coil_count:
+                direction = -1
+            elif m.ambiguous_clear and m.last_block_gate is not None and (
+                    (gate - m.last_block_gate) % cfg.coil_count in (1, cfg.coil_count - 1)):
+                # we took the last clear for a pass but it turned back: it comes from the slot between
+                # the two gates
+                direction = +1 if (gate - m.last_block_gate) % cfg.coil_count == 1 else -1
+            else:
+                continue
+            out.append((abs(signed_diff_deg(m.angle_deg, g_deg)), i, direction))
+        out.sort()
+        return out
+
+    def _on_blocked(self, gate: int, time_s: float) -> LostEvent | None:
+        cfg = self.config
+        cands = self._candidates(gate)
+        if not cands:
+            return self._inconsistent(gate, time_s)
+        _, i, direction = cands[0]
+        m = self.magnets[i]
+        g_deg = cfg.gate_deg(gate)
+        speed = abs(m.velocity_deg_s)
+        n = cfg.coil_count
+        if m.last_block_gate is not None and (m.last_block_gate + direction) % n == gate % n:
+            # blocked the neighbouring gate before: one gate pitch since then
+            dt = time_s - m.last_block_time_s
+            if dt > 0:
+                speed = cfg.pitch_deg / dt
+        m.in_gate = gate % cfg.coil_count
+        m.ambiguous_clear = False
+        m.entry_dir = direction
+        m.entry_time_s = time_s
+        m.entry_speed_deg_s = speed
+        m.velocity_deg_s = direction * speed
+        m.angle_deg = wrap_deg(g_deg - direction * cfg.half_body_deg)
+        m.last_block_gate = m.in_gate
+        m.last_block_time_s = time_s
+        m.last_update_s = time_s
+        return None
+
+    def _on_cleared(self, gate: int, time_s: float, drive_sign: int) -> LostEvent | None:
+        cfg = self.config
+        owner = next((i for i, m in enumerate(self.magnets) if m.in_gate == gate % cfg.coil_count), None)
+        if owner is None:
+            # a clear without a block we attributed: a missed edge, not proof of anything yet
+            self.stats.inconsistent += 1
+            return None
+        m = self.magnets[owner]
+        g_deg = cfg.gate_deg(gate)
+        blocked_s = max(time_s - m.entry_time_s, 1e-6)
+        body_deg = 2.0 * cfg.half_body_deg
+        # Went through, or turned back inside the beam? Friction alone cannot turn a magnet back (a magnet
+        # that stopped inside the beam would keep it blocked), so unless the coils brake it (drive opposite
+        # to the entry direction) it went through. Under a braking force, with constant deceleration a pass
+        # travels one body length L in T with L <= v*T <= 2L (v = entry speed), while a reversal that went
+        # d deep takes v*T = 4d; v*T < L is therefore a reversal and v*T > 2L too; in between we take the
+        # pass and keep the decision marked ambiguous so the next edge may correct it.
+        vt = m.entry_speed_deg_s * blocked_s
+        braking = drive_sign != 0 and drive_sign == -m.entry_dir
+        passed = (not braking) or (body_deg <= vt <= 2.0 * body_deg)
+        m.ambiguous_clear = braking and passed
+        direction = m.entry_dir if passed else -m.entry_dir
+        if passed:
+            self.stats.passes += 1
+            speed = body_deg / blocked_s
+        else:
+            self.stats.reversals += 1
+            # constant deceleration: the exit speed equals the entry speed
+            speed = m.entry_speed_deg_s
+        m.in_gate = None
+        m.velocity_deg_s = direction * speed
+        # trailing face at the beam; nudge the centre into the new slot so slot_of() is unambiguous
+        m.angle_deg = wrap_deg(g_deg + direction * (cfg.half_body_deg + 1e-6))
+        m.last_update_s = time_s
+        return None
+
+    def _inconsistent(self, gate: int, time_s: float) -> LostEvent | None:
+        """A gate blocked that neither magnet can reach from its slot: the nearest live magnet is lost."""
+        self.stats.inconsistent += 1
+        cfg = self.config
+        g_deg = cfg.gate_deg(gate)
+        live = [(abs(signed_diff_deg(m.angle_deg, g_deg)), i)
+                for i, m in enumerate(self.magnets) if not m.lost]
+        if not live:
+            return None
+        _, i = min(live)
+        self.magnets[i].lost = True
+        self.magnets[i].valid = False
+        self.magnets[i].in_gate = None
+        return LostEvent(magnet=i, gate=gate % cfg.coil_count, time_s=time_s)
+
+
+@dataclass(slots=True)
+class EstimateError:
+    """Accumulated estimate-vs-truth error of a run (for tests and the demo)."""
+
+    max_abs_deg: list[float] = field(default_factory=lambda: [0.0, 0.0])
+
+    def add(self, estimate_deg: tuple[float, float], truth_deg: tuple[float, float]) -> None:
+        for i in range(2):
+            e = abs(signed_diff_deg(estimate_deg[i], truth_deg[i]))
+            self.max_abs_deg[i] = max(self.max_abs_deg[i], e)
+
+
+def drive_sign(angle_deg: float, polarity: int, coil_currents_a: list[float],
+               pitch_deg: float = 11.25) -> int:
+    """Sign of the force the energised coils near a magnet exert on it (+1: towards increasing angle).
+
+    Uses only the device's own coil commands and the convention of ARCHITECTURE.md: a positive current pulls
+    a +1 magnet towards the coil centre (and pushes a −1 magnet away). Coils more than 1.5 pitches away are
+    ignored (their force is negligible, paper Section 3.3.3: coil 5 "is too far").
+    """
+    total = 0.0
+    for i, current in enumerate(coil_currents_a):
+        if current == 0.0:
+            continue
+        d = signed_diff_deg(i * pitch_deg, angle_deg)
+        if abs(d) > 1.5 * pitch_deg or d == 0.0:
+            continue
+        total += polarity * current * (1.0 if d > 0 else -1.0)
+    return 0 if total == 0.0 else (1 if total > 0 else -1)
