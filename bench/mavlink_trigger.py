@@ -1,0 +1,826 @@
+"""MAVLink fault trigger: a motor failure on the vehicle's MAVLink network starts the matching scenario.
+
+The bench joins the MAVLink network as a companion component (HEARTBEAT as MAV_TYPE_ONBOARD_CONTROLLER) and
+reacts to MAV_CMD_INJECT_FAILURE (420, as COMMAND_LONG or COMMAND_INT) with FAILURE_UNIT_SYSTEM_MOTOR:
+FAILURE_TYPE_OFF of autopilot motor N starts the scenario of the paper's motor ``motor_map[N]`` (Table 2),
+FAILURE_TYPE_OK returns the magnets to neutral. Optional watchers (:mod:`emass.bench.mavlink_watchers`) do
+the same for real faults seen in ESC telemetry.
+
+The endpoint knows nothing of the coil driver: it drives a :class:`FaultTarget` (the bench session, or a
+test double) through a narrow interface, and hands every MAVLink message it receives, sends or rejects to
+``FaultTarget.log_mavlink`` so that the run log holds the MAVLink traffic next to the coil-driver traffic.
+
+Rules (issue 8; facts checked in shared/notes/mavlink.md):
+
+* instance (param3) is 1-based, 0 = all motors; when param3 is NaN, param4 is a bitmask (bit 0 = motor 1).
+* exactly one COMMAND_ACK per received copy, addressed to the sender (its system and component ids);
+  commands addressed to another system/component are not ours and get no ACK.
+* retransmitted copies never start a second run: a copy identical to the sender's previous trigger (same
+  command and parameters, within :attr:`TriggerConfig.duplicate_window_s`, and no other trigger executed in
+  between) is answered with the first copy's result and not executed; in addition, OFF for the motor whose
+  scenario is running or settled is a no-op (ACCEPTED), whatever the timing.
+* gating: the parameter ``SYS_FAILURE_EN`` (as PX4), readable and settable with PARAM_REQUEST_READ /
+  PARAM_REQUEST_LIST / PARAM_SET; 0 -> DENIED. MAVSDK reads it before sending.
+* signing (MAVLink 2): with a key every message except HEARTBEAT and RADIO_STATUS must carry a valid
+  signature; rejected messages are logged (``direction="rejected"``) and never acted on.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import re
+import select
+import struct
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from emass.bench.mavlink_watchers import WatcherConfig, WatcherSet, WatcherTrip, build_watchers
+from emass.protocol.errors import ConfigError, EmassError, TransportError
+
+# MAVLink constants used here (values from common.xml; the dialect module defines the same names).
+MAV_CMD_INJECT_FAILURE = 420
+FAILURE_UNIT_SYSTEM_MOTOR = 101
+FAILURE_TYPE_OK = 0
+FAILURE_TYPE_OFF = 1
+FAILURE_TYPE_NAMES = {0: "OK", 1: "OFF", 2: "STUCK", 3: "GARBAGE", 4: "WRONG", 5: "SLOW", 6: "DELAYED",
+                      7: "INTERMITTENT"}
+MAV_RESULT_ACCEPTED = 0
+MAV_RESULT_TEMPORARILY_REJECTED = 1
+MAV_RESULT_DENIED = 2
+MAV_RESULT_UNSUPPORTED = 3
+MAV_RESULT_FAILED = 4
+MAV_RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED"}
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_AUTOPILOT_GENERIC = 0
+MAV_AUTOPILOT_INVALID = 8
+MAV_STATE_STANDBY = 3
+MAV_STATE_ACTIVE = 4
+MAV_COMP_ID_ONBOARD_COMPUTER = 191
+MAV_PARAM_TYPE_INT32 = 6
+MAV_PARAM_TYPE_REAL32 = 9
+MAV_SEVERITY_CRITICAL = 2
+MAV_SEVERITY_WARNING = 4
+MAV_SEVERITY_NOTICE = 5
+MAV_SEVERITY_INFO = 6
+MSG_ID_HEARTBEAT = 0
+MSG_ID_RADIO_STATUS = 109
+UNSIGNED_ALLOWED_MSG_IDS = frozenset({MSG_ID_HEARTBEAT, MSG_ID_RADIO_STATUS})
+
+PARAM_FAILURE_ENABLE = "SYS_FAILURE_EN"  # PX4's name: MAVSDK's failure plugin reads exactly this one
+STATUSTEXT_MAX = 50
+NAMED_VALUE_NAME_MAX = 10
+
+# NAMED_VALUE_FLOAT / _INT names (char[10]); checked against NAMED_VALUE_NAME_MAX at import below.
+NV_COG_X = "EMASS_CGX"  # CoG x, m (eq. 1)
+NV_COG_Y = "EMASS_CGY"  # CoG y, m (eq. 2)
+NV_ANGLE_1 = "EMASS_A1"  # magnet 1 angle, deg (paper convention: from y towards x)
+NV_ANGLE_2 = "EMASS_A2"  # magnet 2 angle, deg
+NV_SCENARIO = "EMASS_SCN"  # NAMED_VALUE_INT: running/last scenario (1..4 motor I..IV, 5 neutral, 0 none)
+NV_STATE = "EMASS_ST"  # NAMED_VALUE_INT: scenario state (SPEC §3.3: 0 IDLE 1 RUNNING 2 SETTLED 3 ABORTED ...)
+NV_RESULT = "EMASS_RES"  # NAMED_VALUE_INT: scenario result (SPEC §3.3)
+for _name in (NV_COG_X, NV_COG_Y, NV_ANGLE_1, NV_ANGLE_2, NV_SCENARIO, NV_STATE, NV_RESULT):
+    assert len(_name) <= NAMED_VALUE_NAME_MAX, _name
+
+PAPER_MOTOR_NAMES = {1: "I", 2: "II", 3: "III", 4: "IV"}
+_ROMAN = {"I": 1, "II": 2, "III": 3, "IV": 4}
+SCENARIO_NEUTRAL = 5  # RUN_SCENARIO scenario id of "back to the park positions" (SPEC §3.3)
+
+
+# ---------------------------------------------------------------- errors
+
+
+class MavlinkError(EmassError, RuntimeError):
+    """The MAVLink endpoint cannot work (connection string, dialect, socket)."""
+
+
+class FaultTargetError(EmassError, RuntimeError):
+    """The fault target (the bench session) could not carry out a scenario request; -> MAV_RESULT_FAILED."""
+
+
+class FaultTargetBusy(FaultTargetError):
+    """The fault target cannot start now (not connected, a scenario running); -> TEMPORARILY_REJECTED."""
+
+
+# ---------------------------------------------------------------- motor numbering
+
+
+@dataclass(frozen=True, slots=True)
+class MotorMap:
+    """Autopilot motor number (1-based output order) -> paper motor I..IV (1..4) of Fig. 8 / Table 2.
+
+    Default (:data:`QUAD_X_MOTOR_MAP`, the same for PX4 and ArduPilot): both autopilots number a quad-X as
+    1 front-right, 2 rear-left, 3 front-left, 4 rear-right (PX4 airframe 4001 rotor geometry; ArduPilot
+    ``AP_MotorsMatrix`` quad X: MOT_1 at 45 deg, MOT_2 at -135, MOT_3 at -45, MOT_4 at 135). The paper's
+    motors I..IV sit at 0, 90, 180, 270 deg of the ring, measured from its y axis (0 deg) towards its x axis
+    (90 deg), i.e. clockwise seen from above with x to the right (ARCHITECTURE.md). Mounting the ring with its
+    0 deg over motor 1 gives 90 deg over motor 4, 180 deg over motor 2, 270 deg over motor 3:
+    1 -> I, 2 -> III, 3 -> IV, 4 -> II. What must hold for the scenarios to help is that opposite motors map
+    to opposite paper motors (Table 2 gathers the magnets around the motor opposite the failed one): quad-X
+    1/2 and 3/4 are diagonal pairs, and I/III, II/IV are opposite, so the default keeps it. A ring mounted
+    mirrored (0 deg over motor 1, 90 deg over motor 3) needs ``1=I,2=III,3=II,4=IV``; other mountings are
+    other rotations of the same cycle.
+    """
+
+    autopilot_to_paper: tuple[tuple[int, int], ...]
+
+    def __post_init__(self) -> None:
+        seen_paper: set[int] = set()
+        seen_autopilot: set[int] = set()
+        for autopilot, paper in self.autopilot_to_paper:
+            if not 1 <= autopilot <= 16:
+                raise ConfigError(f"motor map: autopilot motor {autopilot} outside 1..16")
+            if paper not in PAPER_MOTOR_NAMES:
+                raise ConfigError(f"motor map: paper motor {paper} outside I..IV (1..4)")
+            if autopilot in seen_autopilot or paper in seen_paper:
+                raise ConfigError(f"motor map {self.describe()}: each motor may appear once on each side")
+            seen_autopilot.add(autopilot)
+            seen_paper.add(paper)
+
+    def paper_motor(self, autopilot_motor: int) -> int | None:
+        """The paper motor (1..4) for an autopilot motor, or None if it has no E-MASS scenario."""
+        for autopilot, paper in self.autopilot_to_paper:
+            if autopilot == autopilot_motor:
+                return paper
+        return None
+
+    def autopilot_motor(self, paper_motor: int) -> int | None:
+        for autopilot, paper in self.autopilot_to_paper:
+            if paper == paper_motor:
+                return autopilot
+        return None
+
+    def describe(self) -> str:
+        return ",".join(f"{a}={PAPER_MOTOR_NAMES.get(p, p)}" for a, p in self.autopilot_to_paper)
+
+    @classmethod
+    def parse(cls, text: str) -> MotorMap:
+        """A preset name (see MOTOR_MAP_PRESETS) or pairs like ``1=I,2=III,3=IV,4=II``."""
+        preset = MOTOR_MAP_PRESETS.get(text.strip().lower())
+        if preset is not None:
+            return preset
+        pairs: list[tuple[int, int]] = []
+        for item in text.split(","):
+            m = re.fullmatch(r"\s*(\d+)\s*=\s*(I{1,3}|IV|[1-4])\s*", item, flags=re.IGNORECASE)
+            if not m:
+                raise ConfigError(f"motor map item {item.strip()!r}: expected AUTOPILOT_MOTOR=PAPER_MOTOR "
+                                  f"like 1=I (paper motors I..IV or 1..4), or a preset: "
+                                  f"{', '.join(sorted(MOTOR_MAP_PRESETS))}")
+            paper_text = m.group(2).upper()
+            pairs.append((int(m.group(1)), _ROMAN.get(paper_text) or int(paper_text)))
+        return cls(tuple(pairs))
+
+
+QUAD_X_MOTOR_MAP = MotorMap(((1, 1), (2, 3), (3, 4), (4, 2)))
+MOTOR_MAP_PRESETS: dict[str, MotorMap] = {
+    "quad-x": QUAD_X_MOTOR_MAP,
+    "px4-quad-x": QUAD_X_MOTOR_MAP,
+    "ardupilot-quad-x": QUAD_X_MOTOR_MAP,
+    "identity": MotorMap(((1, 1), (2, 2), (3, 3), (4, 4))),
+}
+
+
+# ---------------------------------------------------------------- the interface to the session
+
+
+@dataclass(frozen=True, slots=True)
+class TriggerInfo:
+    """Why a scenario request was made: passed to the target for its run log and for latency measurement."""
+
+    source: str  # "COMMAND_LONG", "COMMAND_INT" or "watcher:<name>"
+    sender_system: int
+    sender_component: int
+    autopilot_motor: int | None
+    rx_monotonic_ns: int  # time.monotonic_ns() when the datagram was seen readable on the socket
+    detail: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class TargetSnapshot:
+    """What the target reports of the mechanism (SPEC §3.3 scenario ids, states and results)."""
+
+    connected: bool = True
+    scenario: int = 0  # last/current RUN_SCENARIO id: 1..4 motor I..IV, 5 neutral, 0 none yet
+    state: int = 0  # 0 IDLE 1 RUNNING 2 SETTLED 3 ABORTED 4 FAILED
+    result: int = 0  # 0 none 1 OK 2 TIMEOUT 3 ABORTED 4 FAULT 5 MAGNET_LOST
+    angle1_deg: float = float("nan")
+    angle2_deg: float = float("nan")
+    cog_x_m: float = float("nan")
+    cog_y_m: float = float("nan")
+
+
+SCENARIO_STATE_NAMES = {0: "IDLE", 1: "RUNNING", 2: "SETTLED", 3: "ABORTED", 4: "FAILED"}
+SCENARIO_RESULT_NAMES = {0: "none", 1: "OK", 2: "TIMEOUT", 3: "ABORTED", 4: "FAULT", 5: "MAGNET_LOST"}
+STATE_RUNNING = 1
+STATE_SETTLED = 2
+
+
+@dataclass(frozen=True, slots=True)
+class MavlinkRecord:
+    """One MAVLink message for the run log."""
+
+    direction: str  # "rx", "tx" or "rejected"
+    monotonic_ns: int
+    wall_ns: int
+    raw: bytes  # the complete MAVLink frame as on the wire
+    msg_type: str  # e.g. "COMMAND_LONG", "BAD_DATA"
+    src_system: int
+    src_component: int
+    note: str = ""  # e.g. "duplicate", "unsigned", "wrong signature", the ACK result
+
+
+class FaultTarget(Protocol):
+    """What the MAVLink endpoint needs of the bench session.
+
+    ``start_scenario`` / ``return_to_neutral`` return once RUN_SCENARIO was accepted by the coil driver (or
+    raise :class:`FaultTargetBusy` / :class:`FaultTargetError`); they are called from the endpoint's thread.
+    ``add_transition_listener`` callbacks may be called from any thread.
+    """
+
+    def start_scenario(self, paper_motor: int, trigger: TriggerInfo) -> None: ...
+
+    def return_to_neutral(self, trigger: TriggerInfo) -> None: ...
+
+    def snapshot(self) -> TargetSnapshot: ...
+
+    def add_transition_listener(self, callback: Callable[[TargetSnapshot], None]) -> None: ...
+
+    def log_mavlink(self, record: MavlinkRecord) -> None: ...
+
+
+# ---------------------------------------------------------------- configuration
+
+
+def signing_key_from_passphrase(passphrase: str) -> bytes:
+    """MAVProxy's convention (``signing key PASSPHRASE``): the 32-byte key is sha256(passphrase)."""
+    if not passphrase:
+        raise ConfigError("the signing passphrase is empty")
+    return hashlib.sha256(passphrase.encode("utf-8")).digest()
+
+
+def parse_signing_key(text: str) -> bytes:
+    """A 64-hex-digit key as such; anything else is a passphrase (sha256, as MAVProxy)."""
+    if re.fullmatch(r"[0-9a-fA-F]{64}", text.strip()):
+        return bytes.fromhex(text.strip())
+    return signing_key_from_passphrase(text)
+
+
+@dataclass(slots=True)
+class TriggerConfig:
+    """Configuration of the MAVLink endpoint (every field has a safe default)."""
+
+    mav_url: str
+    system_id: int = 1
+    component_id: int = MAV_COMP_ID_ONBOARD_COMPUTER
+    # MAV_AUTOPILOT_INVALID marks a companion; a bench without a real autopilot can pose as component 1
+    # with MAV_AUTOPILOT_GENERIC so that MAVSDK (which only talks to autopilots) finds it.
+    heartbeat_autopilot: int = MAV_AUTOPILOT_INVALID
+    failure_enabled: bool = False  # initial SYS_FAILURE_EN (PX4's default is 0 too)
+    motor_map: MotorMap = QUAD_X_MOTOR_MAP
+    signing_key: bytes | None = None
+    watchers: WatcherConfig = field(default_factory=WatcherConfig)
+    heartbeat_rate_hz: float = 1.0
+    telemetry_rate_hz: float = 4.0  # NAMED_VALUE_FLOAT/INT (0 = off)
+    duplicate_window_s: float = 3.0  # MAVSDK sends 4 copies 0.5 s apart: the window must cover them
+
+    def __post_init__(self) -> None:
+        if not self.mav_url:
+            raise ConfigError("no MAVLink connection string (e.g. udpin:127.0.0.1:14550)")
+        if not 1 <= self.system_id <= 255:
+            raise ConfigError(f"MAVLink system id {self.system_id} outside 1..255")
+        if not 1 <= self.component_id <= 255:
+            raise ConfigError(f"MAVLink component id {self.component_id} outside 1..255")
+        if self.signing_key is not None and len(self.signing_key) != 32:
+            raise ConfigError(f"a MAVLink signing key has 32 bytes, got {len(self.signing_key)}")
+        if self.heartbeat_rate_hz <= 0:
+            raise ConfigError("heartbeat_rate_hz must be > 0")
+        if self.telemetry_rate_hz < 0 or self.duplicate_window_s < 0:
+            raise ConfigError("telemetry_rate_hz and duplicate_window_s must be >= 0")
+
+
+# ---------------------------------------------------------------- failure requests
+
+
+@dataclass(frozen=True, slots=True)
+class FailureRequest:
+    """A decoded MAV_CMD_INJECT_FAILURE."""
+
+    unit: int
+    failure_type: int
+    motors: frozenset[int]  # autopilot motor numbers (1-based); empty with all_motors=True for instance 0
+    all_motors: bool
+
+    def describe(self) -> str:
+        which = "all motors" if self.all_motors else "motor " + ",".join(str(m) for m in sorted(self.motors))
+        return f"{FAILURE_TYPE_NAMES.get(self.failure_type, self.failure_type)} {which}"
+
+
+class InvalidFailureRequest(EmassError, ValueError):
+    """MAV_CMD_INJECT_FAILURE parameters that cannot be honoured; ``result`` is the MAV_RESULT to send."""
+
+    def __init__(self, message: str, result: int) -> None:
+        super().__init__(message)
+        self.result = result
+
+
+def _as_int(value: float, what: str) -> int:
+    if not math.isfinite(value) or value != round(value) or value < 0:
+        raise InvalidFailureRequest(f"{what} must be a non-negative integer, got {value!r}",
+                                    MAV_RESULT_DENIED)
+    return int(value)
+
+
+def parse_inject_failure(param1: float, param2: float, param3: float, param4: float,
+                         max_motor: int = 16) -> FailureRequest:
+    """Decode params 1-4 of MAV_CMD_INJECT_FAILURE (unit, type, instance; param4 bitmask if param3 NaN)."""
+    unit = _as_int(param1, "param1 (failure unit)")
+    failure_type = _as_int(param2, "param2 (failure type)")
+    if unit != FAILURE_UNIT_SYSTEM_MOTOR:
+        raise InvalidFailureRequest(f"failure unit {unit} is not FAILURE_UNIT_SYSTEM_MOTOR (101)",
+                                    MAV_RESULT_UNSUPPORTED)
+    if failure_type not in (FAILURE_TYPE_OK, FAILURE_TYPE_OFF):
+        raise InvalidFailureRequest(f"failure type {FAILURE_TYPE_NAMES.get(failure_type, failure_type)} of a "
+                                    "motor has no E-MASS reaction (only OFF and OK)", MAV_RESULT_UNSUPPORTED)
+    if math.isnan(param3):
+        mask = _as_int(param4, "param4 (instance bitmask)")
+        if mask == 0:
+            raise InvalidFailureRequest("instance bitmask (param4) is 0: no motor selected",
+                                        MAV_RESULT_DENIED)
+        if mask >= 1 << max_motor:
+            raise InvalidFailureRequest(f"instance bitmask 0x{mask:x} names motors above {max_motor}",
+                                        MAV_RESULT_DENIED)
+        motors = frozenset(bit + 1 for bit in range(max_motor) if mask >> bit & 1)
+        return FailureRequest(unit, failure_type, motors, all_motors=False)
+    instance = _as_int(param3, "param3 (instance)")
+    if instance == 0:
+        return FailureRequest(unit, failure_type, frozenset(), all_motors=True)
+    if instance > max_motor:
+        raise InvalidFailureRequest(f"instance {instance} above motor {max_motor}", MAV_RESULT_DENIED)
+    return FailureRequest(unit, failure_type, frozenset({instance}), all_motors=False)
+
+
+def _param_bits(params: tuple[float, ...]) -> bytes:
+    # NaN != NaN, so duplicate detection compares the parameters' bit patterns
+    return struct.pack(f"<{len(params)}f", *params)
+
+
+# ---------------------------------------------------------------- the endpoint
+
+
+@dataclass(slots=True)
+class TriggerStats:
+    """Counters of the endpoint (for the CLI summary and the tests)."""
+
+    received: int = 0
+    sent: int = 0
+    rejected_signature: int = 0
+    commands: int = 0
+    duplicates: int = 0
+    acks: dict[str, int] = field(default_factory=dict)
+    scenarios_started: int = 0
+    neutral_requests: int = 0
+    watcher_trips: int = 0
+
+
+def _header_fields(raw: bytes) -> tuple[int, int, int, bool]:
+    """(msgid, sysid, compid, signed) from a raw MAVLink 1/2 frame (best effort, for rejected frames)."""
+    if len(raw) >= 10 and raw[0] == 0xFD:
+        return raw[7] | raw[8] << 8 | raw[9] << 16, raw[5], raw[6], bool(raw[2] & 0x01)
+    if len(raw) >= 6 and raw[0] == 0xFE:
+        return raw[5], raw[3], raw[4], False
+    return -1, 0, 0, False
+
+
+class MavlinkTrigger:
+    """The MAVLink endpoint: heartbeats, failure commands, parameters, telemetry, watchers, signing.
+
+    ``start()`` runs it in a background thread, ``stop()`` ends it; or call ``poll(timeout)`` yourself.
+    """
+
+    def __init__(self, config: TriggerConfig, target: FaultTarget) -> None:
+        from emass.bench.mavlink_dialect import DIALECT_NAME, load_dialect
+        from pymavlink import mavutil
+
+        self.config = config
+        self.target = target
+        self.stats = TriggerStats()
+        self._dialect = load_dialect()
+        os.environ.setdefault("MAVLINK20", "1")  # mavutil picks the v2.0 wire format from this
+        try:
+            self._conn = mavutil.mavlink_connection(
+                config.mav_url, source_system=config.system_id, source_component=config.component_id,
+                dialect=DIALECT_NAME, autoreconnect=True)
+        except (OSError, ValueError) as exc:
+            raise MavlinkError(f"cannot open MAVLink connection {config.mav_url!r}: {exc}") from exc
+        except Exception as exc:  # mavutil raises bare Exceptions for unknown URL forms
+            raise MavlinkError(f"cannot open MAVLink connection {config.mav_url!r}: {exc}") from exc
+        mav = self._conn.mav
+        mav.robust_parsing = True
+        self._mav = mav
+        self._send_lock = threading.Lock()
+        if config.signing_key is not None:
+            self._conn.setup_signing(config.signing_key, sign_outgoing=True,
+                                     allow_unsigned_callback=self._allow_unsigned)
+        self._params: dict[str, tuple[float, int]] = {
+            PARAM_FAILURE_ENABLE: (1.0 if config.failure_enabled else 0.0, MAV_PARAM_TYPE_INT32),
+        }
+        self._watchers: WatcherSet = build_watchers(config.watchers)
+        # duplicate detection: per sender, the key of its last trigger, when, with what result, and the
+        # generation (count of executed triggers) at that time
+        self._last_trigger: dict[tuple[int, int], tuple[bytes, float, int, int]] = {}
+        self._generation = 0
+        self._active_paper_motor: int | None = None
+        self._transitions: deque[TargetSnapshot] = deque()
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        os.set_blocking(self._wake_w, False)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._t0 = time.monotonic()
+        self._next_heartbeat = 0.0
+        self._next_telemetry = 0.0
+        self._last_snapshot: TargetSnapshot | None = None
+        self.trigger_log: deque[tuple[TriggerInfo, str]] = deque(maxlen=100_000)
+        self.on_ack: Callable[[int, int], None] | None = None  # hook for tests/benchmarks: (command, result)
+        target.add_transition_listener(self._on_transition)
+
+    # ------------------------------------------------------------ lifecycle
+
+    def start(self) -> MavlinkTrigger:
+        if self._thread is not None:
+            raise MavlinkError("the MAVLink endpoint is already running")
+        self._thread = threading.Thread(target=self._run, name="emass-mavlink", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._wake()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        try:
+            self._conn.close()
+        finally:
+            for fd in (self._wake_r, self._wake_w):
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+
+    def __enter__(self) -> MavlinkTrigger:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.poll(0.05)
+
+    def _wake(self) -> None:
+        try:
+            os.write(self._wake_w, b"x")
+        except OSError:
+            pass  # pipe full (already woken) or closed (stopping)
+
+    # ------------------------------------------------------------ parameters
+
+    @property
+    def failure_enabled(self) -> bool:
+        return self._params[PARAM_FAILURE_ENABLE][0] != 0.0
+
+    def param(self, name: str) -> float:
+        return self._params[name][0]
+
+    # ------------------------------------------------------------ the loop
+
+    def poll(self, timeout: float) -> None:
+        """Handle what arrived within ``timeout`` s, send due heartbeats/telemetry/status texts."""
+        now = time.monotonic()
+        if now >= self._next_heartbeat:
+            self._send_heartbeat()
+            self._next_heartbeat = now + 1.0 / self.config.heartbeat_rate_hz
+        if self.config.telemetry_rate_hz > 0 and now >= self._next_telemetry:
+            self._send_telemetry()
+            self._next_telemetry = now + 1.0 / self.config.telemetry_rate_hz
+        while self._transitions:
+            self._send_transition(self._transitions.popleft())
+        wait = max(0.0, min(timeout, self._next_heartbeat - now,
+                            (self._next_telemetry - now) if self.config.telemetry_rate_hz > 0 else timeout))
+        fds = [self._wake_r]
+        conn_fd = getattr(self._conn, "fd", None)
+        if conn_fd is not None:
+            fds.append(conn_fd)
+        try:
+            readable, _, _ = select.select(fds, [], [], wait)
+        except (OSError, ValueError):
+            if self._stop.is_set():
+                return
+            readable = []
+            time.sleep(wait)
+        rx_ns = time.monotonic_ns()
+        if self._wake_r in readable:
+            try:
+                os.read(self._wake_r, 4096)
+            except OSError:
+                pass
+        if conn_fd is None or conn_fd in readable:
+            self._drain(rx_ns)
+
+    def _drain(self, rx_ns: int) -> None:
+        for _ in range(1000):  # bounded: a flood cannot starve heartbeats forever
+            try:
+                msg = self._conn.recv_msg()
+            except (OSError, TransportError) as exc:
+                if self._stop.is_set():
+                    return
+                raise MavlinkError(f"MAVLink connection {self.config.mav_url!r} failed: {exc}") from exc
+            if msg is None:
+                return
+            self._handle(msg, rx_ns)
+
+    # ------------------------------------------------------------ receiving
+
+    def _allow_unsigned(self, mav: Any, msg_id: int) -> bool:
+        return msg_id in UNSIGNED_ALLOWED_MSG_IDS
+
+    def _log(self, direction: str, raw: bytes, msg_type: str, src_system: int, src_component: int,
+             note: str = "", mono_ns: int | None = None) -> None:
+        record = MavlinkRecord(direction=direction, monotonic_ns=mono_ns or time.monotonic_ns(),
+                               wall_ns=time.time_ns(), raw=bytes(raw), msg_type=msg_type,
+                               src_system=src_system, src_component=src_component, note=note)
+        try:
+            self.target.log_mavlink(record)
+        except Exception:  # noqa: BLE001 - a logging failure must not stop the trigger; counted instead
+            self.stats.acks["log_errors"] = self.stats.acks.get("log_errors", 0) + 1
+
+    def _handle(self, msg: Any, rx_ns: int) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            raw = bytes(msg.data)
+            reason = str(getattr(msg, "reason", ""))
+            if "signature" in reason.lower():
+                msg_id, sysid, compid, signed = _header_fields(raw)
+                name = self._msg_name(msg_id)
+                note = ("wrong signature" if signed else "unsigned") + f" {name} rejected"
+                self.stats.rejected_signature += 1
+                self._log("rejected", raw, name, sysid, compid, note, rx_ns)
+            else:
+                self._log("rejected", raw, "BAD_DATA", 0, 0, reason, rx_ns)
+            return
+        self.stats.received += 1
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if src == (self.config.system_id, self.config.component_id):
+            return  # our own message echoed back (udp broadcast / loop): nothing to do, not logged twice
+        self._log("rx", msg.get_msgbuf(), kind, src[0], src[1], mono_ns=rx_ns)
+        if kind == "COMMAND_LONG" or kind == "COMMAND_INT":
+            self._handle_command(msg, kind, rx_ns)
+        elif kind == "PARAM_REQUEST_READ":
+            self._handle_param_read(msg)
+        elif kind == "PARAM_REQUEST_LIST":
+            if self._addressed_to_us(msg.target_system, msg.target_component):
+                for index, name in enumerate(self._params):
+                    self._send_param(name, index)
+        elif kind == "PARAM_SET":
+            self._handle_param_set(msg)
+        for trip in self._watchers.feed(msg, time.monotonic()):
+            self._handle_watcher_trip(trip, src, rx_ns)
+
+    def _msg_name(self, msg_id: int) -> str:
+        cls = self._dialect.mavlink_map.get(msg_id)
+        return cls.msgname if cls is not None else f"MSG_{msg_id}"
+
+    def _addressed_to_us(self, target_system: int, target_component: int) -> bool:
+        return (target_system in (0, self.config.system_id)
+                and target_component in (0, self.config.component_id))
+
+    # ------------------------------------------------------------ commands
+
+    def _handle_command(self, msg: Any, kind: str, rx_ns: int) -> None:
+        if not self._addressed_to_us(msg.target_system, msg.target_component):
+            return  # another component's command: its addressee acks it
+        if msg.command != MAV_CMD_INJECT_FAILURE:
+            # a broadcast command of another kind is for whoever implements it: answer only if addressed to us
+            if (msg.target_system, msg.target_component) == (self.config.system_id, self.config.component_id):
+                self._send_ack(msg, MAV_RESULT_UNSUPPORTED)
+            return
+        self.stats.commands += 1
+        sender = (msg.get_srcSystem(), msg.get_srcComponent())
+        params = (msg.param1, msg.param2, msg.param3, msg.param4)
+        key = struct.pack("<BH", 0 if kind == "COMMAND_LONG" else 1, msg.command) + _param_bits(params)
+        now = time.monotonic()
+        last = self._last_trigger.get(sender)
+        if (last is not None and last[0] == key and now - last[1] <= self.config.duplicate_window_s
+                and last[3] == self._generation):
+            self.stats.duplicates += 1
+            self._last_trigger[sender] = (key, now, last[2], last[3])  # the window slides with the storm
+            self._send_ack(msg, last[2], note="duplicate copy: not executed again")
+            return
+        result, text = self._execute_failure(params, TriggerInfo(
+            source=kind, sender_system=sender[0], sender_component=sender[1], autopilot_motor=None,
+            rx_monotonic_ns=rx_ns, detail=f"params {params}"))
+        self._last_trigger[sender] = (key, now, result, self._generation)
+        self._send_ack(msg, result, note=text)
+        if text and result != MAV_RESULT_ACCEPTED:
+            self._send_statustext(MAV_SEVERITY_WARNING, text)
+
+    def _execute_failure(self, params: tuple[float, float, float, float],
+                         trigger: TriggerInfo) -> tuple[int, str]:
+        """Decide and carry out one (non-duplicate) INJECT_FAILURE; returns (MAV_RESULT, explanation)."""
+        try:
+            request = parse_inject_failure(*params)
+        except InvalidFailureRequest as exc:
+            return exc.result, str(exc)
+        if not self.failure_enabled:
+            return MAV_RESULT_DENIED, f"failure injection disabled ({PARAM_FAILURE_ENABLE}=0)"
+        if request.failure_type == FAILURE_TYPE_OK:
+            return self._clear_failure(request, trigger)
+        if request.all_motors or len(request.motors) != 1:
+            return MAV_RESULT_UNSUPPORTED, f"{request.describe()}: only single-motor failures have a scenario"
+        (motor,) = request.motors
+        return self._motor_failed(motor, trigger)
+
+    def _motor_failed(self, autopilot_motor: int, trigger: TriggerInfo) -> tuple[int, str]:
+        paper = self.config.motor_map.paper_motor(autopilot_motor)
+        if paper is None:
+            return (MAV_RESULT_DENIED,
+                    f"motor {autopilot_motor} has no scenario ({self.config.motor_map.describe()})")
+        name = PAPER_MOTOR_NAMES[paper]
+        snap = self._snapshot()
+        if snap.scenario == paper and snap.state in (STATE_RUNNING, STATE_SETTLED):
+            return MAV_RESULT_ACCEPTED, f"motor {name} scenario already {SCENARIO_STATE_NAMES[snap.state]}"
+        if snap.state == STATE_RUNNING or (self._active_paper_motor not in (None, paper)):
+            busy = PAPER_MOTOR_NAMES.get(self._active_paper_motor or 0) or f"scenario {snap.scenario}"
+            return MAV_RESULT_TEMPORARILY_REJECTED, f"motor {busy} failure active; clear it first (OK)"
+        trigger = TriggerInfo(trigger.source, trigger.sender_system, trigger.sender_component,
+                              autopilot_motor, trigger.rx_monotonic_ns, trigger.detail)
+        try:
+            self.target.start_scenario(paper, trigger)
+        except FaultTargetBusy as exc:
+            return MAV_RESULT_TEMPORARILY_REJECTED, f"motor {name}: {exc}"
+        except EmassError as exc:
+            return MAV_RESULT_FAILED, f"motor {name}: {exc}"
+        self._generation += 1
+        self._active_paper_motor = paper
+        self.stats.scenarios_started += 1
+        self.trigger_log.append((trigger, f"start {name}"))
+        self._send_statustext(MAV_SEVERITY_NOTICE, f"EMASS: motor {autopilot_motor} failed, scenario {name}")
+        return MAV_RESULT_ACCEPTED, f"scenario {name} started"
+
+    def _clear_failure(self, request: FailureRequest, trigger: TriggerInfo) -> tuple[int, str]:
+        snap = self._snapshot()
+        active = self._active_paper_motor
+        concerned = request.all_motors or (
+            active is not None and self.config.motor_map.autopilot_motor(active) in request.motors)
+        if not concerned:
+            return MAV_RESULT_ACCEPTED, f"{request.describe()}: no such failure active, nothing to do"
+        if active is None and snap.scenario in (0, SCENARIO_NEUTRAL):
+            return MAV_RESULT_ACCEPTED, "already neutral"
+        try:
+            self.target.return_to_neutral(trigger)
+        except FaultTargetBusy as exc:
+            return MAV_RESULT_TEMPORARILY_REJECTED, f"return to neutral: {exc}"
+        except EmassError as exc:
+            return MAV_RESULT_FAILED, f"return to neutral: {exc}"
+        self._generation += 1
+        self._active_paper_motor = None
+        self._watchers.reset()
+        self.stats.neutral_requests += 1
+        self.trigger_log.append((trigger, "neutral"))
+        self._send_statustext(MAV_SEVERITY_NOTICE, "EMASS: failure cleared, magnets to neutral")
+        return MAV_RESULT_ACCEPTED, "returning to neutral"
+
+    def _handle_watcher_trip(self, trip: WatcherTrip, src: tuple[int, int], rx_ns: int) -> None:
+        self.stats.watcher_trips += 1
+        trigger = TriggerInfo(source=f"watcher:{trip.watcher}", sender_system=src[0], sender_component=src[1],
+                              autopilot_motor=trip.motor, rx_monotonic_ns=rx_ns, detail=trip.reason)
+        self._send_statustext(MAV_SEVERITY_CRITICAL, f"EMASS: {trip.watcher} motor {trip.motor}")
+        result, text = self._motor_failed(trip.motor, trigger)
+        self._log("tx", b"", "WATCHER_TRIP", self.config.system_id, self.config.component_id,
+                  f"{trip.watcher}: motor {trip.motor} ({trip.reason}) -> {MAV_RESULT_NAMES[result]}: {text}")
+
+    # ------------------------------------------------------------ parameters
+
+    def _handle_param_read(self, msg: Any) -> None:
+        if not self._addressed_to_us(msg.target_system, msg.target_component):
+            return
+        names = list(self._params)
+        name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace")
+        name = name.rstrip("\x00")
+        if msg.param_index >= 0 and not name:
+            if msg.param_index < len(names):
+                self._send_param(names[msg.param_index], msg.param_index)
+            return
+        if name in self._params:
+            self._send_param(name, names.index(name))
+        # an unknown name gets no answer: that is how the parameter protocol says "no such parameter"
+
+    def _handle_param_set(self, msg: Any) -> None:
+        if not self._addressed_to_us(msg.target_system, msg.target_component):
+            return
+        name = (msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace"))
+        name = name.rstrip("\x00")
+        if name not in self._params:
+            return
+        value, cast = self._decode_param_value(msg.param_value, msg.param_type)
+        if name == PARAM_FAILURE_ENABLE:
+            value = 1.0 if value != 0 else 0.0
+        self._params[name] = (value, self._params[name][1])
+        self._send_param(name, list(self._params).index(name), cast=cast)
+        self._send_statustext(MAV_SEVERITY_INFO, f"EMASS: {name}={value:g}")
+
+    @staticmethod
+    def _decode_param_value(raw: float, param_type: int) -> tuple[float, bool]:
+        """(value, peer_used_cast). Integer parameters travel bytewise (PX4, MAVSDK) or cast to float
+        (ArduPilot, MAVProxy). An integer-valued float >= 1 can only be a cast value: bytewise the integers
+        that small are denormals, and integers >= 0x3F800000 are far outside any of our parameters."""
+        if param_type == MAV_PARAM_TYPE_REAL32:
+            return float(raw), True
+        if math.isfinite(raw) and raw == round(raw) and abs(raw) >= 1.0:
+            return float(raw), True
+        return float(struct.unpack("<i", struct.pack("<f", raw))[0]), False
+
+    def _send_param(self, name: str, index: int, cast: bool = False) -> None:
+        value, ptype = self._params[name]
+        wire = value
+        if ptype == MAV_PARAM_TYPE_INT32 and not cast:
+            wire = struct.unpack("<f", struct.pack("<i", int(value)))[0]
+        self._send(self._mav.param_value_encode(name.encode("ascii"), wire, ptype, len(self._params), index))
+
+    # ------------------------------------------------------------ sending
+
+    def _send(self, msg: Any, note: str = "") -> None:
+        with self._send_lock:
+            try:
+                self._mav.send(msg)
+            except OSError as exc:
+                raise MavlinkError(f"cannot send on {self.config.mav_url!r}: {exc}") from exc
+            self.stats.sent += 1
+            self._log("tx", msg.get_msgbuf(), msg.get_type(), self.config.system_id, self.config.component_id,
+                      note)
+
+    def _send_ack(self, cmd: Any, result: int, note: str = "") -> None:
+        name = MAV_RESULT_NAMES.get(result, str(result))
+        self.stats.acks[name] = self.stats.acks.get(name, 0) + 1
+        self._send(self._mav.command_ack_encode(cmd.command, result, 0, 0, cmd.get_srcSystem(),
+                                                cmd.get_srcComponent()),
+                   note=f"{name}: {note}" if note else name)
+        if self.on_ack is not None:
+            self.on_ack(cmd.command, result)
+
+    def _send_heartbeat(self) -> None:
+        snap = self._snapshot()
+        status = MAV_STATE_ACTIVE if snap.state == STATE_RUNNING else MAV_STATE_STANDBY
+        self._send(self._mav.heartbeat_encode(MAV_TYPE_ONBOARD_CONTROLLER, self.config.heartbeat_autopilot,
+                                              0, 0, status))
+
+    def _boot_ms(self) -> int:
+        return int((time.monotonic() - self._t0) * 1000) & 0xFFFFFFFF
+
+    def _send_telemetry(self) -> None:
+        snap = self._snapshot()
+        t = self._boot_ms()
+        for name, value in ((NV_COG_X, snap.cog_x_m), (NV_COG_Y, snap.cog_y_m),
+                            (NV_ANGLE_1, snap.angle1_deg), (NV_ANGLE_2, snap.angle2_deg)):
+            if math.isfinite(value):
+                self._send(self._mav.named_value_float_encode(t, name.encode("ascii"), float(value)))
+        for name, ivalue in ((NV_SCENARIO, snap.scenario), (NV_STATE, snap.state), (NV_RESULT, snap.result)):
+            self._send(self._mav.named_value_int_encode(t, name.encode("ascii"), int(ivalue)))
+
+    def _send_statustext(self, severity: int, text: str) -> None:
+        data = text.encode("utf-8")[:STATUSTEXT_MAX]
+        self._send(self._mav.statustext_encode(severity, data))
+
+    def _snapshot(self) -> TargetSnapshot:
+        try:
+            return self.target.snapshot()
+        except EmassError:
+            return TargetSnapshot(connected=False)
+
+    def _on_transition(self, snap: TargetSnapshot) -> None:
+        self._transitions.append(snap)
+        self._wake()
+
+    def _send_transition(self, snap: TargetSnapshot) -> None:
+        prev = self._last_snapshot
+        self._last_snapshot = snap
+        if prev is not None and (prev.scenario, prev.state, prev.result) == (snap.scenario, snap.state,
+                                                                             snap.result):
+            return
+        name = ("neutral" if snap.scenario == SCENARIO_NEUTRAL
+                else f"motor {PAPER_MOTOR_NAMES.get(snap.scenario, snap.scenario)}")
+        state = SCENARIO_STATE_NAMES.get(snap.state, str(snap.state))
+        text = f"EMASS: {name} {state}"
+        if snap.result:
+            text += f" {SCENARIO_RESULT_NAMES.get(snap.result, snap.result)}"
+        severity = MAV_SEVERITY_WARNING if snap.state in (3, 4) else MAV_SEVERITY_INFO
+        self._send_statustext(severity, text)
+        t = self._boot_ms()
+        self._send(self._mav.named_value_int_encode(t, NV_STATE.encode("ascii"), snap.state))
+        self._send(self._mav.named_value_int_encode(t, NV_RESULT.encode("ascii"), snap.result))

@@ -1,0 +1,132 @@
+"""Helpers of the MAVLink tests: a small in-test FaultTarget and a real pymavlink peer (127.0.0.1 UDP)."""
+
+from __future__ import annotations
+
+import os
+import socket
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+from emass.bench.mavlink_dialect import DIALECT_NAME, load_dialect
+from emass.bench.mavlink_trigger import (
+    FaultTargetBusy,
+    MavlinkRecord,
+    TargetSnapshot,
+    TriggerInfo,
+)
+
+os.environ.setdefault("MAVLINK20", "1")
+load_dialect()
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class RecordingTarget:
+    """A stand-in for the bench session implementing the FaultTarget interface in memory.
+
+    A started scenario is RUNNING until the test calls :meth:`finish`; every request, transition and MAVLink
+    record is kept so that tests can assert on them.
+    """
+
+    def __init__(self) -> None:
+        self.started: list[tuple[int, TriggerInfo]] = []
+        self.neutral: list[TriggerInfo] = []
+        self.records: list[MavlinkRecord] = []
+        self.busy_reason: str | None = None
+        self._listeners: list[Callable[[TargetSnapshot], None]] = []
+        self._snap = TargetSnapshot(angle1_deg=90.0, angle2_deg=270.0, cog_x_m=0.0, cog_y_m=0.0)
+        self._lock = threading.Lock()
+
+    def start_scenario(self, paper_motor: int, trigger: TriggerInfo) -> None:
+        if self.busy_reason:
+            raise FaultTargetBusy(self.busy_reason)
+        self.started.append((paper_motor, trigger))
+        self._set(TargetSnapshot(scenario=paper_motor, state=1, result=0, angle1_deg=90.0, angle2_deg=270.0,
+                                 cog_x_m=0.0, cog_y_m=0.0))
+
+    def return_to_neutral(self, trigger: TriggerInfo) -> None:
+        self.neutral.append(trigger)
+        self._set(TargetSnapshot(scenario=5, state=1, angle1_deg=self._snap.angle1_deg,
+                                 angle2_deg=self._snap.angle2_deg))
+
+    def finish(self, state: int = 2, result: int = 1) -> None:
+        s = self._snap
+        self._set(TargetSnapshot(scenario=s.scenario, state=state, result=result, angle1_deg=157.5,
+                                 angle2_deg=202.5, cog_x_m=0.0, cog_y_m=-0.01))
+
+    def snapshot(self) -> TargetSnapshot:
+        return self._snap
+
+    def add_transition_listener(self, callback: Callable[[TargetSnapshot], None]) -> None:
+        self._listeners.append(callback)
+
+    def log_mavlink(self, record: MavlinkRecord) -> None:
+        with self._lock:
+            self.records.append(record)
+
+    def _set(self, snap: TargetSnapshot) -> None:
+        self._snap = snap
+        for cb in self._listeners:
+            cb(snap)
+
+    def records_of(self, direction: str, msg_type: str | None = None) -> list[MavlinkRecord]:
+        with self._lock:
+            return [r for r in self.records if r.direction == direction
+                    and (msg_type is None or r.msg_type == msg_type)]
+
+
+class Peer:
+    """A pymavlink GCS-like peer (its own socket, its own parser) talking to the endpoint over UDP."""
+
+    def __init__(self, url: str, system: int = 255, component: int = 190,
+                 signing_key: bytes | None = None) -> None:
+        from pymavlink import mavutil
+
+        self.conn = mavutil.mavlink_connection(url, source_system=system, source_component=component,
+                                               dialect=DIALECT_NAME)
+        self.conn.mav.robust_parsing = True
+        if signing_key is not None:
+            self.conn.setup_signing(signing_key, sign_outgoing=True)
+        self.received: list[Any] = []
+
+    @property
+    def mav(self) -> Any:
+        return self.conn.mav
+
+    def pump(self, duration_s: float) -> None:
+        end = time.monotonic() + duration_s
+        while time.monotonic() < end:
+            msg = self.conn.recv_match(blocking=True, timeout=max(0.001, end - time.monotonic()))
+            if msg is not None:
+                self.received.append(msg)
+
+    def wait_for(self, msg_type: str, pred: Callable[[Any], bool] = lambda m: True,
+                 timeout_s: float = 3.0) -> Any:
+        for m in self.received:
+            if m.get_type() == msg_type and pred(m):
+                self.received.remove(m)
+                return m
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            m = self.conn.recv_match(blocking=True, timeout=max(0.001, end - time.monotonic()))
+            if m is None:
+                continue
+            if m.get_type() == msg_type and pred(m):
+                return m
+            self.received.append(m)
+        raise AssertionError(f"no {msg_type} matching within {timeout_s} s; got "
+                             f"{sorted({m.get_type() for m in self.received})}")
+
+    def acks(self, command: int = 420) -> list[Any]:
+        return [m for m in self.received if m.get_type() == "COMMAND_ACK" and m.command == command]
+
+    def close(self) -> None:
+        self.conn.close()
+
+
