@@ -17,7 +17,7 @@
 namespace emass {
 
 // The encoder below never has to split a COBS block (a code byte of 0xFF) because a frame is shorter
-// than 254 bytes; the decoder handles 0xFF codes anyway since they can arrive from the wire.
+// than 254 bytes; for the same reason a 0xFF code from the wire can never be part of a valid frame.
 typedef char emass_frame_fits_one_cobs_block[kMaxFrame < 254 ? 1 : -1];
 
 namespace {
@@ -168,14 +168,11 @@ bool FrameDecoder::push(uint8_t byte) {
     }
     ++enc_count_;
     if (code_left_ == 0) {
-      // A code byte. The block before it (if any) ended in a zero unless its code was 0xFF.
-      if (enc_count_ > 1 && !(flags_ & kFlagLastCodeFF)) buf_[len_++] = 0;
+      // A code byte: the block before it (if any) ended in an implicit zero. (A 0xFF code, "254 data bytes,
+      // no zero", can never complete within kMaxEncoded bytes, so it always ends as bad_cobs or oversize and
+      // needs no case of its own.)
+      if (enc_count_ > 1) buf_[len_++] = 0;
       code_left_ = static_cast<uint8_t>(byte - 1);
-      if (byte == 0xFF) {
-        flags_ |= kFlagLastCodeFF;
-      } else {
-        flags_ &= static_cast<uint8_t>(~kFlagLastCodeFF);
-      }
     } else {
       buf_[len_++] = byte;
       --code_left_;

@@ -148,7 +148,7 @@ class FrameDecoder {
   void reset();
 
  private:
-  enum { kFlagToDevice = 1, kFlagLastCodeFF = 2, kFlagSkipping = 4 };
+  enum { kFlagToDevice = 1, kFlagSkipping = 2 };
 
   bool finish_frame();
   void drop(uint8_t reason, uint16_t* counter);

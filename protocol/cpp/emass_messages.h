@@ -133,6 +133,9 @@ enum Board { kBoardUnknown = 0, kBoardMega2560 = 1, kBoardSimulated = 2, kBoardE
 // MAGNET_STATE.flags
 enum MagnetFlags { kMagnet1Valid = 1, kMagnet2Valid = 2, kMagnet1Lost = 4, kMagnet2Lost = 8 };
 
+// TEXT.level
+enum TextLevel { kTextDebug = 0, kTextInfo = 1, kTextWarning = 2, kTextError = 3 };
+
 // RUN_SCENARIO.flags
 enum RunScenarioFlags { kRunIdealSensing = 1 };
 
