@@ -1,0 +1,1491 @@
+"""The bench session: one link to a coil driver, logged losslessly, with runs, interlocks and a live view.
+
+Use it as a context manager; leaving it (normally, by an exception, by Ctrl-C/SIGTERM, or at interpreter
+exit) always sends ESTOP then DISARM so the coils are de-energised (SPEC §6 step 4)::
+
+    from emass.bench.session import Session, SessionConfig
+    with Session(SessionConfig(port="sim://?clock=virtual", data_dir="runs")) as s:
+        run_id = s.start_scenario(1)                 # motor I failed (Table 2): arms, RUN_SCENARIO
+        result = s.wait_for_run(run_id, timeout_s=30)
+        print(result.status, result.settle_time_s, result.cog_m)
+
+API for other threads (the MAVLink trigger, bench/mavlink*.py). Every method below is thread-safe and may
+be called from any thread except the session's own I/O thread (i.e. not from inside a callback):
+
+* ``start_scenario(motor, law=None, ...) -> run_id``: motor 1..4 = paper motor I..IV (``Scenario`` ids).
+  Arms the device if needed, sends RUN_SCENARIO and returns once the device ACKed it (a few ms on a real
+  link). Raises :class:`ScenarioBusy` while a run is active, :class:`CommandRejected` on a NACK,
+  :class:`DeviceFault` if the device has a latched fault, :class:`LinkLost` when the link is down.
+* ``neutral() -> run_id``: stops a running scenario if any, then runs scenario 5 (park positions).
+* ``stop_scenario()``: STOP_SCENARIO (coils off, the device stays armed); the active run ends ``abort``.
+* ``scenario_state() -> ScenarioSnapshot``: the latest state, result, progress, magnet angles and CoG.
+* ``wait_for_run(run_id, timeout_s) -> RunResult``.
+* ``add_status_callback(cb)``: ``cb(snapshot)`` on every SCENARIO_STATUS and run start/end;
+  ``add_event_callback(cb)``: ``cb(name, fields)`` on session events (run_start, run_stop, link_lost,
+  link_restored, interlock_trip, fault). Callbacks run on the I/O thread: keep them short, never block,
+  never call back into blocking session methods (hand work to your own thread or queue).
+* ``log_external(channel, direction, data)``: put another link's traffic (MAVLink) into the same run log.
+
+Timing: every protocol timeout, heartbeat and retry uses ``transport.clock`` (ARCHITECTURE.md "Time"), so
+the session runs in lockstep with ``sim://?clock=virtual``. On a virtual clock time moves only while some
+caller waits in the session (``wait_for_run``, ``wait``, a command) unless ``free_run=True``; on a real
+link the I/O thread runs continuously. Link loss is noticed when no valid device frame arrived for
+``link_timeout_s`` (default 1 s: the device heartbeats at 5 Hz) or the transport reports an error.
+"""
+
+from __future__ import annotations
+
+import atexit
+import collections
+import datetime as _dt
+import enum
+import signal
+import threading
+import time
+import uuid
+import weakref
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from emass.bench.catalogue import Catalogue, default_data_dir
+from emass.bench.clockmap import ClockEstimator, ClockMapping, DeviceTimeUnwrapper
+from emass.bench.errors import (
+    CommandRejected,
+    ConfigError,
+    DeviceFault,
+    DeviceTimeout,
+    InterlockTripped,
+    LinkLost,
+    ScenarioBusy,
+    SessionError,
+    TransportError,
+    VersionMismatch,
+)
+from emass.bench.interlocks import InterlockConfig, Interlocks, Trip
+from emass.bench.log import LogWriter, RecordFlag, RecordKind
+from emass.bench.mechanism import cog_m
+from emass.protocol.clock import WALL_CLOCK, Clock, VirtualClock
+from emass.protocol.frames import DELIMITER, Decoder, LinkTracker, encode_message
+from emass.protocol.messages import (
+    PARAM_SPECS,
+    PROTOCOL_VERSION,
+    SCENARIOS,
+    TO_HOST,
+    Ack,
+    Arm,
+    Board,
+    Capability,
+    ClearFaults,
+    ControlLaw,
+    DeviceHeartbeat,
+    DeviceState,
+    Disarm,
+    Estop,
+    Fault,
+    FaultCode,
+    GetParam,
+    Hello,
+    HelloReply,
+    HostHeartbeat,
+    MagnetState,
+    Message,
+    MsgType,
+    Nack,
+    Param,
+    ParamValue,
+    RunFlags,
+    RunScenario,
+    Scenario,
+    ScenarioResult,
+    ScenarioState,
+    ScenarioStatus,
+    SetCoil,
+    SetParam,
+    StepMagnet,
+    StopScenario,
+    fault_codes,
+    param_spec,
+)
+
+from emass import __version__
+
+LATCHING_FAULTS = {1, 2, 3, 4, 6, 7}  # SPEC §3.6
+_TERMINAL = {ScenarioState.SETTLED, ScenarioState.ABORTED, ScenarioState.FAILED}
+
+
+def _utc_iso(wall_ns: int | None = None) -> str:
+    t = time.time_ns() if wall_ns is None else wall_ns
+    return _dt.datetime.fromtimestamp(t / 1e9, _dt.UTC).isoformat(timespec="milliseconds")
+
+
+class LinkState(enum.Enum):
+    CONNECTING = "connecting"
+    UP = "up"
+    DOWN = "down"  # lost; reconnecting
+    CLOSED = "closed"
+
+
+@dataclass(slots=True)
+class SessionConfig:
+    """How to connect and what to do; every field has a safe default."""
+
+    port: str
+    data_dir: str | Path | None = None  # default: emass.bench.catalogue.default_data_dir()
+    operator_note: str | None = None
+    ack_timeout_s: float = 0.25  # per attempt; a 104-byte frame takes 108 ms at 9600 baud
+    retries: int = 8  # retransmissions of a command with the same seq (SPEC §4)
+    heartbeat_period_s: float | None = None  # default WATCHDOG_TIMEOUT_S / 4 (SPEC §4 asks for <= 1/3)
+    link_timeout_s: float = 1.0
+    reconnect: bool = True
+    reconnect_timeout_s: float = 10.0
+    reconnect_interval_s: float = 0.5
+    handshake_timeout_s: float = 3.0
+    interlocks: InterlockConfig = field(default_factory=InterlockConfig)
+    params: dict[str, float] = field(default_factory=dict)  # SET_PARAM after the handshake
+    view: bool = False  # open a rerun viewer
+    save_rrd: bool = True  # every run log gets an .rrd next to it
+    free_run: bool | None = None  # None: run continuously unless the clock is virtual
+    transport_options: dict[str, Any] = field(default_factory=dict)
+    min_firmware: tuple[int, int, int] | None = None  # refuse older firmware (both versions named)
+    install_signal_handlers: bool = True
+    log_path: str | Path | None = None  # default: DATA_DIR/logs/<date>-<session>.emlog
+    stats_period_s: float = 1.0  # link_stats events in the log
+
+    def __post_init__(self) -> None:
+        if not self.port or not isinstance(self.port, str):
+            raise ConfigError("a port URL is required (e.g. /dev/ttyUSB0, socket://host:port, sim://)")
+        for name in (
+            "ack_timeout_s",
+            "link_timeout_s",
+            "reconnect_timeout_s",
+            "reconnect_interval_s",
+            "handshake_timeout_s",
+            "stats_period_s",
+        ):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"session option {name} must be > 0, got {getattr(self, name)}")
+        if self.retries < 0:
+            raise ConfigError(f"session option retries must be >= 0, got {self.retries}")
+        for name, value in self.params.items():
+            param_spec(name).check(value)
+
+
+@dataclass(slots=True)
+class DeviceInfo:
+    """What HELLO_REPLY said."""
+
+    protocol: int
+    protocol_minor: int
+    firmware: str
+    build_hash: str
+    board: str
+    coil_count: int
+    gate_count: int
+    capabilities: list[str]
+
+    @classmethod
+    def from_reply(cls, r: HelloReply) -> DeviceInfo:
+        caps = [c.name for c in Capability if c and int(r.capabilities) & int(c)]
+        board = r.board.name if isinstance(r.board, Board) else f"board {int(r.board)}"
+        return cls(
+            int(r.protocol),
+            int(r.protocol_minor),
+            f"{r.fw_major}.{r.fw_minor}.{r.fw_patch}",
+            bytes(r.build_hash).hex(),
+            board,
+            int(r.coil_count),
+            int(r.gate_count),
+            caps,
+        )
+
+
+@dataclass(slots=True)
+class ScenarioSnapshot:
+    """The scenario state as the host sees it now."""
+
+    run_id: str | None
+    scenario: int | None
+    law: int | None
+    state: str  # ScenarioState name, or "NONE" before any SCENARIO_STATUS
+    result: str
+    progress_pct: int
+    elapsed_s: float
+    angles_deg: tuple[float, float] | None
+    cog_m: tuple[float, float] | None
+    device_state: str
+    link: str
+
+
+@dataclass(slots=True)
+class RunResult:
+    """How a run ended (the stop record)."""
+
+    run_id: str
+    status: str  # success | abort | fail
+    reason: str
+    result: str | None = None  # ScenarioResult name from the device
+    settle_time_s: float | None = None
+    final_angles_deg: tuple[float, float] | None = None
+    cog_m: tuple[float, float] | None = None
+    number: int | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(slots=True)
+class _Pending:
+    msg: Message
+    seq: int
+    wire: bytes
+    done: threading.Event = field(default_factory=threading.Event)
+    deadline_s: float = 0.0
+    attempts: int = 0
+    reply: Ack | Nack | None = None
+    error: BaseException | None = None
+
+
+@dataclass(slots=True)
+class _Run:
+    run_id: str
+    number: int
+    kind: str
+    scenario: int | None
+    law: int | None
+    started_mono_s: float
+    log_offset: int
+    done: threading.Event = field(default_factory=threading.Event)
+    result: RunResult | None = None
+    saw_running: bool = False
+    acked: bool = False  # the device ACKed the run's command: its SCENARIO_STATUS now belongs to this run
+    max_settle_time_s: float | None = None
+    cmd: Message | None = None
+
+
+_live_sessions: weakref.WeakSet[Session] = weakref.WeakSet()
+
+
+def _close_all_at_exit() -> None:
+    for s in list(_live_sessions):
+        try:
+            s.close()
+        except Exception:  # noqa: BLE001 - best effort at interpreter exit: coils off is all that matters
+            pass
+
+
+atexit.register(_close_all_at_exit)
+
+
+class Session:
+    """A connection to one coil driver; see the module docstring."""
+
+    def __init__(
+        self,
+        config: SessionConfig,
+        *,
+        catalogue: Catalogue | None = None,
+        view: Any | None = None,
+        plan: str | None = None,
+    ) -> None:
+        self.config = config
+        self.session_id = str(uuid.uuid4())
+        self.data_dir = Path(config.data_dir) if config.data_dir else default_data_dir()
+        self.plan = plan
+        self._own_catalogue = catalogue is None
+        self.catalogue = catalogue
+        self._view = view
+        self.transport: Any = None
+        self.clock: Clock = WALL_CLOCK
+        self.device: DeviceInfo | None = None
+        self.params: dict[str, float] = {}
+        self.device_state: DeviceState | int | None = None
+        self.device_faults = 0
+        self.link_state = LinkState.CONNECTING
+        self.last_status: ScenarioStatus | None = None
+        self.angles_deg: tuple[float, float] | None = None
+        self.interlocks = Interlocks(config.interlocks)
+        self.link = LinkTracker()
+        self.decoder = Decoder(TO_HOST)
+        self.unwrapper = DeviceTimeUnwrapper()
+        self.clock_est = ClockEstimator()
+        self.log: LogWriter | None = None
+        self.log_path: Path | None = None
+        self.rrd_path: Path | None = None
+        self.counters = collections.Counter[str]()
+        self._seq = 0
+        self._rx_partial = b""
+        self._outbox: collections.deque[_Pending] = collections.deque()
+        self._inflight: dict[tuple[int, int], _Pending] = {}
+        self._cond = threading.Condition()
+        self._waiters = 0
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._fatal: BaseException | None = None
+        self._ready = threading.Event()
+        self._run: _Run | None = None
+        self._run_lock = threading.RLock()
+        self._status_cbs: list[Callable[[ScenarioSnapshot], None]] = []
+        self._event_cbs: list[Callable[[str, dict[str, Any]], None]] = []
+        self._next_hb_s = 0.0
+        self._next_stats_s = 0.0
+        self._last_rx_s = 0.0
+        self._link_lost_at_s: float | None = None
+        self._next_reconnect_s = 0.0
+        self._closed = False
+        self._old_handlers: dict[int, Any] = {}
+        self._free_run = True
+        self._trip: Trip | None = None
+        self._starting = False
+
+    # ------------------------------------------------------------------------------------------ lifecycle
+    def __enter__(self) -> Session:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def open(self) -> Session:
+        """Open the link, the log, the catalogue and the view, and handshake; raises on failure."""
+        from emass.protocol.transport import open_transport
+
+        cfg = self.config
+        self.transport = open_transport(cfg.port, **cfg.transport_options)
+        self.clock = getattr(self.transport, "clock", None) or WALL_CLOCK
+        self._free_run = (
+            cfg.free_run if cfg.free_run is not None else not isinstance(self.clock, VirtualClock)
+        )
+        stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%d-%H%M%S")
+        self.log_path = (
+            Path(cfg.log_path)
+            if cfg.log_path
+            else self.data_dir / "logs" / f"{stamp}-{self.session_id[:8]}.emlog"
+        )
+        self.log = LogWriter(self.log_path)
+        if self.catalogue is None:
+            self.catalogue = Catalogue(self.data_dir)
+        if self._view is None and (cfg.save_rrd or cfg.view):
+            from emass.bench.view import LiveView
+
+            self.rrd_path = self.log_path.with_suffix(".rrd") if cfg.save_rrd else None
+            self._view = LiveView(self.rrd_path, spawn=cfg.view, recording_id=self.session_id)
+        _live_sessions.add(self)
+        self._install_signal_handlers()
+        self._event(
+            "session_start",
+            session_id=self.session_id,
+            emass_version=__version__,
+            port=cfg.port,
+            log_format=1,
+            config=_config_dict(cfg),
+            clock=type(self.clock).__name__,
+            rrd_path=str(self.rrd_path) if self.rrd_path else None,
+        )
+        for name in sorted(cfg.interlocks.disabled):
+            self._event("interlock_disabled", name=name, by="configuration")
+        self._thread = threading.Thread(target=self._io_main, name="emass-session-io", daemon=True)
+        self._thread.start()
+        try:
+            self._wait(
+                lambda: self._ready.is_set(), cfg.handshake_timeout_s * 3, "the handshake", check_link=False
+            )
+            for name, value in cfg.params.items():
+                self.set_param(name, value)
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def close(self) -> None:
+        """ESTOP then DISARM (if the link is up), end an active run, stop the I/O thread, close files."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if self._thread is not None and self._thread.is_alive() and self.link_state == LinkState.UP:
+                self._safe_stop("session end")
+                if self._run is not None:
+                    self._finish_run("abort", "session closed while the run was active")
+        finally:
+            self._stop.set()
+            self._wake.set()
+            if self._thread is not None and self._thread is not threading.current_thread():
+                self._thread.join(timeout=5.0)
+            self.link_state = LinkState.CLOSED
+            if self.log is not None:
+                self._event(
+                    "session_stop",
+                    link=self.link.summary(self.decoder.stats),
+                    clock_map=self._mapping_dict(),
+                    counters=dict(self.counters),
+                )
+            self._restore_signal_handlers()
+            if self.transport is not None:
+                try:
+                    self.transport.close()
+                except Exception:  # noqa: BLE001 - closing a broken link must not hide the real error
+                    pass
+            if self._view is not None:
+                self._view.close()
+            if self.log is not None:
+                self.log.close()
+            if self.catalogue is not None and self._own_catalogue:
+                self.catalogue.close()
+            _live_sessions.discard(self)
+
+    def _safe_stop(self, why: str) -> None:
+        """Coils off: ESTOP then DISARM, each retried; errors are logged, not raised."""
+        for msg in (Estop(), Disarm()):
+            try:
+                self.command(msg, check=False, priority=True)
+            except Exception as exc:  # noqa: BLE001 - keep trying the next step, the log says what failed
+                self._event("safe_stop_error", command=msg.NAME, error=str(exc), why=why)
+        self._event("coils_off", why=why)
+
+    def _install_signal_handlers(self) -> None:
+        if (
+            not self.config.install_signal_handlers
+            or threading.current_thread() is not threading.main_thread()
+        ):
+            return
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+            try:
+                self._old_handlers[sig] = signal.signal(sig, self._on_signal)
+            except (ValueError, OSError):
+                pass
+
+    def _restore_signal_handlers(self) -> None:
+        for sig, old in self._old_handlers.items():
+            try:
+                signal.signal(sig, old)
+            except (ValueError, OSError, TypeError):
+                pass
+        self._old_handlers.clear()
+
+    def _on_signal(self, signum: int, _frame: Any) -> None:
+        name = signal.Signals(signum).name
+        self._event("signal", signal=name)
+        self.close()  # ESTOP + DISARM before anything else happens
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        raise SystemExit(128 + signum)
+
+    # ------------------------------------------------------------------------------------------ public API
+    def add_status_callback(self, cb: Callable[[ScenarioSnapshot], None]) -> None:
+        self._status_cbs.append(cb)
+
+    def add_event_callback(self, cb: Callable[[str, dict[str, Any]], None]) -> None:
+        self._event_cbs.append(cb)
+
+    def command(
+        self, msg: Message, *, check: bool = True, priority: bool = False, timeout_s: float | None = None
+    ) -> Ack | Nack:
+        """Send a command and wait for its ACK/NACK (retransmitted with the same seq on timeout).
+
+        Raises :class:`CommandRejected` on a NACK (unless ``check=False``), :class:`DeviceTimeout` if no reply
+        came after the retries, :class:`LinkLost` if the link went down meanwhile.
+        """
+        if threading.current_thread() is self._thread:
+            raise SessionError(
+                "session.command() called from the session's I/O thread (a callback); "
+                "hand the work to another thread"
+            )
+        if self.link_state != LinkState.UP and not self._thread_alive():
+            raise LinkLost(f"the link to {self.config.port} is closed")
+        p = self._submit(msg, priority)
+        budget = (
+            timeout_s
+            if timeout_s is not None
+            else self.config.ack_timeout_s * (self.config.retries + 1) + 1.0
+        )
+        try:
+            self._wait(p.done.is_set, budget, f"the reply to {msg.NAME}", check_link=False)
+        except DeviceTimeout:
+            p.error = p.error or DeviceTimeout(
+                f"no reply to {msg.NAME} (seq {p.seq}) from {self.config.port}"
+            )
+        if p.error is not None:
+            raise p.error
+        assert p.reply is not None
+        if check and isinstance(p.reply, Nack):
+            raise _rejected(msg, p.reply)
+        return p.reply
+
+    def set_param(self, name: str | int, value: float) -> float:
+        """SET_PARAM (range-checked first); returns the value the device reports."""
+        spec = param_spec(name)
+        spec.check(value)
+        self.command(SetParam(param=spec.param, value=float(value)))
+        self._wait(lambda: spec.name in self.params, 2.0, f"PARAM_VALUE {spec.name}")
+        self._event("param_set", name=spec.name, value=float(value), applied=self.params.get(spec.name))
+        return self.params[spec.name]
+
+    def arm(self) -> None:
+        if self.device_faults:
+            names = ", ".join(getattr(c, "name", str(c)) for c in fault_codes(self.device_faults))
+            raise DeviceFault(
+                f"the device has latched faults ({names}); clear them with "
+                f"`emass coil --clear-faults` or a session.clear_faults() after fixing the cause",
+                code=None,
+            )
+        self.command(Arm())
+        self._wait(
+            lambda: self.device_state in (DeviceState.ARMED, DeviceState.RUNNING),
+            2.0,
+            "the device to report ARMED",
+        )
+
+    def disarm(self) -> None:
+        self.command(Disarm(), check=False)
+
+    def estop(self) -> None:
+        self.command(Estop(), check=False, priority=True)
+
+    def clear_faults(self) -> None:
+        self.command(ClearFaults())
+        self.device_faults = 0
+
+    def start_scenario(
+        self,
+        motor: int | Scenario,
+        law: int | ControlLaw | None = None,
+        *,
+        targets_deg: tuple[float, float] | None = None,
+        coils1: tuple[int, ...] = (),
+        coils2: tuple[int, ...] = (),
+        ideal_sensing: bool = False,
+        note: str | None = None,
+        plan_step: int | None = None,
+        max_settle_time_s: float | None = None,
+        trigger: dict[str, Any] | None = None,
+    ) -> str:
+        """Start a scenario and return its run id once the device ACKed RUN_SCENARIO (module docstring)."""
+        scen = Scenario(int(motor))
+        msg = self._run_message(scen, law, targets_deg, coils1, coils2, ideal_sensing)
+        kind = {Scenario.NEUTRAL: "neutral", Scenario.CUSTOM: "custom"}.get(scen, "scenario")
+        run = self._claim_and_begin(
+            kind,
+            int(scen),
+            int(msg.law),
+            msg,
+            note=note,
+            plan_step=plan_step,
+            extra={"scenario": _scenario_dict(msg), "trigger": trigger},
+        )
+        run.max_settle_time_s = max_settle_time_s
+        try:
+            self.command(msg)
+        except BaseException as exc:
+            self._finish_run("fail", f"RUN_SCENARIO not accepted: {exc}")
+            raise
+        return run.run_id
+
+    def _claim_and_begin(
+        self, kind: str, scenario: int | None, law: int | None, msg: Message | None, **kw: Any
+    ) -> _Run:
+        """Reserve the session for a new run, arm if needed (no lock held), write the start record."""
+        with self._run_lock:
+            if self._run is not None or self._starting:
+                active = self._run.run_id[:8] if self._run else "(starting)"
+                raise ScenarioBusy(f"run {active} is still active; stop it or wait for it first")
+            if self.link_state != LinkState.UP:
+                raise LinkLost(f"the link to {self.config.port} is {self.link_state.value}")
+            self._starting = True
+        try:
+            if msg is not None and self.device_state not in (DeviceState.ARMED, DeviceState.RUNNING):
+                self.arm()
+            with self._run_lock:
+                run = self._begin_run(kind, scenario, law, **kw)
+                run.cmd = msg
+        finally:
+            self._starting = False
+        return run
+
+    def neutral(self, law: int | ControlLaw | None = None, **kw: Any) -> str:
+        """Return the magnets to their park positions (scenario 5), stopping a running scenario first."""
+        if self._run is not None:
+            self.stop_scenario()
+        return self.start_scenario(Scenario.NEUTRAL, law, **kw)
+
+    def stop_scenario(self) -> None:
+        """STOP_SCENARIO: coils off, the device stays armed; the active run ends ``abort``."""
+        self.command(StopScenario(), check=False, priority=True)
+        if self._run is not None:
+            self._finish_run("abort", "stopped by the host (STOP_SCENARIO)")
+
+    def wait_for_run(self, run_id: str, timeout_s: float = 60.0) -> RunResult:
+        """Wait (on the session clock) for a run to end; on timeout the scenario is stopped, the run fails."""
+        with self._run_lock:
+            run = self._run if self._run is not None and self._run.run_id == run_id else None
+        if run is None:
+            return self._result_of(run_id)
+        try:
+            self._wait(run.done.is_set, timeout_s, f"run {run_id[:8]}", check_link=False)
+        except DeviceTimeout:
+            try:
+                self.command(StopScenario(), check=False, priority=True)
+            except Exception as exc:  # noqa: BLE001 - the run fails either way; record why
+                self._event("stop_error", error=str(exc))
+            self._finish_run("fail", f"host timeout: no result within {timeout_s:g} s")
+        assert run.result is not None
+        return run.result
+
+    def wait(self, seconds: float) -> None:
+        """Let ``seconds`` pass on the session clock (streams keep flowing and being logged)."""
+        self._wait(lambda: False, seconds, "", timeout_ok=True)
+
+    def scenario_state(self) -> ScenarioSnapshot:
+        st = self.last_status
+        run = self._run
+        angles = self.angles_deg
+        if st is not None and angles is None:
+            angles = (st.angle1_cdeg / 100.0, st.angle2_cdeg / 100.0)
+        return ScenarioSnapshot(
+            run_id=run.run_id if run else None,
+            scenario=int(st.scenario) if st else None,
+            law=int(st.law) if st else None,
+            state=_name(st.state) if st else "NONE",
+            result=_name(st.result) if st else "NONE",
+            progress_pct=int(st.progress_pct) if st else 0,
+            elapsed_s=st.elapsed_us / 1e6 if st else 0.0,
+            angles_deg=angles,
+            cog_m=cog_m(*angles) if angles else None,
+            device_state=_name(self.device_state) if self.device_state is not None else "UNKNOWN",
+            link=self.link_state.value,
+        )
+
+    def step_magnet(self, magnet: int, steps: int) -> str:
+        """STEP_MAGNET as a run of kind ``step`` (arms first); returns the run id after the ACK."""
+        return self._manual_run("step", StepMagnet(magnet=magnet, steps=steps))
+
+    def set_coil(self, coil: int, current_a: float, max_on_s: float = 0.0) -> str:
+        """SET_COIL as a run of kind ``coil``: the device NACKs out-of-range currents/on-times."""
+        return self._manual_run(
+            "coil",
+            SetCoil(
+                coil=coil, current_ma=int(round(current_a * 1000)), max_on_ms=int(round(max_on_s * 1000))
+            ),
+        )
+
+    def begin_monitor_run(self, note: str | None = None) -> str:
+        """A run with no command: streams only (``emass monitor``)."""
+        return self._claim_and_begin("monitor", None, None, None, note=note).run_id
+
+    def end_run(self, status: str = "success", reason: str = "ended by the operator") -> RunResult | None:
+        """End the active manual/monitor run."""
+        run = self._run
+        if run is None:
+            return None
+        self._finish_run(status, reason)
+        return run.result
+
+    def log_external(
+        self, channel: int, direction: str, data: bytes, host_mono_s: float | None = None
+    ) -> None:
+        """Log another link's bytes (``direction`` "rx" or "tx"; ``channel`` 1 = MAVLink) with the run."""
+        kind = RecordKind.EXT_RX if direction == "rx" else RecordKind.EXT_TX
+        t = self.clock.monotonic() if host_mono_s is None else host_mono_s
+        if self.log is not None:
+            self.log.write(
+                kind,
+                int(t * 1e9),
+                time.time_ns(),
+                self._device_us_estimate(t),
+                bytes([channel & 0xFF]) + bytes(data),
+                RecordFlag.DEVICE_TIME_ESTIMATED,
+            )
+
+    def log_event(self, name: str, **fields: Any) -> None:
+        """Write an application event (e.g. a MAVLink trigger decision) into the log."""
+        self._event(name, **fields)
+
+    @property
+    def active_run_id(self) -> str | None:
+        run = self._run
+        return run.run_id if run else None
+
+    @property
+    def clock_mapping(self) -> ClockMapping | None:
+        return self.clock_est.mapping()
+
+    def disable_interlock(self, name: str, by: str = "operator") -> None:
+        """Switch an interlock off explicitly; logged."""
+        cfg = self.interlocks.cfg
+        new = InterlockConfig(
+            **{
+                **{k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
+                "disabled": frozenset(cfg.disabled | {name}),
+            }
+        )
+        self.interlocks.cfg = new
+        self.interlocks.thermal.cfg = new
+        self._event("interlock_disabled", name=name, by=by)
+
+    # ------------------------------------------------------------------------------------------ runs
+    def _run_message(
+        self,
+        scen: Scenario,
+        law: int | ControlLaw | None,
+        targets_deg: tuple[float, float] | None,
+        coils1: tuple[int, ...],
+        coils2: tuple[int, ...],
+        ideal: bool,
+    ) -> RunScenario:
+        flags = RunFlags.IDEAL_SENSING if ideal else RunFlags.NONE
+        law_v = ControlLaw(int(law)) if law is not None else ControlLaw.DEFAULT
+        if scen == Scenario.CUSTOM:
+            if targets_deg is None:
+                raise ConfigError("a custom scenario needs target angles (targets_deg)")
+            t1, t2 = (int(round(a * 100)) % 36000 for a in targets_deg)
+            return RunScenario(
+                scenario=scen,
+                law=law_v,
+                flags=flags,
+                target1_cdeg=t1,
+                target2_cdeg=t2,
+                coils1=tuple(coils1),
+                coils2=tuple(coils2),
+            )
+        if targets_deg is not None or coils1 or coils2:
+            raise ConfigError(
+                f"scenario {scen.name} has fixed targets and coil sets; use the custom scenario"
+            )
+        return RunScenario(scenario=scen, law=law_v, flags=flags)
+
+    def _manual_run(self, kind: str, msg: Message) -> str:
+        run = self._claim_and_begin(kind, None, None, msg, extra={"command": msg.to_fields()})
+        try:
+            self.command(msg)
+        except BaseException as exc:
+            self._finish_run("fail", f"{msg.NAME} not accepted: {exc}")
+            raise
+        return run.run_id
+
+    def _begin_run(
+        self,
+        kind: str,
+        scenario: int | None,
+        law: int | None,
+        *,
+        note: str | None = None,
+        plan_step: int | None = None,
+        extra: dict[str, Any] | None = None,
+    ) -> _Run:
+        assert self.log is not None and self.catalogue is not None and self.log_path is not None
+        run_id = str(uuid.uuid4())
+        now_s = self.clock.monotonic()
+        wall = _utc_iso()
+        offset = self.log.tell()
+        dev = self.device
+        start = {
+            "run_id": run_id,
+            "session_id": self.session_id,
+            "kind": kind,
+            "started_wall": wall,
+            "started_host_mono_s": now_s,
+            "operator_note": note or self.config.operator_note,
+            "backend": dev.board if dev else None,
+            "port": self.config.port,
+            "device": asdict(dev) if dev else None,
+            "host": {"emass": __version__, "protocol": PROTOCOL_VERSION},
+            "params": dict(self.params),
+            "config": _config_dict(self.config),
+            "plan": self.plan,
+            "plan_step": plan_step,
+            "interlocks_disabled": sorted(self.interlocks.cfg.disabled),
+            **(extra or {}),
+        }
+        self._event("run_start", **start)
+        number = self.catalogue.begin_run(
+            run_id=run_id,
+            session_id=self.session_id,
+            kind=kind,
+            started_wall=wall,
+            log_path=str(self.log_path),
+            log_offset_start=offset,
+            start=start,
+            scenario=scenario,
+            law=law,
+            operator_note=note or self.config.operator_note,
+            backend=dev.board if dev else None,
+            port=self.config.port,
+            firmware_version=f"{dev.firmware}+{dev.build_hash}" if dev else None,
+            protocol_version=f"{dev.protocol}.{dev.protocol_minor}" if dev else None,
+            plan=self.plan,
+            plan_step=plan_step,
+            rrd_path=str(self.rrd_path) if self.rrd_path else None,
+        )
+        run = _Run(run_id, number, kind, scenario, law, now_s, offset)
+        self._run = run
+        self.interlocks.scenario_running = kind in ("scenario", "neutral", "custom")
+        if self._view is not None:
+            self._view.submit("run", now_s, {"run_id": run_id, "kind": kind, "scenario": scenario})
+        self._notify_status()
+        return run
+
+    def _finish_run(self, status: str, reason: str, st: ScenarioStatus | None = None) -> None:
+        with self._run_lock:
+            run = self._run
+            if run is None or run.result is not None:
+                return
+            st = st or self.last_status
+            angles = self.angles_deg
+            if st is not None and run.saw_running:
+                angles = (st.angle1_cdeg / 100.0, st.angle2_cdeg / 100.0)
+            settle = None
+            if st is not None and st.state == ScenarioState.SETTLED and run.saw_running:
+                settle = st.elapsed_us / 1e6
+            if (
+                status == "success"
+                and run.max_settle_time_s is not None
+                and settle is not None
+                and settle > run.max_settle_time_s
+            ):
+                status, reason = (
+                    "fail",
+                    f"settled in {settle:.3f} s, slower than the plan's limit of {run.max_settle_time_s:g} s",
+                )
+            cog = cog_m(*angles) if angles else None
+            result = RunResult(
+                run.run_id,
+                status,
+                reason,
+                _name(st.result) if (st is not None and run.saw_running) else None,
+                settle,
+                angles,
+                cog,
+                run.number,
+            )
+            assert self.log is not None and self.catalogue is not None
+            now_s = self.clock.monotonic()
+            stop = {
+                **result.as_dict(),
+                "stopped_wall": _utc_iso(),
+                "stopped_host_mono_s": now_s,
+                "duration_s": now_s - run.started_mono_s,
+                "clock_map": self._mapping_dict(),
+                "link": self.link.summary(self.decoder.stats),
+                "device_state": _name(self.device_state),
+            }
+            self._event("run_stop", **stop)
+            self.catalogue.finish_run(
+                run.run_id,
+                status=status,
+                reason=reason,
+                stopped_wall=stop["stopped_wall"],
+                log_offset_end=self.log.tell(),
+                stop=stop,
+                results={
+                    "settle_time_s": settle,
+                    "final_angle1_deg": angles[0] if angles else None,
+                    "final_angle2_deg": angles[1] if angles else None,
+                    "cog_x_m": cog[0] if cog else None,
+                    "cog_y_m": cog[1] if cog else None,
+                },
+            )
+            run.result = result
+            self._run = None
+            self.interlocks.scenario_running = False
+        run.done.set()
+        if self._view is not None:
+            self._view.submit("run_end", now_s, result.as_dict())
+        self._notify_status()
+        with self._cond:
+            self._cond.notify_all()
+
+    def _result_of(self, run_id: str) -> RunResult:
+        assert self.catalogue is not None
+        row = self.catalogue.get_run(run_id)
+        if row.status == "running":
+            raise SessionError(f"run {run_id[:8]} belongs to another session and is still running")
+        stop = row.stop or {}
+        return RunResult(
+            row.run_id,
+            row.status,
+            row.reason or "",
+            stop.get("result"),
+            row.settle_time_s,
+            (row.final_angle1_deg, row.final_angle2_deg) if row.final_angle1_deg is not None else None,
+            (row.cog_x_m, row.cog_y_m) if row.cog_x_m is not None else None,
+            row.number,
+        )
+
+    # ------------------------------------------------------------------------------------------ waiting
+    def _thread_alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def _wait(
+        self,
+        pred: Callable[[], bool],
+        timeout_s: float,
+        what: str,
+        *,
+        check_link: bool = True,
+        timeout_ok: bool = False,
+    ) -> None:
+        deadline = self.clock.monotonic() + timeout_s
+        real_deadline = time.monotonic() + max(60.0, timeout_s * 10)  # a frozen clock must not hang us
+        with self._cond:
+            self._waiters += 1
+        self._wake.set()
+        try:
+            with self._cond:
+                while not pred():
+                    if self._fatal is not None:
+                        raise self._fatal
+                    if check_link and self.link_state == LinkState.DOWN and not self.config.reconnect:
+                        raise LinkLost(f"the link to {self.config.port} was lost")
+                    if (
+                        self.clock.monotonic() >= deadline
+                        or not self._thread_alive()
+                        or time.monotonic() > real_deadline
+                    ):
+                        if timeout_ok:
+                            return
+                        if self._fatal is not None:
+                            raise self._fatal
+                        raise DeviceTimeout(
+                            f"timed out after {timeout_s:g} s waiting for {what} on {self.config.port}"
+                        )
+                    self._cond.wait(0.05)
+        finally:
+            with self._cond:
+                self._waiters -= 1
+
+    def _submit(self, msg: Message, priority: bool) -> _Pending:
+        with self._cond:
+            seq = self._seq
+            self._seq = (self._seq + 1) & 0xFFFF
+            p = _Pending(msg, seq, encode_message(msg, seq))
+            if priority:
+                self._outbox.appendleft(p)
+            else:
+                self._outbox.append(p)
+        self._wake.set()
+        return p
+
+    # ------------------------------------------------------------------------------------------ I/O thread
+    def _io_main(self) -> None:
+        try:
+            self._connect(initial=True)
+            self._ready.set()
+            while not self._stop.is_set():
+                self._step()
+        except BaseException as exc:  # noqa: BLE001 - any failure: coils off, tell the waiters
+            self._fatal = exc if isinstance(exc, Exception) else SessionError(f"session stopped: {exc!r}")
+            self._event("session_error", error=f"{type(exc).__name__}: {exc}")
+            self._emergency_coils_off("I/O thread error")
+            self._fail_pending(self._fatal)
+            if self._run is not None:
+                self._finish_run("fail", f"session error: {exc}")
+        finally:
+            with self._cond:
+                self._cond.notify_all()
+
+    def _emergency_coils_off(self, why: str) -> None:
+        """From the I/O thread, without waiting for replies: write ESTOP and DISARM directly."""
+        if self.transport is None or self.link_state != LinkState.UP:
+            return
+        for msg in (Estop(), Disarm()):
+            try:
+                self._write_frame(encode_message(msg, self._next_seq()), 0)
+            except Exception:  # noqa: BLE001 - the link is failing; nothing more can be sent
+                return
+        self._event("coils_off", why=why, acknowledged=False)
+
+    def _next_seq(self) -> int:
+        with self._cond:
+            s = self._seq
+            self._seq = (self._seq + 1) & 0xFFFF
+            return s
+
+    def _idle(self) -> bool:
+        return not self._free_run and self._waiters == 0 and not self._outbox and not self._inflight
+
+    def _step(self) -> None:
+        if self.link_state == LinkState.DOWN:
+            self._try_reconnect()
+            return
+        if self._idle():
+            # virtual clock and nobody waiting: time stands still until someone submits or waits
+            self._wake.wait(0.05)
+            self._wake.clear()
+            return
+        now = self.clock.monotonic()
+        self._service(now)
+        timeout = 0.02
+        for p in self._inflight.values():
+            timeout = min(timeout, p.deadline_s - now)
+        timeout = min(timeout, self._next_hb_s - now)
+        try:
+            data = self.transport.read(4096, timeout=max(0.001, timeout))
+        except (TransportError, OSError) as exc:
+            self._on_link_lost(f"read failed: {exc}")
+            return
+        if data:
+            self._ingest(data, time.perf_counter())
+        now = self.clock.monotonic()
+        if now - self._last_rx_s > self.config.link_timeout_s:
+            self._on_link_lost(
+                f"no valid frame from the device for {now - self._last_rx_s:.2f} s "
+                f"(link timeout {self.config.link_timeout_s:g} s)"
+            )
+            return
+        trip = self.interlocks.poll(now)
+        if trip:
+            self._on_trip(trip)
+        if now >= self._next_stats_s:
+            self._next_stats_s = now + self.config.stats_period_s
+            self._event(
+                "link_stats",
+                **self.link.summary(self.decoder.stats),
+                retransmits=self.counters["retransmit"],
+                tx_frames=self.counters["tx"],
+                view_dropped=getattr(self._view, "dropped", 0),
+            )
+
+    def _service(self, now: float) -> None:
+        """Send queued commands, retransmit overdue ones, send a heartbeat when due."""
+        cfg = self.config
+        while self._outbox and len(self._inflight) < 4:
+            with self._cond:
+                p = self._outbox.popleft()
+            p.attempts = 1
+            p.deadline_s = now + cfg.ack_timeout_s
+            self._inflight[(p.seq, int(p.msg.TYPE))] = p
+            self._write_frame(p.wire, 0)
+        for key, p in list(self._inflight.items()):
+            if now >= p.deadline_s:
+                if p.attempts > cfg.retries:
+                    del self._inflight[key]
+                    p.error = DeviceTimeout(
+                        f"no ACK/NACK for {p.msg.NAME} (seq {p.seq}) after {p.attempts} "
+                        f"attempts of {cfg.ack_timeout_s:g} s on {cfg.port}"
+                    )
+                    p.done.set()
+                    continue
+                p.attempts += 1
+                p.deadline_s = now + cfg.ack_timeout_s
+                self.counters["retransmit"] += 1
+                self._write_frame(p.wire, RecordFlag.RETRANSMIT)  # same seq: the device will not re-execute
+        if now >= self._next_hb_s:
+            self._next_hb_s = now + self._heartbeat_period()
+            hb = HostHeartbeat(host_time_ms=int(now * 1000) & 0xFFFFFFFF)
+            self._write_frame(encode_message(hb, self._next_seq()), 0)
+
+    def _heartbeat_period(self) -> float:
+        if self.config.heartbeat_period_s:
+            return self.config.heartbeat_period_s
+        return self.params.get("WATCHDOG_TIMEOUT_S", 0.5) / 4.0
+
+    def _write_frame(self, wire: bytes, flags: int) -> None:
+        now = self.clock.monotonic()
+        assert self.log is not None
+        # logged before it is written: a frame the device may have seen is always in the log
+        self.log.write(
+            RecordKind.TX_FRAME,
+            int(now * 1e9),
+            time.time_ns(),
+            self._device_us_estimate(now),
+            wire,
+            flags | RecordFlag.DEVICE_TIME_ESTIMATED,
+        )
+        self.counters["tx"] += 1
+        try:
+            self.transport.write(wire)
+        except (TransportError, OSError) as exc:
+            self._on_link_lost(f"write failed: {exc}")
+
+    def _device_us_estimate(self, host_s: float) -> int | None:
+        m = self.clock_est.mapping()
+        return m.device_us(host_s) if m else None
+
+    def _ingest(self, data: bytes, arrival: float) -> None:
+        """Split at delimiters, decode, log (one write for the batch), then act on each message."""
+        assert self.log is not None
+        now = self.clock.monotonic()
+        mono_ns = int(now * 1e9)
+        wall = time.time_ns()
+        buf = self._rx_partial + data
+        parts = buf.split(DELIMITER)
+        self._rx_partial = parts.pop()  # bytes after the last delimiter: an unfinished frame
+        if len(self._rx_partial) > 4096:  # garbage without delimiters: log it rather than hoard it
+            parts.append(self._rx_partial)
+            self._rx_partial = b""
+        records: list[tuple[int, int, int, int | None, bytes, int]] = []
+        messages: list[Any] = []
+        lead = b""
+        decoder = self.decoder
+        for part in parts:
+            if not part:
+                lead += DELIMITER  # delimiter runs are kept with the next record: the log stays byte-exact
+                continue
+            seg = lead + part + DELIMITER
+            lead = b""
+            frames = decoder.feed(part + DELIMITER)
+            if frames:
+                fr = frames[0]
+                msg = fr.message
+                dev_raw = getattr(msg, "device_time_us", None)
+                flags = 0
+                if dev_raw is not None:
+                    dev = self.unwrapper.unwrap(int(dev_raw))
+                    self.clock_est.add(dev, now)
+                else:
+                    dev = self._device_us_estimate(now)
+                    flags = RecordFlag.DEVICE_TIME_ESTIMATED
+                records.append((RecordKind.RX_FRAME, mono_ns, wall, dev, seg, flags))
+                self.link.observe(fr)
+                messages.append(msg)
+            else:
+                records.append((RecordKind.RX_BAD, mono_ns, wall, None, seg, 0))
+        if lead:
+            records.append((RecordKind.RX_BAD, mono_ns, wall, None, lead, 0))
+        if records:
+            self.log.write_batch(records, arrival)
+        if messages:
+            self._last_rx_s = now
+        for msg in messages:
+            self._dispatch(msg, now)
+        if messages:
+            with self._cond:
+                self._cond.notify_all()
+
+    def _dispatch(self, msg: Any, now: float) -> None:
+        t = type(msg)
+        if t is Ack or t is Nack:
+            p = self._inflight.pop((int(msg.acked_seq), int(msg.acked_type)), None)
+            if p is None:
+                self.counters["late_or_duplicate_reply"] += 1
+                return
+            run = self._run
+            if run is not None and run.cmd is p.msg and t is Ack:
+                run.acked = True
+            p.reply = msg
+            p.done.set()
+            return
+        if t is DeviceHeartbeat:
+            self.device_state = msg.state
+            self.device_faults = int(msg.faults)
+        elif t is ParamValue:
+            name = msg.param.name if isinstance(msg.param, Param) else f"PARAM_{int(msg.param)}"
+            self.params[name] = float(msg.value)
+        elif t is HelloReply:
+            self.device = DeviceInfo.from_reply(msg)
+        elif t is ScenarioStatus:
+            self._on_status(msg, now)
+        elif t is MagnetState:
+            self.angles_deg = (msg.angle1_cdeg / 100.0, msg.angle2_cdeg / 100.0)
+        elif t is Fault:
+            self._on_fault(msg)
+        trip = self.interlocks.on_message(msg, now)
+        if trip:
+            self._on_trip(trip)
+        if self._view is not None:
+            self._view.submit_message(now, msg)
+
+    def _on_status(self, st: ScenarioStatus, now: float) -> None:
+        self.last_status = st
+        run = self._run
+        if run is not None and run.scenario is not None and int(st.scenario) == run.scenario and run.acked:
+            if st.state == ScenarioState.RUNNING:
+                run.saw_running = True
+            elif st.state in _TERMINAL and (run.saw_running or run.acked):
+                run.saw_running = True
+                if st.state == ScenarioState.SETTLED:
+                    self._finish_run("success", "settled: both magnets within tolerance of their targets", st)
+                elif st.state == ScenarioState.ABORTED:
+                    self._finish_run("abort", f"the device aborted the scenario ({_name(st.result)})", st)
+                else:
+                    self._finish_run("fail", f"the scenario failed: {_name(st.result)}", st)
+        self._notify_status()
+
+    def _on_fault(self, f: Fault) -> None:
+        code = f.code.name if isinstance(f.code, FaultCode) else f"code {int(f.code)}"
+        self._event("fault", code=code, detail=int(f.detail))
+        for cb in self._event_cbs:
+            _safe_cb(cb, "fault", {"code": code, "detail": int(f.detail)})
+        if int(f.code) in LATCHING_FAULTS:
+            self.device_faults |= 1 << (int(f.code) - 1)
+            if self._run is not None:
+                self._finish_run("fail", f"device fault {code} (detail {int(f.detail)}): coils are off")
+
+    def _on_trip(self, trip: Trip) -> None:
+        if (
+            self._trip is not None
+            and self._run is None
+            and self.device_state not in (DeviceState.ARMED, DeviceState.RUNNING)
+        ):
+            return  # already tripped and safe: do not flood the log with the same trip
+        self._trip = trip
+        self.counters[f"trip_{trip.name}"] += 1
+        self._event("interlock_trip", name=trip.name, reason=trip.reason)
+        # coils off at once (no waiting on this thread): ESTOP first, then DISARM, both retried
+        for msg in (Disarm(), Estop()):  # each goes to the front: ESTOP is sent first, then DISARM
+            self._submit(msg, priority=True)
+        for cb in self._event_cbs:
+            _safe_cb(cb, "interlock_trip", {"name": trip.name, "reason": trip.reason})
+        if self._run is not None:
+            self._finish_run("abort", f"interlock {trip.name}: {trip.reason}")
+
+    def _fail_pending(self, exc: BaseException) -> None:
+        with self._cond:
+            pend = list(self._inflight.values()) + list(self._outbox)
+            self._inflight.clear()
+            self._outbox.clear()
+        for p in pend:
+            p.error = exc
+            p.done.set()
+
+    # ------------------------------------------------------------------------------------------ link
+    def _connect(self, initial: bool) -> None:
+        """Handshake on the I/O thread: HELLO, version check, GET_PARAM all. Raises on failure."""
+        cfg = self.config
+        self.decoder.reset()
+        self._rx_partial = b""
+        self.unwrapper.reset()
+        self.clock_est.reset()
+        self.link.reset()
+        self.interlocks.reset_streams()
+        self.device = None
+        now = self.clock.monotonic()
+        self._last_rx_s = now
+        self._next_hb_s = now
+        self.link_state = LinkState.UP
+        hello = self._inline_command(Hello(host_protocol=PROTOCOL_VERSION))
+        if isinstance(hello, Nack):
+            raise VersionMismatch(
+                f"the device refused HELLO (protocol {PROTOCOL_VERSION}): {_name(hello.error)}"
+            )
+        self._inline_wait(lambda: self.device is not None, cfg.handshake_timeout_s, "HELLO_REPLY")
+        dev = self.device
+        assert dev is not None
+        if dev.protocol != PROTOCOL_VERSION:
+            raise VersionMismatch(
+                f"protocol version mismatch: this emass speaks protocol {PROTOCOL_VERSION}, "
+                f"the device on {cfg.port} speaks {dev.protocol}.{dev.protocol_minor} "
+                f"(firmware {dev.firmware}); update the one that is older"
+            )
+        if cfg.min_firmware is not None:
+            fw = tuple(int(x) for x in dev.firmware.split("."))
+            if fw < cfg.min_firmware:
+                raise VersionMismatch(
+                    f"firmware {dev.firmware} on {cfg.port} is older than the "
+                    f"{'.'.join(map(str, cfg.min_firmware))} this emass requires; "
+                    f"flash a newer build (emass flash)"
+                )
+        self.params.clear()
+        self._inline_command(GetParam())
+        self._inline_wait(
+            lambda: len(self.params) >= len(PARAM_SPECS),
+            cfg.handshake_timeout_s,
+            "the parameter values (GET_PARAM all)",
+        )
+        self._event("handshake", device=asdict(dev), params=dict(self.params), initial=initial)
+
+    def _inline_command(self, msg: Message) -> Ack | Nack:
+        p = self._submit(msg, priority=False)
+        self._inline_wait(
+            p.done.is_set, self.config.ack_timeout_s * (self.config.retries + 2), f"the reply to {msg.NAME}"
+        )
+        if p.error is not None:
+            raise p.error
+        assert p.reply is not None
+        return p.reply
+
+    def _inline_wait(self, pred: Callable[[], bool], timeout_s: float, what: str) -> None:
+        deadline = self.clock.monotonic() + timeout_s
+        while not pred():
+            if self._stop.is_set():
+                raise SessionError("session closed during the handshake")
+            if self.clock.monotonic() >= deadline:
+                raise DeviceTimeout(
+                    f"no {what} from {self.config.port} within {timeout_s:g} s: is a coil "
+                    f"driver connected there, at the right baud rate?"
+                )
+            now = self.clock.monotonic()
+            self._service(now)
+            try:
+                data = self.transport.read(4096, timeout=0.01)
+            except (TransportError, OSError) as exc:
+                raise LinkLost(f"read from {self.config.port} failed during the handshake: {exc}") from exc
+            if data:
+                self._ingest(data, time.perf_counter())
+            if self.link_state != LinkState.UP:
+                raise LinkLost(f"the link to {self.config.port} failed during the handshake")
+
+    def _on_link_lost(self, reason: str) -> None:
+        if self.link_state != LinkState.UP:
+            return
+        now = self.clock.monotonic()
+        self.link_state = LinkState.DOWN
+        self._link_lost_at_s = now
+        self._next_reconnect_s = now
+        assert self.log is not None
+        if self._rx_partial:
+            self.log.write(RecordKind.RX_BAD, int(now * 1e9), time.time_ns(), None, self._rx_partial)
+            self._rx_partial = b""
+        self._event("link_lost", reason=reason, last_rx_host_mono_s=self._last_rx_s)
+        for cb in self._event_cbs:
+            _safe_cb(cb, "link_lost", {"reason": reason})
+        self._fail_pending(LinkLost(f"link to {self.config.port} lost: {reason}"))
+        if self._run is not None:
+            # never resume blind: the run is over; the device's watchdog has switched the coils off
+            self._finish_run("abort", f"link lost: {reason}")
+        try:
+            self.transport.close()
+        except Exception:  # noqa: BLE001 - the link is already broken
+            pass
+        if not self.config.reconnect:
+            self._fatal = LinkLost(f"link to {self.config.port} lost ({reason}); reconnect is off")
+            self._stop.set()
+        self._notify_status()
+
+    def _try_reconnect(self) -> None:
+        from emass.protocol.transport import open_transport
+
+        cfg = self.config
+        assert self._link_lost_at_s is not None
+        # while the link is down, time passes on the wall clock (a virtual clock has nothing to drive it)
+        clock = self.clock
+        now = clock.monotonic()
+        if now - self._link_lost_at_s > cfg.reconnect_timeout_s:
+            self._fatal = LinkLost(
+                f"link to {cfg.port} lost and not re-established within {cfg.reconnect_timeout_s:g} s"
+            )
+            self._event("reconnect_failed", after_s=now - self._link_lost_at_s)
+            self._stop.set()
+            return
+        if now < self._next_reconnect_s:
+            clock.sleep(min(0.05, self._next_reconnect_s - now))
+            return
+        self._next_reconnect_s = now + cfg.reconnect_interval_s
+        self.counters["reconnect_attempts"] += 1
+        try:
+            self.transport = open_transport(cfg.port, **cfg.transport_options)
+            self.clock = getattr(self.transport, "clock", None) or WALL_CLOCK
+            self._connect(initial=False)
+        except Exception as exc:  # noqa: BLE001 - any failure here just means "try again later"
+            self.link_state = LinkState.DOWN
+            self._event("reconnect_attempt_failed", error=f"{type(exc).__name__}: {exc}")
+            try:
+                if self.transport is not None:
+                    self.transport.close()
+            except Exception:  # noqa: BLE001
+                pass
+            return
+        gap = self.clock.monotonic() - self._link_lost_at_s if self.clock is clock else None
+        # the device may still be armed or have faulted during the gap: make it safe before anything else
+        for msg in (Estop(), Disarm()):
+            try:
+                self._inline_command(msg)
+            except Exception as exc:  # noqa: BLE001
+                self._event("safe_stop_error", command=msg.NAME, error=str(exc), why="reconnect")
+        self._event("link_restored", gap_s=gap, attempts=self.counters["reconnect_attempts"])
+        for cb in self._event_cbs:
+            _safe_cb(cb, "link_restored", {"gap_s": gap})
+        self._link_lost_at_s = None
+        self._notify_status()
+
+    # ------------------------------------------------------------------------------------------ helpers
+    def _event(self, name: str, **fields: Any) -> None:
+        if self.log is None:
+            return
+        now = self.clock.monotonic()
+        self.log.event(name, int(now * 1e9), self._device_us_estimate(now), **fields)
+        if name in ("run_start", "run_stop", "link_lost", "link_restored", "interlock_trip"):
+            if self._view is not None:
+                self._view.submit(
+                    "event",
+                    now,
+                    {
+                        "event": name,
+                        **{k: v for k, v in fields.items() if k in ("reason", "status", "run_id")},
+                    },
+                )
+        if name in ("run_start", "run_stop"):
+            for cb in self._event_cbs:
+                _safe_cb(cb, name, fields)
+
+    def _mapping_dict(self) -> dict[str, Any] | None:
+        m = self.clock_est.mapping()
+        return m.as_dict() if m else None
+
+    def _notify_status(self) -> None:
+        if not self._status_cbs:
+            return
+        snap = self.scenario_state()
+        for cb in self._status_cbs:
+            _safe_cb(cb, snap)
+
+
+def _safe_cb(cb: Callable[..., None], *args: Any) -> None:
+    try:
+        cb(*args)
+    except Exception:  # noqa: BLE001 - a listener's bug must not stop acquisition
+        pass
+
+
+def _name(v: Any) -> str:
+    return v.name if isinstance(v, enum.Enum) else str(v)
+
+
+def _rejected(msg: Message, nack: Nack) -> CommandRejected:
+    return CommandRejected(
+        f"the device rejected {msg.NAME}: {_name(nack.error)}", msg_type=int(msg.TYPE), error=int(nack.error)
+    )
+
+
+def _scenario_dict(msg: RunScenario) -> dict[str, Any]:
+    d: dict[str, Any] = {
+        "scenario": _name(msg.scenario),
+        "id": int(msg.scenario),
+        "law": _name(msg.law),
+        "flags": int(msg.flags),
+    }
+    spec = SCENARIOS.get(msg.scenario) if isinstance(msg.scenario, Scenario) else None
+    if spec is not None:
+        d.update(
+            motor=spec.motor,
+            targets_deg=[spec.target1_deg, spec.target2_deg],
+            coils1=list(spec.coils1),
+            coils2=list(spec.coils2),
+        )
+    elif int(msg.scenario) == Scenario.CUSTOM:
+        d.update(
+            targets_deg=[msg.target1_cdeg / 100.0, msg.target2_cdeg / 100.0],
+            coils1=list(msg.coils1),
+            coils2=list(msg.coils2),
+        )
+    return d
+
+
+def _config_dict(cfg: SessionConfig) -> dict[str, Any]:
+    d = {k: getattr(cfg, k) for k in cfg.__dataclass_fields__}
+    d["interlocks"] = {
+        k: (sorted(v) if isinstance(v, frozenset) else v) for k, v in asdict(cfg.interlocks).items()
+    }
+    d["data_dir"] = str(d["data_dir"]) if d["data_dir"] else None
+    d["log_path"] = str(d["log_path"]) if d["log_path"] else None
+    return d
+
+
+# re-exported for callers that catch what start_scenario raises
+__all__ = [
+    "Session",
+    "SessionConfig",
+    "ScenarioSnapshot",
+    "RunResult",
+    "DeviceInfo",
+    "LinkState",
+    "ScenarioBusy",
+    "CommandRejected",
+    "DeviceFault",
+    "LinkLost",
+    "InterlockTripped",
+    "ScenarioResult",
+    "MsgType",
+]
