@@ -725,8 +725,15 @@ int main(int argc, char **argv) {
 
 	elf_firmware_t fw;
 	memset(&fw, 0, sizeof(fw));
-	if (access(elf, R_OK) != 0) die("cannot read firmware '%s': %s", elf, strerror(errno));
-	if (elf_read_firmware(elf, &fw) != 0) die("'%s' is not a readable AVR ELF file", elf);
+	FILE *probe = fopen(elf, "rb");
+	if (!probe) die("cannot read firmware '%s': %s", elf, strerror(errno));
+	uint8_t ident[20] = {0};
+	size_t got = fread(ident, 1, sizeof(ident), probe);
+	fclose(probe);
+	/* simavr's loader accepts any file: check the ELF magic and e_machine == EM_AVR (83) first */
+	if (got < sizeof(ident) || memcmp(ident, "\x7f" "ELF", 4) != 0 || ident[18] != 83 || ident[19] != 0)
+		die("'%s' is not a readable AVR ELF file", elf);
+	if (elf_read_firmware(elf, &fw) != 0 || fw.flashsize == 0) die("'%s' is not a readable AVR ELF file", elf);
 	/* Arduino ELFs carry no .mmcu section: the board is given on the command line */
 	snprintf(fw.mmcu, sizeof(fw.mmcu), "%s", mcu);
 	fw.frequency = freq;
