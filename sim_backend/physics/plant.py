@@ -1,0 +1,209 @@
+"""The mechanism in lockstep, for the simulated coil driver: set coil currents, advance time, read sensors.
+
+``Plant(config, seed)`` keeps the integrator state between calls; each :meth:`Plant.advance` runs the C kernel
+with the currents held (ideal current source, or the RL coil of eq. 9 when ``drive.electrical = "rl"``),
+on sub-steps of at most ``simulation.dt_s``, and derives from the sub-steps the gate edges, the tilt of the
+hanging prototype and the coil temperatures. Results depend only on the config, the seed and the sequence
+of calls, never on the wall clock.
+"""
+
+from __future__ import annotations
+
+import ctypes as C
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from emass.protocol.errors import EmassError
+
+from . import kernel as K
+from .config import MechanismConfig, load_config
+from .dynamics import LawSpec, Model
+from .forces import coil_heat_capacity_j_per_k
+from .sensors import GateEdge, TiltPendulum, gate_edges, gates_blocked
+
+
+class PlantInputError(EmassError, ValueError):
+    """A value handed to the plant is unusable (wrong count, not finite, negative time step)."""
+
+
+def radius_increase_m(cfg: MechanismConfig, velocity_m_s: np.ndarray | float) -> np.ndarray:
+    """r' of eq. 7: (r_p - r_m) sin(gamma), gamma = atan(F_c / F_g), F_c = m v^2 / r (eqs. 4-5)."""
+    g = cfg.geometry
+    m = cfg.masses.magnet_mass_kg
+    v = np.asarray(velocity_m_s, float)
+    fc = m * v * v / g.radius_m
+    fg = m * cfg.mechanics.gravity_m_s2
+    return 0.5 * (g.tube_inner_diameter_m - g.magnet_diameter_m) * np.sin(np.arctan2(fc, fg))
+
+
+def cog_xy_m(cfg: MechanismConfig, angles_deg: Sequence[float] | np.ndarray,
+             velocities_m_s: Sequence[float] | np.ndarray | None = None,
+             total_mass_kg: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """CoG (x_c, y_c) of eqs. 1-2, with each magnet on radius r + r' (eq. 7). Broadcasts over leading axes
+    of ``angles_deg`` (..., 2)."""
+    a = np.radians(np.asarray(angles_deg, float))
+    r = cfg.geometry.radius_m
+    if velocities_m_s is not None:
+        r = r + radius_increase_m(cfg, velocities_m_s)
+    m = cfg.masses.magnet_mass_kg
+    total = cfg.total_mass_kg if total_mass_kg is None else total_mass_kg
+    x = np.sum(m * r * np.sin(a), axis=-1) / total
+    y = np.sum(m * r * np.cos(a), axis=-1) / total
+    return x, y
+
+
+class Plant:
+    """The simulated mechanism (both magnets, all coils, gates, tilt, coil temperatures)."""
+
+    def __init__(self, config: MechanismConfig | None = None, seed: int = 0) -> None:
+        self.config = config or load_config()
+        cfg = self.config
+        self._model = Model(cfg)
+        self._rng = np.random.default_rng(seed)
+        self._n = cfg.geometry.n_coils
+        self._run = self._model.run_struct(LawSpec("external"), duration_s=cfg.simulation.dt_s, n_magnets=2)
+        self._state = self._model.initial_state()
+        self._width = K.REC_FIXED + self._n
+        self._currents = np.zeros(self._n)
+        self._temps = np.full(self._n, cfg.thermal.ambient_c)
+        self._heat_capacity = coil_heat_capacity_j_per_k(cfg.geometry)
+        self._tilt = TiltPendulum(cfg)
+        self._tilt.theta = np.arctan2(self._hanging_offsets(self.angles_deg[None, :])[0], self._tilt.l_m)
+        self._blocked_true = gates_blocked(self.angles_deg, cfg)
+        self._blocked_seen = self._blocked_true.copy()
+        self._pending: list[GateEdge] = []
+
+    # ---------------------------------------------------------------- inputs
+
+    def set_coil_currents(self, currents_a: Sequence[float] | np.ndarray) -> None:
+        """Command all coil currents (A, signed; beyond the driver's range they are clipped as the
+        hardware would: to +-i_max, and to >= 0 for a unidirectional driver). Bad input de-energises
+        every coil before the error is raised."""
+        arr = np.asarray(currents_a, dtype=float)
+        if arr.shape != (self._n,) or not np.all(np.isfinite(arr)):
+            self.de_energise()
+            what = f"shape {arr.shape}" if arr.shape != (self._n,) else "a non-finite value"
+            raise PlantInputError(f"set_coil_currents: need {self._n} finite currents (A), got {what}")
+        lo = 0.0 if self.config.drive.driver == "unidirectional" else -self.config.drive.max_current_a
+        self._currents = np.clip(arr, lo, self.config.drive.max_current_a)
+
+    def de_energise(self) -> None:
+        """All coils off (the fault path)."""
+        self._currents = np.zeros(self._n)
+
+    # ---------------------------------------------------------------- time
+
+    def advance(self, dt_s: float) -> list[GateEdge]:
+        """Advance ``dt_s`` seconds with the commanded currents held; return the gate edges whose
+        reported time (after latency and jitter) falls in this interval, in time order."""
+        if not (math.isfinite(dt_s) and dt_s >= 0):
+            self.de_energise()
+            raise PlantInputError(f"advance: dt_s must be a finite number >= 0, got {dt_s!r}")
+        t0 = self._state.t
+        if dt_s > 0:
+            self._integrate(dt_s)
+        t1 = self._state.t if dt_s > 0 else t0
+        out = [e for e in self._pending if e.t_s <= t1]
+        self._pending = [e for e in self._pending if e.t_s > t1]
+        for e in out:
+            self._blocked_seen[e.gate] = e.blocked
+        return out
+
+    def _integrate(self, dt_s: float) -> None:
+        cfg = self.config
+        h_max = cfg.simulation.dt_s
+        n = max(1, int(math.ceil(dt_s / h_max - 1e-9)))
+        h = dt_s / n
+        run = self._run
+        run.dt = h
+        run.n_steps = n
+        run.record_every = 1
+        for c in range(self._n):
+            run.ext_current[c] = float(self._currents[c])
+            run.coil_r_ohm[c] = self._resistance(self._temps[c])
+        rec = np.zeros((n, self._width))
+        t_prev = self._state.t
+        angles_prev = self.angles_deg
+        rows = self._model.lib.em_simulate(C.byref(self._model.handle.struct), C.byref(run),
+                                           C.byref(self._state), rec.ctypes.data_as(C.POINTER(C.c_double)), n)
+        rec = rec[:rows]
+        r = cfg.geometry.radius_m
+        angles = np.degrees(rec[:, 1:3] / r) % 360.0
+        # gates
+        s = cfg.sensors
+        for t_true, gate, blocked, magnet in gate_edges(t_prev, angles_prev, rec[:, 0], angles, cfg):
+            jitter = self._rng.uniform(-s.gate_jitter_s, s.gate_jitter_s) if s.gate_jitter_s > 0 else 0.0
+            self._pending.append(GateEdge(gate, blocked, t_true + s.gate_latency_s + jitter, t_true, magnet))
+        self._pending.sort(key=lambda e: e.t_s)
+        self._blocked_true = gates_blocked(angles[-1], cfg)
+        # tilt
+        self._tilt.advance(self._hanging_offsets(angles), h)
+        # coil temperature: exact exponential for the mean I^2 R of the interval (R at the start temperature)
+        i2 = np.mean(rec[:, K.REC_FIXED:] ** 2, axis=0)
+        rth = cfg.thermal.thermal_resistance_k_per_w
+        tau = rth * self._heat_capacity
+        res = np.array([self._resistance(t) for t in self._temps])
+        t_ss = cfg.thermal.ambient_c + i2 * res * rth
+        self._temps = t_ss + (self._temps - t_ss) * math.exp(-dt_s / tau)
+
+    def _resistance(self, temp_c: float) -> float:
+        d = self.config.drive
+        return self._model.coil_r_ohm * (1.0 + d.copper_temp_coeff_per_k * (temp_c - 25.0))
+
+    def _hanging_offsets(self, angles_deg: np.ndarray) -> np.ndarray:
+        x, y = cog_xy_m(self.config, angles_deg, total_mass_kg=self.config.sensors.hanging_mass_kg)
+        return np.stack([np.atleast_1d(y), np.atleast_1d(x)], axis=-1)  # roll <- y_c, pitch <- x_c
+
+    # ---------------------------------------------------------------- state and sensors
+
+    @property
+    def time_s(self) -> float:
+        return float(self._state.t)
+
+    @property
+    def angles_deg(self) -> np.ndarray:
+        """True magnet angles (deg, in [0, 360)), magnet 1 then magnet 2."""
+        r = self.config.geometry.radius_m
+        return np.array([math.degrees(self._state.s[j] / r) % 360.0 for j in range(2)])
+
+    @property
+    def velocities_deg_s(self) -> np.ndarray:
+        r = self.config.geometry.radius_m
+        return np.array([math.degrees(self._state.v[j] / r) for j in range(2)])
+
+    @property
+    def coil_currents_a(self) -> np.ndarray:
+        """Actual coil currents (= commanded for the ideal source; the RL state otherwise)."""
+        return np.array(self._state.i[: self._n])
+
+    @property
+    def gate_blocked(self) -> tuple[bool, ...]:
+        """The 32 gate states as the sensor reports them (edges applied after latency and jitter)."""
+        return tuple(bool(b) for b in self._blocked_seen)
+
+    @property
+    def gate_blocked_true(self) -> tuple[bool, ...]:
+        return tuple(bool(b) for b in self._blocked_true)
+
+    @property
+    def coil_temperature_c(self) -> np.ndarray:
+        return self._temps.copy()
+
+    def cog_m(self) -> tuple[float, float]:
+        """(x_c, y_c) of eqs. 1-2 with the radius increase of eq. 7."""
+        v = np.array([self._state.v[0], self._state.v[1]])
+        x, y = cog_xy_m(self.config, self.angles_deg, v)
+        return float(x), float(y)
+
+    def tilt_deg(self) -> tuple[float, float]:
+        """(roll, pitch) of the hanging prototype as the IMU reads it: true + bias + seeded noise."""
+        s = self.config.sensors
+        true = np.degrees(self._tilt.theta)
+        noise = self._rng.normal(0.0, s.imu_noise_deg, 2) if s.imu_noise_deg > 0 else np.zeros(2)
+        val = true + np.asarray(s.imu_bias_deg) + noise
+        return float(val[0]), float(val[1])
+
+    def tilt_true_deg(self) -> tuple[float, float]:
+        t = np.degrees(self._tilt.theta)
+        return float(t[0]), float(t[1])

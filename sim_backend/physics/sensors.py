@@ -1,0 +1,92 @@
+"""Sensors of the mechanism: the 32 optical gates and the hanging prototype's tilt seen by an IMU.
+
+Gates (ARCHITECTURE.md): 0-based gate g sits between coils g and g+1 at g * 11.25 + 5.625 deg and is blocked
+while a magnet body (30 mm = 8.594 deg of arc) covers the beam. Edges are found on the integrator's sub-steps
+and their times interpolated linearly between them, then delayed by the configured latency plus a seeded
+uniform jitter.
+
+Tilt (Section 6: the prototype, 2.5 kg with E-MASS, hangs from a fixed frame): in each axis a damped pendulum
+about a pivot ``pivot_to_cog_m`` above the neutral CoG,
+    theta'' = -(g / l) (sin theta - (c / l) cos theta) - 2 zeta omega0 theta',   omega0 = sqrt(g / l),
+where c is the horizontal CoG offset of the magnets in that axis (eqs. 1-2 with the hanging mass), so at
+rest tan theta = c / l. ``roll`` turns about the x axis and is positive when the +y side (motor I, 0 deg)
+dips; ``pitch`` turns about the y axis and is positive when the +x side (motor II, 90 deg) dips.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import MechanismConfig, gate_deg
+
+
+@dataclass(frozen=True, slots=True)
+class GateEdge:
+    """A change of one gate's state as the sensor reports it."""
+
+    gate: int          # 0-based gate index
+    blocked: bool      # True: the beam became blocked
+    t_s: float         # reported time (true crossing + latency + jitter)
+    true_t_s: float    # when the magnet body actually reached / left the beam
+    magnet: int        # 0-based magnet that caused it
+
+
+def gates_blocked(angles_deg: np.ndarray, cfg: MechanismConfig) -> np.ndarray:
+    """True blocked state of every gate for magnet angles (..., n_magnets) -> (..., n_coils) bools."""
+    g = cfg.geometry
+    gates = np.array([gate_deg(k, g.n_coils) for k in range(g.n_coils)])
+    half = 0.5 * g.magnet_arc_deg
+    diff = (np.asarray(angles_deg)[..., :, None] - gates + 180.0) % 360.0 - 180.0
+    return np.any(np.abs(diff) < half, axis=-2)
+
+
+def gate_edges(t_prev: float, angles_prev: np.ndarray, times: np.ndarray, angles: np.ndarray,
+               cfg: MechanismConfig) -> list[tuple[float, int, bool, int]]:
+    """True edges (t, gate, blocked, magnet) along a sampled path; ``angles`` is (n, n_magnets)."""
+    g = cfg.geometry
+    gates = np.array([gate_deg(k, g.n_coils) for k in range(g.n_coils)])
+    half = 0.5 * g.magnet_arc_deg
+    t_all = np.concatenate([[t_prev], times])
+    a_all = np.vstack([angles_prev[None, :], angles])
+    # margin of each magnet to each gate's beam: negative = the magnet covers the beam
+    margin = np.abs((a_all[:, :, None] - gates + 180.0) % 360.0 - 180.0) - half
+    blocked = np.any(margin < 0, axis=1)
+    out: list[tuple[float, int, bool, int]] = []
+    rows, cols = np.nonzero(blocked[1:] != blocked[:-1])
+    for k, gate in zip(rows.tolist(), cols.tolist(), strict=True):
+        m0, m1 = margin[k, :, gate], margin[k + 1, :, gate]
+        crossed = np.nonzero(np.sign(m0) != np.sign(m1))[0]
+        j = int(crossed[0]) if len(crossed) else int(np.argmin(np.abs(m1)))
+        w = m0[j] / (m0[j] - m1[j]) if m0[j] != m1[j] else 1.0
+        t_edge = float(t_all[k] + w * (t_all[k + 1] - t_all[k]))
+        out.append((t_edge, int(gate), bool(blocked[k + 1, gate]), j))
+    out.sort()
+    return out
+
+
+class TiltPendulum:
+    """Roll and pitch of the hanging prototype, integrated on the plant's sub-steps."""
+
+    def __init__(self, cfg: MechanismConfig) -> None:
+        s = cfg.sensors
+        self.l_m = s.pivot_to_cog_m
+        self.g = cfg.mechanics.gravity_m_s2
+        self.omega0 = math.sqrt(self.g / self.l_m)
+        self.zeta = s.tilt_damping_ratio
+        self.theta = np.zeros(2)  # roll, pitch (rad)
+        self.omega = np.zeros(2)
+
+    def advance(self, offsets_m: np.ndarray, dt_s: float) -> None:
+        """Integrate over rows of (roll offset = y_c, pitch offset = x_c), each held for dt_s."""
+        k = self.g / self.l_m
+        c = 2.0 * self.zeta * self.omega0
+        for off in offsets_m:
+            acc = -k * (np.sin(self.theta) - (off / self.l_m) * np.cos(self.theta)) - c * self.omega
+            self.omega = self.omega + dt_s * acc
+            self.theta = self.theta + dt_s * self.omega
+
+    def equilibrium_deg(self, offsets_m: np.ndarray) -> np.ndarray:
+        return np.degrees(np.arctan2(offsets_m, self.l_m))
