@@ -124,7 +124,13 @@ class CoSimulation:
         self._imu_period_cycles = max(1, board.cycles(self.config.imu_period_s))
         self._last_imu: tuple[int, ...] | None = None
         if plant is not None:
-            self._apply_gates(list(plant.gate_blocked), board.cycle)
+            blocked = list(plant.gate_blocked)
+            if len(blocked) != pinmap.gate_count:
+                raise ConfigError(
+                    f"the plant has {len(blocked)} gates but the pin map {pinmap.source or ''} wires "
+                    f"{pinmap.gate_count}"
+                )
+            self._apply_gates(blocked, board.cycle)
 
     # ------------------------------------------------------------ inputs
 
