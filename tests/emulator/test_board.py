@@ -9,7 +9,6 @@ from pathlib import Path
 
 import pytest
 import serial
-
 from emass.protocol.errors import ConfigError
 from emass.sim_backend.emu.board import (
     EmulatedBoard,

@@ -14,7 +14,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-
 from emass.protocol.errors import ConfigError
 from emass.sim_backend.emu.board import EmulatedBoard
 from emass.sim_backend.emu.cosim import CoSimConfig, CoSimulation
@@ -57,7 +56,8 @@ class ScriptedPlant:
 def _cosim(elf: Path, pinmap: Path, plant: ScriptedPlant) -> CoSimulation:
     board = EmulatedBoard(elf)
     try:
-        return CoSimulation(board, PinMap.load(pinmap), plant, CoSimConfig(step_s=100e-6, coil_on_current_a=10.0))
+        config = CoSimConfig(step_s=100e-6, coil_on_current_a=10.0)
+        return CoSimulation(board, PinMap.load(pinmap), plant, config)
     except Exception:
         board.close()
         raise

@@ -6,7 +6,6 @@ import json
 from pathlib import Path
 
 import pytest
-
 from emass.protocol.errors import ConfigError
 from emass.sim_backend.emu.pinmap import AvrPin, PinMap, arduino_mega_pins, parse_pin
 

@@ -1,4 +1,4 @@
-"""The emu:// transport on the AVR test program (physics off): lockstep virtual clock, wall clock, URL errors."""
+"""The emu:// transport on the AVR test program (physics off): lockstep and wall clocks, URL errors."""
 
 from __future__ import annotations
 
@@ -6,7 +6,6 @@ import time
 from pathlib import Path
 
 import pytest
-
 from emass.protocol.clock import WALL_CLOCK, VirtualClock
 from emass.protocol.errors import ConfigError, TransportClosed
 from emass.sim_backend.emu.transport import EmuTransport, parse_emu_url
