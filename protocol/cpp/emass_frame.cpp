@@ -138,18 +138,28 @@ void FrameDecoder::reset() {
   len_ = 0;
   code_left_ = 0;
   flags_ &= kFlagToDevice;
-  memset(&rejection_, 0, sizeof rejection_);
+  reason_ = kRejectNone;
   memset(&stats_, 0, sizeof stats_);
 }
 
 void FrameDecoder::drop(uint8_t reason, uint16_t* counter) {
   ++*counter;
-  rejection_.reason = reason;
-  len_ = 0;
+  reason_ = reason;
+  len_ = 0;  // payload_len() is 0 after a drop; buf_ still holds the header for last_rejection()
+}
+
+Rejection FrameDecoder::last_rejection() const {
+  Rejection r;
+  r.reason = reason_;
+  // type and seq are only trustworthy once the CRC matched; buf_ keeps the header until the next frame starts.
+  const bool header_valid = reason_ == kRejectBadVersion || reason_ == kRejectUnknownType || reason_ == kRejectBadLength;
+  r.type = header_valid ? buf_[1] : 0;
+  r.seq = header_valid ? get_u16(buf_ + 2) : 0;
+  return r;
 }
 
 bool FrameDecoder::push(uint8_t byte) {
-  rejection_.reason = kRejectNone;
+  reason_ = kRejectNone;
   if (byte != 0) {
     if (flags_ & kFlagSkipping) {  // inside an oversize frame: count, do not buffer
       ++stats_.bytes_discarded;
@@ -196,8 +206,6 @@ bool FrameDecoder::push(uint8_t byte) {
 
 bool FrameDecoder::finish_frame() {
   const uint8_t encoded = enc_count_;
-  rejection_.type = 0;
-  rejection_.seq = 0;
   if (code_left_ != 0) {
     drop(kRejectBadCobs, &stats_.bad_cobs);  // the last code byte points past the delimiter
   } else if (len_ < kMinFrame) {
@@ -207,8 +215,6 @@ bool FrameDecoder::finish_frame() {
   } else {
     const uint8_t plen = static_cast<uint8_t>(len_ - kMinFrame);
     const uint8_t type = buf_[1];
-    rejection_.type = type;
-    rejection_.seq = get_u16(buf_ + 2);
     if (buf_[0] != kProtocolVersion) {
       drop(kRejectBadVersion, &stats_.bad_version);
     } else if (!is_known_type(direction(), type)) {

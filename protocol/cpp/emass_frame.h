@@ -140,8 +140,9 @@ class FrameDecoder {
   uint8_t payload_len() const { return len_ >= kMinFrame ? static_cast<uint8_t>(len_ - kMinFrame) : 0; }
 
   const DecoderStats& stats() const { return stats_; }
-  // The outcome of the last push(): reason kRejectNone unless that push dropped a frame.
-  const Rejection& last_rejection() const { return rejection_; }
+  // The outcome of the last push(): reason kRejectNone unless that push dropped a frame. Built on demand
+  // from the frame header still in the buffer (saves 3 bytes of RAM per decoder).
+  Rejection last_rejection() const;
   Direction direction() const { return (flags_ & kFlagToDevice) ? kToDevice : kToHost; }
 
   // Forgets a partial frame (not counted) and zeroes the stats.
@@ -158,7 +159,7 @@ class FrameDecoder {
   uint8_t len_;             // decoded bytes in buf_
   uint8_t code_left_;       // data bytes still to come in the current COBS block (0: next byte is a code)
   uint8_t flags_;
-  Rejection rejection_;
+  uint8_t reason_;          // RejectReason of the last push()
   DecoderStats stats_;
 };
 

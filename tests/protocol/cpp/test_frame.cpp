@@ -351,9 +351,9 @@ TEST(Decoder, GarbageNeverCrashesAndEveryChunkIsAccountedFor) {
 }
 
 TEST(Decoder, StateIsSmall) {
-  // 102-byte frame buffer + 5 bytes of state + rejection (4) + stats (20); host alignment may add a byte.
+  // 102-byte frame buffer + 5 bytes of state + stats (20); host alignment adds padding before the stats.
   std::printf("sizeof(FrameDecoder) = %zu bytes on this host\n", sizeof(FrameDecoder));
-  EXPECT_LE(sizeof(FrameDecoder), 132u);
+  EXPECT_LE(sizeof(FrameDecoder), 128u);
 }
 
 TEST(Decoder, ResetForgetsPartialFrameAndStats) {
