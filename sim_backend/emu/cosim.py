@@ -74,11 +74,11 @@ class CoilEvent:
 
 
 def _edge_fields(edge: Any) -> tuple[float, int, bool]:
-    """(time_s, gate, blocked) of a plant GateEdge."""
+    """(reported time t_s, gate, blocked) of a plant GateEdge (emass.sim_backend.physics.sensors)."""
     try:
-        return float(edge.time_s), int(edge.gate), bool(edge.blocked)
+        return float(edge.t_s), int(edge.gate), bool(edge.blocked)
     except AttributeError as exc:
-        raise ConfigError(f"plant gate edge {edge!r} lacks time_s/gate/blocked (Plant API)") from exc
+        raise ConfigError(f"plant gate edge {edge!r} lacks t_s/gate/blocked (Plant API)") from exc
 
 
 @dataclass(slots=True)

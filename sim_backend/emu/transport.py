@@ -23,13 +23,14 @@ from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
 from emass.protocol.clock import WALL_CLOCK, Clock, VirtualClock
-from emass.protocol.errors import ConfigError, TransportClosed, TransportError
+from emass.protocol.errors import ConfigError, TransportError
+from emass.protocol.transport import BaseTransport
 
 from .board import REPO_ROOT, EmulatedBoard
 from .cosim import CoSimConfig, CoSimulation
 from .pinmap import PinMap
 
-__all__ = ["EmuTransport", "open_emu_transport", "parse_emu_url", "DEFAULT_ELF"]
+__all__ = ["EmuTransport", "open_emu", "open_emu_transport", "parse_emu_url", "DEFAULT_ELF"]
 
 DEFAULT_ELF = REPO_ROOT / "firmware_arduino" / "build" / "emass_fw.elf"
 _OPTIONS = {"elf", "clock", "seed", "imu", "physics", "pinmap", "config", "step_us", "uart"}
@@ -88,12 +89,12 @@ def _make_plant(config_path: str | None, seed: int) -> Any:
     return Plant(load_config(config_path), seed=seed)
 
 
-class EmuTransport:
+class EmuTransport(BaseTransport):
     """A byte link to the firmware in the emulator (see the module docstring for the URL)."""
 
     def __init__(self, url: str, **options: Any) -> None:
         opts = parse_emu_url(url, **options)
-        self.url = url
+        super().__init__(url)
         self._uart = opts["uart"]
         pinmap = PinMap.load(opts["pinmap"])
         plant = _make_plant(opts["config"], opts["seed"]) if opts["physics"] else None
@@ -152,35 +153,35 @@ class EmuTransport:
 
     # ------------------------------------------------------------ Transport API
 
-    def _check(self) -> None:
-        if self._closed:
-            raise TransportClosed(f"{self.url}: transport is closed")
+    def _check(self, what: str = "I/O") -> None:
+        self._check_open(what)
         err = getattr(self, "_error", None)
         if err is not None:
             raise TransportError(f"{self.url}: emulator failed: {err}") from err
 
-    def read(self, max_bytes: int = 4096, timeout: float = 0.1) -> bytes:
-        """Up to ``max_bytes`` the firmware sent; waits up to ``timeout`` s on this transport's clock."""
-        self._check()
+    def read(self, max_bytes: int = 4096, timeout: float | None = 0.1) -> bytes:
+        """Up to ``max_bytes`` the firmware sent; waits up to ``timeout`` s on this transport's clock
+        (``None``: until something arrives)."""
+        self._check("read")
         with self._lock:
             data = self.cosim.take_uart(self._uart, max_bytes)
-            if data or timeout <= 0:
+            if data or (timeout is not None and timeout <= 0):
                 return data
         if self._virtual is not None:
-            deadline = self._virtual.monotonic() + timeout
+            deadline = self._virtual.monotonic() + (timeout if timeout is not None else float("inf"))
             while not data and self._virtual.monotonic() < deadline:
-                self._virtual.advance(deadline - self._virtual.monotonic())
+                self._virtual.advance(min(deadline - self._virtual.monotonic(), 1.0))
                 with self._lock:
                     data = self.cosim.take_uart(self._uart, max_bytes)
             return data
         with self._lock:
             self._data.wait_for(lambda: self._closed or bool(self.cosim.uart_out.get(self._uart)), timeout)
-            self._check()
+            self._check("read")
             return self.cosim.take_uart(self._uart, max_bytes)
 
     def write(self, data: bytes) -> None:
         """Bytes to the firmware's receiver, entering it at the current AVR cycle (paced at its baud rate)."""
-        self._check()
+        self._check("write")
         with self._lock:
             self.board.send_uart(self._uart, bytes(data))
 
@@ -210,3 +211,7 @@ class EmuTransport:
 def open_emu_transport(url: str, **options: Any) -> EmuTransport:
     """Factory for ``register_scheme("emu", ...)``."""
     return EmuTransport(url, **options)
+
+
+# emass.protocol.transport discovers ``open_emu`` in this module for emu:// URLs
+open_emu = open_emu_transport

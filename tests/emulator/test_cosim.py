@@ -24,14 +24,14 @@ F = 16_000_000
 
 @dataclass
 class Edge:
-    time_s: float
+    t_s: float
     gate: int
     blocked: bool
 
 
 class ScriptedPlant:
     def __init__(self, edges: list[Edge], gates: int = 8, tilt: tuple[float, float] = (0.0, 0.0)) -> None:
-        self.edges = sorted(edges, key=lambda e: e.time_s)
+        self.edges = sorted(edges, key=lambda e: e.t_s)
         self.time_s = 0.0
         self.gate_blocked = [False] * gates
         self.currents: list[tuple[float, list[float]]] = []
@@ -42,7 +42,7 @@ class ScriptedPlant:
 
     def advance(self, dt_s: float) -> list[Edge]:
         end = self.time_s + dt_s
-        due = [e for e in self.edges if self.time_s <= e.time_s < end]
+        due = [e for e in self.edges if self.time_s <= e.t_s < end]
         for e in due:
             if e.gate < len(self.gate_blocked):
                 self.gate_blocked[e.gate] = e.blocked

@@ -98,3 +98,11 @@ def test_bad_urls_name_the_option(url: str, message: str) -> None:
 def test_missing_firmware_is_reported(tmp_path: Path, echo_pinmap: Path, emulator_built: Path) -> None:
     with pytest.raises(ConfigError, match="firmware ELF not found"):
         EmuTransport(_url(tmp_path / "none.elf", echo_pinmap))
+
+
+def test_open_transport_finds_the_emu_scheme(echo_elf: Path, echo_pinmap: Path) -> None:
+    from emass.protocol.transport import open_transport
+
+    with open_transport(_url(echo_elf, echo_pinmap)) as link:
+        assert isinstance(link, EmuTransport)
+        assert link.read(timeout=1.0).startswith(b"B")
