@@ -219,6 +219,78 @@ int emass_probe(void (*put)(char)) {
 #include <avr/io.h>
 #include <avr/sleep.h>
 
+// Cycle costs on the target (Timer1 at F_CPU, no prescaler; simavr is cycle-accurate here). Printed as
+// "info" lines, which the host/AVR diff leaves out. Each measured piece is < 65536 cycles.
+static uint16_t cycles_now() { return TCNT1; }
+
+static void put_info(const char* name, uint32_t value) {
+  put_str("info ");
+  put_str(name);
+  g_put(' ');
+  put_hex32(value);
+  nl();
+}
+
+static void avr_timing() {
+  TCCR1A = 0;
+  TCCR1B = 1 << CS10;
+  // A realistic device->host stream as the host would see it: alternating GATE_EVENT and TILT_SAMPLE,
+  // decoded here with a to_host decoder (the firmware decodes the much sparser command stream).
+  uint8_t wire[kMaxWire];
+  FrameDecoder dec(kToHost);
+  uint32_t decode_cycles = 0, decode_bytes = 0, encode_cycles = 0, frames = 0;
+  uint16_t max_push = 0;
+  for (uint16_t k = 0; k < 200; ++k) {
+    uint16_t t0 = cycles_now();
+    size_t n;
+    if (k & 1) {
+      TiltSample ts = {k, 1000UL * k, static_cast<int16_t>(k - 100), static_cast<int16_t>(-k)};
+      n = encode_message(ts, k, wire, sizeof wire);
+    } else {
+      GateEvent ge = {k, 1000UL * k, static_cast<uint8_t>(k % 32), static_cast<uint8_t>(k & 2 ? 1 : 0)};
+      n = encode_message(ge, k, wire, sizeof wire);
+    }
+    encode_cycles += static_cast<uint16_t>(cycles_now() - t0);
+    for (size_t i = 0; i < n; ++i) {
+      uint16_t a = cycles_now();
+      frames += dec.push(wire[i]);
+      uint16_t c = static_cast<uint16_t>(cycles_now() - a);
+      decode_cycles += c;
+      if (c > max_push) max_push = c;
+    }
+    decode_bytes += n;
+  }
+  put_info("stream_frames", frames);
+  put_info("stream_bytes", decode_bytes);
+  put_info("stream_decode_cycles", decode_cycles);
+  put_info("stream_encode_cycles", encode_cycles);
+  put_info("stream_max_push_cycles", max_push);
+  // Worst case for one push(): the delimiter of a full 96-byte frame (COBS done, CRC over 100 bytes).
+  Text t;
+  t.set(kTextInfo, "");
+  memset(t.text, 'x', kMaxText);
+  t.text_len = kMaxText;
+  FrameDecoder host(kToHost);
+  size_t n = encode_message(t, 1, wire, sizeof wire);
+  uint16_t worst = 0;
+  uint32_t total = 0;
+  for (size_t i = 0; i < n; ++i) {
+    uint16_t a = cycles_now();
+    host.push(wire[i]);
+    uint16_t c = static_cast<uint16_t>(cycles_now() - a);
+    total += c;
+    if (c > worst) worst = c;
+  }
+  put_info("max_frame_bytes", n);
+  put_info("max_frame_decode_cycles", total);
+  put_info("max_frame_worst_push_cycles", worst);
+  uint16_t a = cycles_now();
+  volatile uint16_t crc = crc16(wire, 100);
+  (void)crc;
+  put_info("crc_100_bytes_cycles", static_cast<uint16_t>(cycles_now() - a));
+  put_info("sizeof_frame_decoder", sizeof(FrameDecoder));
+}
+
 static void uart_put(char c) {
   while (!(UCSR0A & (1 << UDRE0))) {
   }
@@ -231,6 +303,7 @@ FrameDecoder g_link_decoder(kToDevice);
 int main() {
   UCSR0B = (1 << TXEN0);
   emass_probe(uart_put);
+  avr_timing();
   g_link_decoder.push(0);
   cli();
   sleep_cpu();  // simavr exits on sleep with interrupts off
