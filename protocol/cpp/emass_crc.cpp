@@ -18,17 +18,26 @@ uint16_t crc16_update_portable(uint16_t crc, uint8_t byte) {
   return crc;
 }
 
-uint16_t crc16_update(uint16_t crc, uint8_t byte) {
+namespace {
+// Inlined into both entry points so that crc16() has no call per byte (the decoder's delimiter cost).
+inline uint16_t update(uint16_t crc, uint8_t byte) {
 #ifdef __AVR__
-  return _crc_xmodem_update(crc, byte);  // hand-written assembly in avr-libc
+  return _crc_xmodem_update(crc, byte);  // inline assembly from avr-libc
 #else
   return crc16_update_portable(crc, byte);
 #endif
 }
+}  // namespace
 
+uint16_t crc16_update(uint16_t crc, uint8_t byte) { return update(crc, byte); }
+
+#ifdef __AVR__
+// -Os keeps avr-libc's inline function out of line (a call per byte, ~10 of ~42 cycles): flatten it in.
+__attribute__((flatten))
+#endif
 uint16_t crc16(const uint8_t* data, size_t len) {
   uint16_t crc = 0;
-  for (size_t i = 0; i < len; ++i) crc = crc16_update(crc, data[i]);
+  for (size_t i = 0; i < len; ++i) crc = update(crc, data[i]);
   return crc;
 }
 
