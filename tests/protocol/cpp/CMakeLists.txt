@@ -27,3 +27,8 @@ add_test(NAME protocol_cpp_avr_vs_host
          COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/avr_probe_check.sh $<TARGET_FILE:emass_avr_probe_host>
                  ${CMAKE_CURRENT_BINARY_DIR}/avr_probe)
 set_tests_properties(protocol_cpp_avr_vs_host PROPERTIES TIMEOUT 180)
+
+# Host throughput figures (not a test): build/host/tests/protocol/cpp/emass_protocol_bench --out FILE.json
+add_executable(emass_protocol_bench bench_decoder.cpp)
+set_target_properties(emass_protocol_bench PROPERTIES CXX_STANDARD 17 CXX_STANDARD_REQUIRED ON)
+target_link_libraries(emass_protocol_bench PRIVATE emass_protocol)
