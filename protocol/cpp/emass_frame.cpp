@@ -80,11 +80,11 @@ bool payload_length_ok(Direction dir, uint8_t type, const uint8_t* payload, uint
   // The two messages whose variable part has a count in the fixed part; bytes after the counted part are
   // accepted (SPEC section 7), like trailing bytes of fixed-size messages.
   if (dir == kToHost && type == kCoilState) {
-    return len >= 10 + 2 * popcount32(get_u32(payload + 6));
+    return len >= min_len + 2 * popcount32(get_u32(payload + 6));  // energised at offset 6
   }
   if (dir == kToDevice && type == kRunScenario) {
-    const uint8_t n = static_cast<uint8_t>(payload[7] + payload[8]);
-    return payload[7] + payload[8] <= kMaxCoilsInScenario && len >= 9 + n;
+    const int n = payload[7] + payload[8];  // n1, n2
+    return n <= kMaxCoilsInScenario && len >= min_len + n;
   }
   return true;
 }
