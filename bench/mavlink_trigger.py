@@ -436,6 +436,7 @@ class MavlinkTrigger:
         self._generation = 0
         self._active_paper_motor: int | None = None
         self._transitions: deque[TargetSnapshot] = deque()
+        self._calls: deque[tuple[Callable[[], None], threading.Event]] = deque()
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)
@@ -447,6 +448,8 @@ class MavlinkTrigger:
         self._last_snapshot: TargetSnapshot | None = None
         self.trigger_log: deque[tuple[TriggerInfo, str]] = deque(maxlen=100_000)
         self.on_ack: Callable[[int, int], None] | None = None  # hook for tests/benchmarks: (command, result)
+        # (source, MAV_RESULT, explanation) of every executed (non-duplicate) trigger: the CLI prints them
+        self.on_decision: Callable[[str, int, str], None] | None = None
         target.add_transition_listener(self._on_transition)
 
     # ------------------------------------------------------------ lifecycle
@@ -489,6 +492,33 @@ class MavlinkTrigger:
         except OSError:
             pass  # pipe full (already woken) or closed (stopping)
 
+    def set_signing_key(self, key: bytes | None) -> None:
+        """Require (key) or stop requiring (None) signed messages from now on; runs on the endpoint thread."""
+        if key is not None and len(key) != 32:
+            raise ConfigError(f"a MAVLink signing key has 32 bytes, got {len(key)}")
+        done = threading.Event()
+        self._calls.append((lambda: self._apply_signing(key), done))
+        self._wake()
+        if self._thread is None or threading.current_thread() is self._thread:
+            self._run_calls()
+        if not done.wait(5.0):
+            raise MavlinkError("the MAVLink endpoint did not apply the signing key (thread not running?)")
+
+    def _apply_signing(self, key: bytes | None) -> None:
+        self.config.signing_key = key
+        if key is None:
+            self._conn.disable_signing()
+        else:
+            self._conn.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=self._allow_unsigned)
+
+    def _run_calls(self) -> None:
+        while self._calls:
+            fn, done = self._calls.popleft()
+            try:
+                fn()
+            finally:
+                done.set()
+
     # ------------------------------------------------------------ parameters
 
     @property
@@ -509,6 +539,7 @@ class MavlinkTrigger:
         if self.config.telemetry_rate_hz > 0 and now >= self._next_telemetry:
             self._send_telemetry()
             self._next_telemetry = now + 1.0 / self.config.telemetry_rate_hz
+        self._run_calls()
         while self._transitions:
             self._send_transition(self._transitions.popleft())
         wait = max(0.0, min(timeout, self._next_heartbeat - now,
@@ -627,6 +658,7 @@ class MavlinkTrigger:
             rx_monotonic_ns=rx_ns, detail=f"params {params}"))
         self._last_trigger[sender] = (key, now, result, self._generation)
         self._send_ack(msg, result, note=text)
+        self._decided(f"{kind} from {sender[0]}/{sender[1]}", result, text)
         if text and result != MAV_RESULT_ACCEPTED:
             self._send_statustext(MAV_SEVERITY_WARNING, text)
 
@@ -704,6 +736,14 @@ class MavlinkTrigger:
         result, text = self._motor_failed(trip.motor, trigger)
         self._log("tx", b"", "WATCHER_TRIP", self.config.system_id, self.config.component_id,
                   f"{trip.watcher}: motor {trip.motor} ({trip.reason}) -> {MAV_RESULT_NAMES[result]}: {text}")
+        self._decided(f"watcher {trip.watcher} ({trip.reason})", result, text)
+
+    def _decided(self, source: str, result: int, text: str) -> None:
+        if self.on_decision is not None:
+            try:
+                self.on_decision(source, result, text)
+            except Exception:  # noqa: BLE001 - a printing failure must not stop the trigger
+                pass
 
     # ------------------------------------------------------------ parameters
 
@@ -813,8 +853,12 @@ class MavlinkTrigger:
         if prev is not None and (prev.scenario, prev.state, prev.result) == (snap.scenario, snap.state,
                                                                              snap.result):
             return
-        name = ("neutral" if snap.scenario == SCENARIO_NEUTRAL
-                else f"motor {PAPER_MOTOR_NAMES.get(snap.scenario, snap.scenario)}")
+        if snap.scenario == SCENARIO_NEUTRAL:
+            name = "neutral"
+        elif snap.scenario in PAPER_MOTOR_NAMES:
+            name = f"motor {PAPER_MOTOR_NAMES[snap.scenario]}"
+        else:
+            name = f"scenario {snap.scenario}"
         state = SCENARIO_STATE_NAMES.get(snap.state, str(snap.state))
         text = f"EMASS: {name} {state}"
         if snap.result:

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import os
 import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -130,3 +133,87 @@ class Peer:
         self.conn.close()
 
 
+
+
+VENV_BIN = os.path.dirname(sys.executable)
+PEERS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "peers")
+
+
+class MavproxyPeer:
+    """A headless MAVProxy 1.8.75 process (an independent ground station) driven through its stdin.
+
+    ``--master=udpout:`` so that its first command is delivered at once (with ``udpin:`` it only learns the
+    peer's address from our heartbeats); only the ``cmdlong`` and ``signing`` modules are loaded, which
+    brings its start-up to about half a second.
+    """
+
+    def __init__(self, port: int, workdir: str) -> None:
+        exe = os.path.join(VENV_BIN, "mavproxy.py")
+        self.proc = subprocess.Popen(
+            [sys.executable, exe, f"--master=udpout:127.0.0.1:{port}", "--no-state", "--mav20",
+             "--default-modules=cmdlong,signing", "--source-system=255", "--source-component=230"],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=workdir,
+            bufsize=1)
+        self.lines: list[str] = []
+        self._lock = threading.Lock()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            with self._lock:
+                self.lines.append(line.rstrip("\n"))
+
+    def cmd(self, line: str) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(line + "\n")
+        self.proc.stdin.flush()
+
+    def wait_line(self, needle: str, start: int = 0, timeout_s: float = 10.0) -> int:
+        """Index of the first output line from ``start`` on that contains ``needle``."""
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            with self._lock:
+                for i in range(start, len(self.lines)):
+                    if needle in self.lines[i]:
+                        return i
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.02)
+        with self._lock:
+            tail = "\n".join(self.lines[-20:])
+        raise AssertionError(f"MAVProxy never printed {needle!r} within {timeout_s} s; last lines:\n{tail}")
+
+    def mark(self) -> int:
+        with self._lock:
+            return len(self.lines)
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                self.cmd("exit")
+            except OSError:
+                pass
+            try:
+                self.proc.wait(timeout=3)
+            except subprocess.TimeoutExpired:
+                self.proc.terminate()
+                try:
+                    self.proc.wait(timeout=3)
+                except subprocess.TimeoutExpired:
+                    self.proc.kill()
+                    self.proc.wait()
+
+
+def mavsdk_inject(port: int, motor: int, failure_type: str = "OFF",
+                  timeout_s: float = 20.0) -> dict[str, str]:
+    """Run the MAVSDK-Python peer (tests/mavlink/peers/mavsdk_inject.py) once; its JSON verdict."""
+    proc = subprocess.run([sys.executable, os.path.join(PEERS_DIR, "mavsdk_inject.py"), "--port", str(port),
+                           "--motor", str(motor), "--type", failure_type, "--timeout", "10"],
+                          capture_output=True, text=True, timeout=timeout_s)
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    if proc.returncode != 0 or not lines:
+        raise AssertionError(f"MAVSDK peer failed (rc {proc.returncode}):\n{proc.stdout}\n"
+                             f"{proc.stderr[-2000:]}")
+    return json.loads(lines[-1])

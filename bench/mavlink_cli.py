@@ -1,0 +1,190 @@
+"""``emass mavlink``: join a MAVLink network and run the E-MASS scenario of whichever motor fails."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+import time
+from typing import Any
+
+from emass.bench.mavlink_trigger import (
+    MAV_AUTOPILOT_GENERIC,
+    MAV_AUTOPILOT_INVALID,
+    MAV_COMP_ID_ONBOARD_COMPUTER,
+    MAV_RESULT_NAMES,
+    MOTOR_MAP_PRESETS,
+    MavlinkTrigger,
+    MotorMap,
+    TriggerConfig,
+    parse_signing_key,
+)
+from emass.bench.mavlink_watchers import WATCHER_NAMES, WatcherConfig
+from emass.protocol.errors import EmassError
+
+MAV_AUTOPILOT_PX4 = 12
+_AUTOPILOT_CHOICES = {"invalid": MAV_AUTOPILOT_INVALID, "generic": MAV_AUTOPILOT_GENERIC,
+                      "px4": MAV_AUTOPILOT_PX4}
+
+_EPILOG = """\
+examples:
+  emass mavlink --mav udpin:0.0.0.0:14550 --port /dev/ttyUSB0 --enable-injection
+  emass mavlink --mav udpout:127.0.0.1:14540 --port 'sim://?clock=wall' --compid 1 --autopilot generic
+  mavproxy.py --master=udpout:127.0.0.1:14550 --cmd="long INJECT_FAILURE 101 1 1"   # motor 1 off
+
+MAV_CMD_INJECT_FAILURE (420), FAILURE_UNIT_SYSTEM_MOTOR (101): FAILURE_TYPE_OFF (1) of autopilot motor N
+starts the scenario of paper motor MAP[N]; FAILURE_TYPE_OK (0) returns the magnets to neutral. Injection
+needs SYS_FAILURE_EN=1 (--enable-injection, or PARAM_SET from a ground station). Default motor map
+(PX4 and ArduPilot quad-X): 1=I,2=III,3=IV,4=II (see emass.bench.mavlink_trigger.MotorMap).
+"""
+
+
+def _cli_error(message: str) -> Exception:
+    from emass.bench.cli import CliError
+
+    return CliError(message)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "mavlink", help="MAVLink fault trigger: a motor failure on the vehicle's network starts its scenario",
+        description="Join a MAVLink network as a companion component (HEARTBEAT as MAV_TYPE_ONBOARD_"
+        "CONTROLLER) and react to MAV_CMD_INJECT_FAILURE and, optionally, to real ESC faults by running the "
+        "E-MASS scenario of the failed motor on the coil driver. Every MAVLink message received, sent or "
+        "rejected goes into the session's run log.",
+        epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--mav", required=True, metavar="URL",
+                   help="pymavlink connection string: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
+                   "tcpin:HOST:PORT or a serial device (/dev/ttyACM0,57600)")
+    p.add_argument("--port", required=True, metavar="URL",
+                   help="coil-driver link: serial device, /dev/rfcomm0, socket://HOST:PORT, sim://")
+    p.add_argument("--sysid", type=int, default=1, help="our MAVLink system id (the vehicle's; default 1)")
+    p.add_argument("--compid", type=int, default=MAV_COMP_ID_ONBOARD_COMPUTER,
+                   help="our MAVLink component id (default 191, MAV_COMP_ID_ONBOARD_COMPUTER)")
+    p.add_argument("--autopilot", choices=sorted(_AUTOPILOT_CHOICES), default="invalid",
+                   help="HEARTBEAT autopilot field: 'invalid' for a companion (default); 'generic' or 'px4' "
+                   "with --compid 1 to pose as the autopilot of a bench without one (MAVSDK talks only to "
+                   "autopilots)")
+    p.add_argument("--enable-injection", action="store_true",
+                   help="start with SYS_FAILURE_EN=1 (default 0: every INJECT_FAILURE is DENIED until a "
+                   "peer sets the parameter)")
+    p.add_argument("--motor-map", default="quad-x", metavar="MAP",
+                   help=f"autopilot motor -> paper motor: a preset ({', '.join(sorted(MOTOR_MAP_PRESETS))}) "
+                   "or pairs like 1=I,2=III,3=IV,4=II (default quad-x)")
+    p.add_argument("--signing-key", metavar="KEY",
+                   help="require MAVLink 2 signing: 64 hex digits, or a passphrase (key = sha256, as "
+                   "MAVProxy's `signing key`, which uses only the first word). Unsigned or wrongly signed "
+                   "messages are rejected and logged")
+    p.add_argument("--signing-key-file", metavar="FILE", help="read --signing-key from a file")
+    p.add_argument("--watch", default="", metavar="LIST",
+                   help=f"real-fault watchers to enable (default none): {','.join(WATCHER_NAMES)} or all")
+    p.add_argument("--rpm-collapse-fraction", type=float, default=0.25,
+                   help="rpm watchers: a motor below this fraction of the others' median trips (0.25)")
+    p.add_argument("--rpm-min", type=float, default=1000.0,
+                   help="rpm watchers: the others must spin at least this fast (rpm, 1000)")
+    p.add_argument("--rpm-hold-s", type=float, default=0.2, help="rpm watchers: for this long (s, 0.2)")
+    p.add_argument("--telemetry-rate", type=float, default=4.0, metavar="HZ",
+                   help="NAMED_VALUE_FLOAT/INT rate (CoG, magnet angles, scenario state; 0 = off; 4)")
+    p.add_argument("--no-pre-arm", action="store_true",
+                   help="do not arm the coil driver at start (the first trigger then waits for ARM, "
+                   "adding up to a device heartbeat period of latency)")
+    p.add_argument("--duration", type=float, default=0.0, metavar="S",
+                   help="exit after S seconds (default 0: until Ctrl-C / SIGTERM)")
+    p.add_argument("--data-dir", metavar="DIR", help="runs, logs and catalogue directory")
+    p.add_argument("--note", help="operator note for the session's runs")
+    p.add_argument("--json", action="store_true", help="print decisions and the summary as JSON lines")
+    p.set_defaults(func=_run)
+
+
+def build_trigger_config(args: argparse.Namespace) -> TriggerConfig:
+    """TriggerConfig from the parsed options (raises ConfigError with the option named)."""
+    key = None
+    if args.signing_key_file:
+        try:
+            with open(args.signing_key_file, encoding="utf-8") as fh:
+                key = parse_signing_key(fh.read().strip())
+        except OSError as exc:
+            raise _cli_error(f"--signing-key-file {args.signing_key_file}: {exc.strerror}") from exc
+    elif args.signing_key:
+        key = parse_signing_key(args.signing_key)
+    watchers = WatcherConfig.parse(args.watch, rpm_collapse_fraction=args.rpm_collapse_fraction,
+                                   rpm_min_spinning=args.rpm_min, rpm_hold_s=args.rpm_hold_s)
+    return TriggerConfig(mav_url=args.mav, system_id=args.sysid, component_id=args.compid,
+                         heartbeat_autopilot=_AUTOPILOT_CHOICES[args.autopilot],
+                         failure_enabled=args.enable_injection, motor_map=MotorMap.parse(args.motor_map),
+                         signing_key=key, watchers=watchers, telemetry_rate_hz=args.telemetry_rate)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from emass.bench.mavlink_session import SessionFaultTarget
+    from emass.bench.session import Session, SessionConfig
+
+    try:
+        config = build_trigger_config(args)
+    except EmassError as exc:
+        raise _cli_error(str(exc)) from exc
+
+    def say(obj: dict[str, Any]) -> None:
+        if args.json:
+            print(json.dumps(obj), flush=True)
+        else:
+            print(f"{time.strftime('%H:%M:%S')} {obj.get('text', '')}", flush=True)
+
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        session_cfg = SessionConfig(port=args.port, data_dir=args.data_dir, operator_note=args.note,
+                                    install_signal_handlers=False)
+        with Session(session_cfg) as session:
+            if not args.no_pre_arm:
+                session.arm()  # a trigger must not wait for ARM (up to one 200 ms device heartbeat)
+            target = SessionFaultTarget(session)
+            try:
+                endpoint = MavlinkTrigger(config, target)
+            except EmassError as exc:
+                raise _cli_error(f"--mav {args.mav}: {exc}") from exc
+            endpoint.on_decision = lambda source, result, text: say(
+                {"event": "decision", "source": source, "result": MAV_RESULT_NAMES.get(result, result),
+                 "text": f"{source}: {MAV_RESULT_NAMES.get(result, result)} ({text})"})
+            say({"event": "ready", "mav": args.mav, "port": args.port, "sysid": config.system_id,
+                 "compid": config.component_id, "motor_map": config.motor_map.describe(),
+                 "injection_enabled": config.failure_enabled, "signing": config.signing_key is not None,
+                 "watchers": sorted(config.watchers.enabled),
+                 "text": f"listening on {args.mav} as {config.system_id}/{config.component_id}, coil driver "
+                 f"{args.port}, motor map {config.motor_map.describe()}, SYS_FAILURE_EN="
+                 f"{int(config.failure_enabled)}"})
+            endpoint.start()
+            try:
+                deadline = time.monotonic() + args.duration if args.duration > 0 else None
+                while not stop.is_set():
+                    if deadline is not None and time.monotonic() >= deadline:
+                        break
+                    stop.wait(0.1)
+            finally:
+                endpoint.stop()
+                s = endpoint.stats
+                say({"event": "summary", "received": s.received, "sent": s.sent, "commands": s.commands,
+                     "duplicates": s.duplicates, "rejected_signature": s.rejected_signature,
+                     "acks": s.acks, "scenarios_started": s.scenarios_started, "runs": target.run_ids,
+                     "log": str(session.log_path) if session.log_path else None,
+                     "text": f"{s.commands} INJECT_FAILURE ({s.duplicates} duplicates), "
+                     f"{s.rejected_signature} rejected by signing, {s.scenarios_started} scenarios started, "
+                     f"acks {s.acks}; log {session.log_path}"})
+    except EmassError as exc:
+        raise _cli_error(str(exc)) from exc
+    finally:
+        for s, handler in old.items():
+            signal.signal(s, handler)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover - `emass mavlink` is the entry point
+    from emass.bench.cli import main
+
+    sys.exit(main(["mavlink", *sys.argv[1:]]))

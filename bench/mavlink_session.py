@@ -1,0 +1,95 @@
+"""The bench session as the MAVLink trigger's :class:`~emass.bench.mavlink_trigger.FaultTarget`.
+
+Maps the trigger's requests onto :class:`emass.bench.session.Session` (``start_scenario`` / ``neutral``),
+its snapshot onto the session's ``scenario_state()``, and puts every MAVLink frame into the session's run log
+(``log_external`` channel :data:`MAVLINK_LOG_CHANNEL`, the raw frame as on the wire) with the trigger's
+decisions as log events (``mavlink_rejected``, ``mavlink_ack``, ``mavlink_watcher``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from emass.bench.errors import (
+    CommandRejected,
+    DeviceFault,
+    DeviceTimeout,
+    EmassError,
+    LinkLost,
+    ScenarioBusy,
+    SessionError,
+)
+from emass.bench.mavlink_trigger import (
+    FaultTargetBusy,
+    FaultTargetError,
+    MavlinkRecord,
+    TargetSnapshot,
+    TriggerInfo,
+)
+from emass.protocol.messages import ScenarioResult, ScenarioState
+
+MAVLINK_LOG_CHANNEL = 1  # Session.log_external: channel 1 = MAVLink
+
+
+def _trigger_dict(trigger: TriggerInfo) -> dict[str, Any]:
+    return {"source": trigger.source, "sender_system": trigger.sender_system,
+            "sender_component": trigger.sender_component, "autopilot_motor": trigger.autopilot_motor,
+            "rx_monotonic_ns": trigger.rx_monotonic_ns, "detail": trigger.detail}
+
+
+class SessionFaultTarget:
+    """Adapter: trigger requests -> session runs; session status -> trigger snapshot; MAVLink -> run log."""
+
+    def __init__(self, session: Any) -> None:
+        self.session = session
+        self.run_ids: list[str] = []
+
+    def start_scenario(self, paper_motor: int, trigger: TriggerInfo) -> None:
+        self.run_ids.append(self._call(lambda: self.session.start_scenario(
+            paper_motor, trigger=_trigger_dict(trigger),
+            note=f"MAVLink {trigger.source}: autopilot motor {trigger.autopilot_motor} failed")))
+
+    def return_to_neutral(self, trigger: TriggerInfo) -> None:
+        self.run_ids.append(self._call(lambda: self.session.neutral(
+            trigger=_trigger_dict(trigger), note=f"MAVLink {trigger.source}: failure cleared")))
+
+    @staticmethod
+    def _call(fn: Callable[[], str]) -> str:
+        try:
+            return fn()
+        except (ScenarioBusy, LinkLost) as exc:
+            raise FaultTargetBusy(str(exc)) from exc
+        except DeviceFault as exc:
+            raise FaultTargetError(f"device fault: {exc}") from exc
+        except (CommandRejected, DeviceTimeout, SessionError) as exc:
+            raise FaultTargetError(str(exc)) from exc
+        except EmassError as exc:
+            raise FaultTargetError(str(exc)) from exc
+
+    def snapshot(self) -> TargetSnapshot:
+        snap = self.session.scenario_state()
+        state = ScenarioState[snap.state] if snap.state in ScenarioState.__members__ else ScenarioState.IDLE
+        result = (ScenarioResult[snap.result] if snap.result in ScenarioResult.__members__
+                  else ScenarioResult.NONE)
+        angles = snap.angles_deg or (float("nan"), float("nan"))
+        cog = snap.cog_m or (float("nan"), float("nan"))
+        return TargetSnapshot(connected=snap.link == "up", scenario=int(snap.scenario or 0), state=int(state),
+                              result=int(result), angle1_deg=float(angles[0]), angle2_deg=float(angles[1]),
+                              cog_x_m=float(cog[0]), cog_y_m=float(cog[1]))
+
+    def add_transition_listener(self, callback: Callable[[TargetSnapshot], None]) -> None:
+        # the session calls status callbacks on its I/O thread: the trigger's callback only queues
+        self.session.add_status_callback(lambda _snap: callback(self.snapshot()))
+
+    def log_mavlink(self, record: MavlinkRecord) -> None:
+        if record.raw:
+            direction = "tx" if record.direction == "tx" else "rx"
+            self.session.log_external(MAVLINK_LOG_CHANNEL, direction, record.raw)
+        if record.direction == "rejected":
+            self.session.log_event("mavlink_rejected", msg_type=record.msg_type, src_system=record.src_system,
+                                   src_component=record.src_component, reason=record.note)
+        elif record.msg_type == "COMMAND_ACK":
+            self.session.log_event("mavlink_ack", decision=record.note)
+        elif record.msg_type == "WATCHER_TRIP":
+            self.session.log_event("mavlink_watcher", decision=record.note)
