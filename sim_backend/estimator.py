@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Protocol
 
 COIL_COUNT = 32
 RADIUS_M = 0.2
@@ -63,6 +64,8 @@ class EstimatorConfig:
     # rest between two gates is held there by the coil it was driven to (eqs. 12-13 keep that coil on).
     rest_speed_deg_s: float = 2.0
     rest_relax_s: float = 0.2
+    # integration step of the model-based prediction
+    model_step_s: float = 0.0005
 
     @property
     def pitch_deg(self) -> float:
@@ -126,17 +129,28 @@ class GateEstimator:
     """Two-magnet estimator fed with debounced gate edges (see the module docstring)."""
 
     def __init__(self, initial_deg: tuple[float, float], config: EstimatorConfig | None = None,
-                 time_s: float = 0.0) -> None:
+                 time_s: float = 0.0, model: MotionModel | None = None) -> None:
         self.config = config or EstimatorConfig()
+        self.model = model
+        """With a model, the estimate is predicted between edges from the device's own coil currents
+        (:meth:`set_coil_currents`); without, it is dead-reckoned with a decaying speed."""
         self.stats = EstimatorStats()
         self.magnets: list[MagnetEstimate] = []
+        self._t = time_s
+        self._currents: list[float] = [0.0] * self.config.coil_count
         self.reset(initial_deg, time_s)
+
+    def set_coil_currents(self, currents_a: list[float], time_s: float) -> None:
+        """The currents the device commands from ``time_s`` on (used by the model's prediction)."""
+        self.predict(time_s)
+        self._currents = list(currents_a)
 
     # ------------------------------------------------------------------ state
 
     def reset(self, angles_deg: tuple[float, float], time_s: float) -> None:
         """Set both estimates (park positions at start, or SET_ESTIMATE): valid, at rest, not lost."""
         self.magnets = [MagnetEstimate(angle_deg=wrap_deg(a), last_update_s=time_s) for a in angles_deg]
+        self._t = time_s
 
     def angles_deg(self) -> tuple[float, float]:
         return (self.magnets[0].angle_deg, self.magnets[1].angle_deg)
@@ -157,7 +171,10 @@ class GateEstimator:
     # ------------------------------------------------------------------ time
 
     def predict(self, time_s: float) -> None:
-        """Dead-reckon both magnets up to ``time_s`` (call before using the estimate)."""
+        """Predict both magnets up to ``time_s`` (call before using the estimate)."""
+        if self.model is not None:
+            self._predict_model(time_s)
+            return
         cfg = self.config
         for m in self.magnets:
             dt = time_s - m.last_update_s
@@ -188,6 +205,48 @@ class GateEstimator:
                 if abs(m.velocity_deg_s) < cfg.rest_speed_deg_s:
                     off *= math.exp(-dt / cfg.rest_relax_s)
                 m.angle_deg = wrap_deg(centre + off)
+
+    def _predict_model(self, time_s: float) -> None:
+        """Integrate eq. 3 with the model's forces (semi-implicit Euler, Coulomb friction that can stop a
+        magnet but never push it), then keep each magnet where the gates say it can be."""
+        assert self.model is not None
+        cfg = self.config
+        step = cfg.model_step_s
+        while self._t < time_s - 1e-12:
+            h = min(step, time_s - self._t)
+            self._t += h
+            acc, lim = self.model.accelerations(self.angles_deg(), self.velocities_deg_s(), self._currents)
+            for j, m in enumerate(self.magnets):
+                m.last_update_s = self._t
+                if m.lost or not m.valid:
+                    continue
+                v, a, mu = m.velocity_deg_s, acc[j], lim[j]
+                if v == 0.0 and abs(a) <= mu:
+                    continue  # static friction holds it
+                direction = math.copysign(1.0, v if v != 0.0 else a)
+                v_new = v + (a - direction * mu) * h
+                if v != 0.0 and v_new * v < 0.0 and abs(a) <= mu:
+                    v_new = 0.0  # friction stopped it; it cannot reverse it
+                m.velocity_deg_s = v_new
+                self._constrain(m, m.angle_deg + v_new * h)
+
+    def _constrain(self, m: MagnetEstimate, angle: float) -> None:
+        """Place ``m`` at ``angle``, limited to where the gate states allow it to be."""
+        cfg = self.config
+        if m.in_gate is not None:
+            g = cfg.gate_deg(m.in_gate)
+            lim = cfg.half_body_deg
+        else:
+            g = cfg.slot_of(m.angle_deg) * cfg.pitch_deg
+            lim = cfg.pitch_deg / 2.0 - cfg.half_body_deg
+        off = signed_diff_deg(angle, g)
+        if abs(off) > lim:
+            off = math.copysign(lim, off)
+            # between two gates: it would have blocked a gate by now and none did, so it stopped short of
+            # it. (Inside a beam the limits are where the beam clears, which a debounce may hide a while.)
+            if m.in_gate is None and m.velocity_deg_s * off > 0:
+                m.velocity_deg_s = 0.0
+        m.angle_deg = wrap_deg(g + off)
 
     # ------------------------------------------------------------------ edges
 
@@ -245,13 +304,18 @@ class GateEstimator:
             dt = time_s - m.last_block_time_s
             if dt > 0:
                 speed = cfg.pitch_deg / dt
+        if self.model is not None and m.velocity_deg_s * direction > 0:
+            # the model's speed is current; the transit time is an average over the last pitch
+            speed = abs(m.velocity_deg_s)
         m.in_gate = gate % cfg.coil_count
         m.ambiguous_clear = False
         m.entry_dir = direction
         m.entry_time_s = time_s
         m.entry_speed_deg_s = speed
         m.velocity_deg_s = direction * speed
-        m.angle_deg = wrap_deg(g_deg - direction * cfg.half_body_deg)
+        # the leading face reached the beam at time_s; we are a debounce later
+        late = max(0.0, self._t - time_s) if self.model is not None else 0.0
+        m.angle_deg = wrap_deg(g_deg - direction * cfg.half_body_deg + direction * speed * late)
         m.last_block_gate = m.in_gate
         m.last_block_time_s = time_s
         m.last_update_s = time_s
@@ -274,22 +338,43 @@ class GateEstimator:
         # travels one body length L in T with L <= v*T <= 2L (v = entry speed), while a reversal that went
         # d deep takes v*T = 4d; v*T < L is therefore a reversal and v*T > 2L too; in between we take the
         # pass and keep the decision marked ambiguous so the next edge may correct it.
-        vt = m.entry_speed_deg_s * blocked_s
-        braking = drive_sign != 0 and drive_sign == -m.entry_dir
-        passed = (not braking) or (body_deg <= vt <= 2.0 * body_deg)
-        m.ambiguous_clear = braking and passed
+        late = 0.0
+        if self.model is not None:
+            # the model followed the magnet through the beam: which side is it on now?
+            passed = signed_diff_deg(m.angle_deg, g_deg) * m.entry_dir > 0
+            m.ambiguous_clear = False
+            late = max(0.0, self._t - time_s)
+        else:
+            vt = m.entry_speed_deg_s * blocked_s
+            braking = drive_sign != 0 and drive_sign == -m.entry_dir
+            passed = (not braking) or (body_deg <= vt <= 2.0 * body_deg)
+            m.ambiguous_clear = braking and passed
         direction = m.entry_dir if passed else -m.entry_dir
-        if passed:
-            self.stats.passes += 1
+        if self.model is not None and not passed:
+            # it turned back inside the beam: under the (nearly constant) deceleration a the model gives
+            # there, going in and out again took T = 2 v / a, so it leaves as fast as it came: v = a T / 2
+            probe = wrap_deg(g_deg - m.entry_dir * cfg.half_body_deg / 2.0)
+            angles = [probe if k == owner else x.angle_deg for k, x in enumerate(self.magnets)]
+            acc, lim = self.model.accelerations((angles[0], angles[1]), (0.0, 0.0), self._currents)
+            decel = max(0.0, -m.entry_dir * acc[owner] + lim[owner])
+            speed = decel * blocked_s / 2.0
+        elif self.model is not None and m.velocity_deg_s * direction > 0:
+            speed = abs(m.velocity_deg_s)
+        elif passed:
             speed = body_deg / blocked_s
         else:
-            self.stats.reversals += 1
             # constant deceleration: the exit speed equals the entry speed
             speed = m.entry_speed_deg_s
+        if passed:
+            self.stats.passes += 1
+        else:
+            self.stats.reversals += 1
         m.in_gate = None
         m.velocity_deg_s = direction * speed
-        # trailing face at the beam; nudge the centre into the new slot so slot_of() is unambiguous
-        m.angle_deg = wrap_deg(g_deg + direction * (cfg.half_body_deg + 1e-6))
+        # trailing face at the beam (then a debounce of travel); nudged into the new slot so that
+        # slot_of() is unambiguous
+        travel = min(speed * late, cfg.pitch_deg / 2.0 - cfg.half_body_deg)
+        m.angle_deg = wrap_deg(g_deg + direction * (cfg.half_body_deg + 1e-6 + travel))
         m.last_update_s = time_s
         return None
 
@@ -338,3 +423,90 @@ def drive_sign(angle_deg: float, polarity: int, coil_currents_a: list[float],
             continue
         total += polarity * current * (1.0 if d > 0 else -1.0)
     return 0 if total == 0.0 else (1 if total > 0 else -1)
+
+
+class MotionModel(Protocol):
+    """What the estimator may know of the mechanism to predict between gate edges."""
+
+    def accelerations(self, angles_deg: tuple[float, float], velocities_deg_s: tuple[float, float],
+                      coil_currents_a: list[float]) -> tuple[tuple[float, float], tuple[float, float]]:
+        """Per magnet: (acceleration without friction, friction limit), both in deg/s²."""
+        ...
+
+
+class PhysicsMotionModel:
+    """The firmware's view of the mechanism: force tables f(z) and F_r(d), Coulomb friction and damping.
+
+    Eq. 3 of the paper without the stick-slip subtleties: m a = Σ_c p·i_c·f(z_c) ± F_r(d) − b v, with the
+    Coulomb limit μ·N (N from gravity and the centrifugal force, eqs. 4-6) applied by the estimator. The
+    tables are the physics engineer's (``emass.sim_backend.physics.forces``), as a firmware would carry a
+    lookup table of them; the model uses the *nominal* parameters, never the plant's true state.
+    """
+
+    def __init__(self, mechanism: object) -> None:
+        from emass.sim_backend.physics.forces import force_tables
+
+        cfg = mechanism
+        g = cfg.geometry  # type: ignore[attr-defined]
+        t = force_tables(g)
+        self._f = [float(x) for x in t.f_n_per_a]
+        self._z0, self._dz = float(t.z0_m), float(t.dz_m)
+        self._fr = [float(x) for x in t.repulsion_n]
+        self._d0, self._dd = float(t.d0_m), float(t.dd_m)
+        self._r = float(g.radius_m)
+        self._pitch = 360.0 / int(g.n_coils)
+        self._support_deg = math.degrees(float(t.support_m) / self._r)
+        mech = cfg.mechanics  # type: ignore[attr-defined]
+        self._m = float(cfg.masses.magnet_mass_kg)  # type: ignore[attr-defined]
+        self._scale = float(mech.force_scale)
+        self._mu = float(mech.friction_coefficient)
+        self._b = float(mech.damping_n_s_per_m)
+        self._gravity = float(mech.gravity_m_s2)
+        self._k = math.degrees(1.0 / self._r)  # m/s² -> deg/s²
+
+    @staticmethod
+    def _lookup(table: list[float], x0: float, dx: float, x: float) -> float:
+        u = (x - x0) / dx
+        if u <= 0.0:
+            return table[0]
+        n = len(table) - 1
+        if u >= n:
+            return table[n]
+        i = int(u)
+        frac = u - i
+        return table[i] + (table[i + 1] - table[i]) * frac
+
+    def coil_force_n(self, angle_deg: float, polarity: int, coil_currents_a: list[float]) -> float:
+        f = 0.0
+        for c, current in enumerate(coil_currents_a):
+            if current == 0.0:
+                continue
+            dz_deg = signed_diff_deg(angle_deg, c * self._pitch)
+            if abs(dz_deg) > self._support_deg:
+                continue
+            z_m = math.radians(dz_deg) * self._r
+            f += polarity * current * self._lookup(self._f, self._z0, self._dz, z_m)
+        return f * self._scale
+
+    def accelerations(self, angles_deg: tuple[float, float], velocities_deg_s: tuple[float, float],
+                      coil_currents_a: list[float]) -> tuple[tuple[float, float], tuple[float, float]]:
+        d_deg = signed_diff_deg(angles_deg[1], angles_deg[0])
+        d_m = abs(math.radians(d_deg)) * self._r
+        d_max = self._d0 + self._dd * (len(self._fr) - 1)
+        rep = self._lookup(self._fr, self._d0, self._dd, d_m) if d_m < d_max else 0.0
+        push = (-1.0 if d_deg > 0 else 1.0)  # magnet 1 is pushed away from magnet 2, and vice versa
+        acc: list[float] = []
+        lim: list[float] = []
+        for j in range(2):
+            v_m_s = math.radians(velocities_deg_s[j]) * self._r
+            f = self.coil_force_n(angles_deg[j], POLARITIES[j], coil_currents_a)
+            f += rep * (push if j == 0 else -push)
+            f -= self._b * v_m_s
+            normal = self._m * math.hypot(self._gravity, v_m_s * v_m_s / self._r)
+            acc.append(f / self._m * self._k)
+            lim.append(self._mu * normal / self._m * self._k)
+        return (acc[0], acc[1]), (lim[0], lim[1])
+
+
+POLARITIES = (1, -1)
+"""Magnet polarities (ARCHITECTURE.md): magnet 1 +1, magnet 2 −1."""
