@@ -214,7 +214,8 @@ def _open_error(url: str, exc: serial.SerialException) -> TransportError:
     if "://" in url:
         return TransportError(f"cannot open {url}: {reason}")
     if code == errno.ENOENT or not os.path.exists(url):
-        return PortNotFound(f"cannot open port {url}: no such device; {_ports_hint()}")
+        why = reason if code == errno.ENOENT else f"{os.strerror(errno.ENOENT)} [errno {errno.ENOENT}]"
+        return PortNotFound(f"cannot open port {url}: no such device ({why}); {_ports_hint()}")
     if code == errno.EACCES:
         return TransportError(
             f"cannot open port {url}: permission denied (add yourself to the 'dialout' group); "

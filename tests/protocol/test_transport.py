@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import os
+import select
 import socket
 import sys
 import termios
 import threading
+import tty
 from pathlib import Path
 
 import pytest
@@ -149,7 +151,7 @@ def test_missing_port_lists_existing_ports() -> None:
         open_transport("/dev/ttyUSB_emass_missing")
     msg = str(info.value)
     assert "/dev/ttyUSB_emass_missing" in msg
-    assert "no such device" in msg
+    assert "no such device" in msg and "No such file or directory" in msg
     ports = available_ports()
     assert ("no serial ports found" in msg) if not ports else all(p in msg for p in ports)
     assert isinstance(info.value, OSError) and isinstance(info.value, EmassError)
@@ -209,6 +211,30 @@ def test_pty_with_os_openpty_style_raw_peer() -> None:
             assert _read_until(t, 6) == b"\x00\x03\x04\r\n\x7f"
         finally:
             os.close(fd)
+
+
+def test_device_path_backend_on_a_real_tty() -> None:
+    """A plain device path goes through pyserial's POSIX port: here the slave of an os.openpty() pair."""
+    master, slave = os.openpty()
+    try:
+        tty.setraw(master)
+        path = os.ttyname(slave)
+        with open_transport(path, baudrate=115200) as t:
+            assert t.url == path
+            assert t.read(timeout=0.02) == b""
+            wire = _stream(20) + bytes(range(256))
+            os.write(master, wire)
+            assert _read_until(t, len(wire)) == wire
+            t.write(wire)
+            got = b""
+            while len(got) < len(wire):
+                ready, _, _ = select.select([master], [], [], 2)
+                assert ready, "no bytes from the transport"
+                got += os.read(master, 4096)
+            assert got == wire
+    finally:
+        os.close(master)
+        os.close(slave)
 
 
 def test_pty_write_times_out_when_nobody_reads() -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import random
 import subprocess
 import sys
@@ -63,12 +64,12 @@ def test_vectors_cover_edges(message_vectors: dict[str, Any]) -> None:
     )
 
 
-@pytest.mark.parametrize("index", range(160))
-def test_message_vector(message_vectors: dict[str, Any], index: int) -> None:
-    msgs = message_vectors["messages"]
-    if index >= len(msgs):
-        pytest.skip("fewer vectors")
-    vec = msgs[index]
+_MESSAGES = json.loads((Path(__file__).resolve().parents[2] / "protocol/vectors/messages.json").read_text())
+_IDS = [f"{i:03d}-{v['name']}-{v['direction']}" for i, v in enumerate(_MESSAGES["messages"])]
+
+
+@pytest.mark.parametrize("vec", _MESSAGES["messages"], ids=_IDS)
+def test_message_vector(vec: dict[str, Any]) -> None:
     cls = message_class(vec["type"], vec["direction"])
     assert cls is not None and cls.NAME == vec["name"] and MsgType(vec["type"]).name == vec["name"]
     # encode: fields -> payload and frame, byte-identical
@@ -89,10 +90,6 @@ def test_message_vector(message_vectors: dict[str, Any], index: int) -> None:
     if vec["name"] == "RUN_SCENARIO":
         got = {**got, "n1": len(got["coils1"]), "n2": len(got["coils2"])}
     assert got == vec["fields"]
-
-
-def test_all_vectors_checked(message_vectors: dict[str, Any]) -> None:
-    assert len(message_vectors["messages"]) <= 160, "raise the parametrize range of test_message_vector"
 
 
 def _feed(direction: str, chunks: list[bytes]) -> tuple[list[dict[str, Any]], dict[str, int]]:
