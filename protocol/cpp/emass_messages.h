@@ -76,7 +76,7 @@ enum FaultCode {
   kFaultImu = 8,
   kFaultReset = 9,
 };
-inline uint16_t fault_bit(uint8_t code) { return (code >= 1 && code <= 16) ? (uint16_t)(1u << (code - 1)) : 0; }
+inline uint16_t fault_bit(uint8_t code) { return (code >= 1 && code <= 16) ? static_cast<uint16_t>(1u << (code - 1)) : 0; }
 
 // FAULT RESET detail bits (reset cause)
 enum ResetCause { kResetPowerOn = 1, kResetExternal = 2, kResetBrownOut = 4, kResetWatchdog = 8 };
