@@ -746,7 +746,16 @@ class Message:
         unknown = set(values) - {f.name for f in fields(cls)} - set(cls._DERIVED_FIELDS)  # type: ignore[arg-type]
         if unknown:
             raise MessageError(f"{cls.NAME}: unknown fields {sorted(unknown)}")
-        return cls(**kwargs)
+        missing = [f.name for f in fields(cls) if f.name not in kwargs and f.default is MISSING]  # type: ignore[arg-type]
+        if missing:
+            raise MessageError(f"{cls.NAME}: missing fields {missing}")
+        msg = cls(**kwargs)
+        for name in cls._DERIVED_FIELDS:  # e.g. RUN_SCENARIO n1/n2 must agree with the coil lists
+            if name in values and values[name] != getattr(msg, name):
+                raise MessageError(
+                    f"{cls.NAME}.{name} = {values[name]!r} disagrees with the fields ({getattr(msg, name)})"
+                )
+        return msg
 
     _DERIVED_FIELDS: ClassVar[tuple[str, ...]] = ()
 

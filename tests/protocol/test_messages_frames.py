@@ -341,3 +341,17 @@ def test_link_tracker_duplicates_and_resets() -> None:
     tracker.reset()
     tracker.observe(dec.feed(encode_message(GateEvent(0, 0, 0, 0), 0))[0])
     assert tracker.summary()["frames_lost"] == 0
+
+
+def test_from_fields_checks_names_and_derived_counts() -> None:
+    ok = RunScenario.from_fields({"scenario": 0, "n1": 2, "n2": 0, "coils1": [1, 2], "coils2": []})
+    assert ok.coils1 == (1, 2)
+    with pytest.raises(MessageError, match=r"RUN_SCENARIO\.n1 = 3 disagrees"):
+        RunScenario.from_fields({"scenario": 0, "n1": 3, "coils1": [1, 2]})
+    with pytest.raises(MessageError, match=r"unknown fields \['colour'\]"):
+        GateEvent.from_fields({"counter": 1, "device_time_us": 1, "gate": 1, "blocked": 1, "colour": 2})
+    with pytest.raises(MessageError, match=r"missing fields \['gate', 'blocked'\]"):
+        GateEvent.from_fields({"counter": 1, "device_time_us": 1})
+    assert HelloReply.from_fields(
+        HelloReply(1, 0, 0, 1, 0, bytes(range(8)), 1, 32, 32, 0, 5, 96).to_fields()
+    ).build_hash == bytes(range(8))
