@@ -6,6 +6,7 @@ from dataclasses import fields
 from enum import IntFlag
 from typing import Any
 
+import pytest
 from emass.protocol.frames import MAX_ENCODED, Decoder, encode_frame, encode_message
 from emass.protocol.messages import (
     ALL_MESSAGES,
@@ -130,9 +131,19 @@ ANY_MESSAGE = st.one_of([_message_strategy(c) for c in ALL_MESSAGES])
 SEQ = st.integers(0, 0xFFFF)
 
 
-@SETTINGS
-@given(msg=ANY_MESSAGE, seq=SEQ)
-def test_random_messages_round_trip(msg: Message, seq: int) -> None:
+@pytest.mark.parametrize("cls", ALL_MESSAGES, ids=[f"{c.NAME}-{c.DIRECTION}" for c in ALL_MESSAGES])
+def test_random_messages_round_trip(cls: type[Message]) -> None:
+    """Every message type separately, so each gets its own examples."""
+
+    @settings(max_examples=60, deadline=None)
+    @given(msg=_message_strategy(cls), seq=SEQ)
+    def check(msg: Message, seq: int) -> None:
+        _round_trip(msg, seq)
+
+    check()
+
+
+def _round_trip(msg: Message, seq: int) -> None:
     payload = msg.to_payload()
     assert len(payload) <= 96
     assert type(msg).from_payload(payload) == msg
