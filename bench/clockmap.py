@@ -13,6 +13,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+MIN_SPAN_FOR_DRIFT_S = 2.0
+MAX_DRIFT_PPM = 10_000.0
 _WRAP = 1 << 32
 _HALF = 1 << 31
 
@@ -84,6 +86,8 @@ class ClockEstimator:
         self._x0: float | None = None  # origin of x to keep magnitudes small
         self._y0 = 0.0
         self._lowest: list[tuple[float, float]] = []  # (x, y) of candidates for the lower envelope
+        self._x_min = math.inf
+        self._x_max = -math.inf
 
     def add(self, device_us: int, host_s: float) -> None:
         if self._x0 is None:
@@ -91,6 +95,8 @@ class ClockEstimator:
             self._y0 = host_s
         x = device_us * 1e-6 - self._x0
         y = host_s - self._y0
+        self._x_min = min(self._x_min, x)
+        self._x_max = max(self._x_max, x)
         self.n += 1
         dx = x - self._mx
         self._mx += dx / self.n
@@ -106,12 +112,23 @@ class ClockEstimator:
             del self._lowest[64:]
 
     def mapping(self) -> ClockMapping | None:
-        """The current estimate, or None before two distinct device times were seen."""
-        if self.n < 2 or self._cxx <= 0.0 or self._x0 is None:
+        """The current estimate, or None before the first sample.
+
+        The drift is only fitted once the samples span :data:`MIN_SPAN_FOR_DRIFT_S` of device time (before
+        that the noise of the arrival times would dominate it) and is bounded to ±:data:`MAX_DRIFT_PPM`
+        (a ceramic resonator is within 0.5%): until then the mapping is an offset only.
+        """
+        if self.n < 1 or self._x0 is None:
             return None
-        slope = self._cxy / self._cxx
+        span = self._x_max - self._x_min
+        if self.n >= 3 and span >= MIN_SPAN_FOR_DRIFT_S and self._cxx > 0.0:
+            slope = self._cxy / self._cxx
+            slope = min(1.0 + MAX_DRIFT_PPM * 1e-6, max(1.0 - MAX_DRIFT_PPM * 1e-6, slope))
+        else:
+            slope = 1.0
         intercept = self._my - slope * self._mx
-        resid_var = max(0.0, (self._cyy - slope * self._cxy) / max(1, self.n - 2))
+        ss_res = self._cyy - 2 * slope * self._cxy + slope * slope * self._cxx
+        resid_var = max(0.0, ss_res / max(1, self.n - 2))
         shift = min((y - (intercept + slope * x)) for x, y in self._lowest) if self._lowest else 0.0
         # offset in absolute terms: host = y0 + intercept + shift + slope * (device_s - x0)
         offset = self._y0 + intercept + shift - slope * self._x0

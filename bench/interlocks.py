@@ -56,6 +56,7 @@ class InterlockConfig:
     coil_heat_capacity_j_k: float = _HEAT_CAP
     coil_thermal_resistance_k_w: float = 30.0  # assumed (free convection of a small coil); not in the paper
     magnet_gate_margin_deg: float = 2 * COIL_PITCH_DEG
+    max_magnet_speed_deg_s: float = 720.0  # how far an estimate may have moved since it was sent
     max_stream_gap: int = 10
     stream_silence_s: float = 1.0
     disabled: frozenset[str] = field(default_factory=frozenset)
@@ -139,6 +140,7 @@ class Interlocks:
         self.thermal = CoilThermalModel(self.cfg, coil_count)
         self.angles_deg: tuple[float, float] | None = None
         self.angles_t_s = 0.0
+        self.angles_device_us: int | None = None
         self.velocities_deg_s = (0.0, 0.0)
         self._last_counter: dict[str, int] = {}
         self._last_seen_s: dict[str, float] = {}
@@ -172,6 +174,7 @@ class Interlocks:
             self.angles_deg = (msg.angle1_cdeg / 100.0, msg.angle2_cdeg / 100.0)
             self.velocities_deg_s = (msg.velocity1_ddeg_s / 10.0, msg.velocity2_ddeg_s / 10.0)
             self.angles_t_s = t_s
+            self.angles_device_us = int(msg.device_time_us)
             if self.enabled("magnet_lost") and int(msg.flags) & 0b1100:
                 which = "1" if int(msg.flags) & 0b0100 else "2"
                 trip = trip or Trip(
@@ -179,7 +182,7 @@ class Interlocks:
                     f"the device lost track of magnet {which} (MAGNET_STATE flags 0x{int(msg.flags):02x})",
                 )
         elif kind == "GateEvent":
-            trip = trip or self._check_gate(int(msg.gate), bool(msg.blocked), t_s)
+            trip = trip or self._check_gate(int(msg.gate), bool(msg.blocked), t_s, int(msg.device_time_us))
         return trip
 
     def poll(self, t_s: float) -> Trip | None:
@@ -245,21 +248,27 @@ class Interlocks:
             )
         return None
 
-    def _check_gate(self, gate: int, blocked: bool, t_s: float) -> Trip | None:
+    def _check_gate(self, gate: int, blocked: bool, t_s: float, device_us: int) -> Trip | None:
         if not blocked or self.angles_deg is None or not self.enabled("magnet_lost"):
             return None
         gate_deg = gate * COIL_PITCH_DEG + GATE_OFFSET_DEG
-        age = max(0.0, t_s - self.angles_t_s)
+        if self.angles_device_us is not None:
+            # exact age of the estimate on the device clock (u32 difference as signed, SPEC §5)
+            d = (device_us - self.angles_device_us) & 0xFFFFFFFF
+            age = max(0.0, (d - (1 << 32) if d >= 1 << 31 else d) / 1e6)
+        else:
+            age = max(0.0, t_s - self.angles_t_s)
         # where each magnet can be by now: its estimate plus what it can have travelled since
         dists = [
-            max(0.0, _angle_diff_deg(a, gate_deg) - abs(v) * age)
+            max(0.0, _angle_diff_deg(a, gate_deg) - max(abs(v), self.cfg.max_magnet_speed_deg_s) * age)
             for a, v in zip(self.angles_deg, self.velocities_deg_s, strict=True)
         ]
         if min(dists) > self.cfg.magnet_gate_margin_deg:
+            a1, a2 = self.angles_deg
             return Trip(
                 "magnet_lost",
                 f"gate {gate} ({gate_deg:.3f} deg) blocked, but the magnets are "
-                f"estimated at {self.angles_deg[0]:.2f} and {self.angles_deg[1]:.2f} deg "
-                f"(gate sequence inconsistent with the estimate)",
+                f"estimated at {a1:.2f} and {a2:.2f} deg (gate sequence inconsistent "
+                f"with the estimate)",
             )
         return None

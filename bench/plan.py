@@ -176,6 +176,7 @@ _INTERLOCK_KEYS = {
     "max_stream_gap",
     "stream_silence_s",
     "magnet_gate_margin_deg",
+    "max_magnet_speed_deg_s",
     "coil_thermal_resistance_k_w",
     "disable",
 }

@@ -113,6 +113,13 @@ from emass import __version__
 
 LATCHING_FAULTS = {1, 2, 3, 4, 6, 7}  # SPEC §3.6
 _TERMINAL = {ScenarioState.SETTLED, ScenarioState.ABORTED, ScenarioState.FAILED}
+_STATE_AFTER_ACK = {
+    MsgType.ARM: DeviceState.ARMED,
+    MsgType.DISARM: DeviceState.IDLE,
+    MsgType.ESTOP: DeviceState.ESTOP,
+    MsgType.CLEAR_FAULTS: DeviceState.IDLE,
+    MsgType.RUN_SCENARIO: DeviceState.RUNNING,
+}
 
 
 def _utc_iso(wall_ns: int | None = None) -> str:
@@ -339,6 +346,8 @@ class Session:
         self._free_run = True
         self._trip: Trip | None = None
         self._starting = False
+        self._last_fault: str | None = None
+        self._safety_pending: list[_Pending] = []
 
     # ------------------------------------------------------------------------------------------ lifecycle
     def __enter__(self) -> Session:
@@ -385,7 +394,7 @@ class Session:
             rrd_path=str(self.rrd_path) if self.rrd_path else None,
         )
         for name in sorted(cfg.interlocks.disabled):
-            self._event("interlock_disabled", name=name, by="configuration")
+            self._event("interlock_disabled", interlock=name, by="configuration")
         self._thread = threading.Thread(target=self._io_main, name="emass-session-io", daemon=True)
         self._thread.start()
         try:
@@ -415,6 +424,10 @@ class Session:
             if self._thread is not None and self._thread is not threading.current_thread():
                 self._thread.join(timeout=5.0)
             self.link_state = LinkState.CLOSED
+            if self.log is not None and self._rx_partial:  # an unfinished frame at close is kept too
+                now = self.clock.monotonic()
+                self.log.write(RecordKind.RX_BAD, int(now * 1e9), time.time_ns(), None, self._rx_partial)
+                self._rx_partial = b""
             if self.log is not None:
                 self._event(
                     "session_stop",
@@ -495,6 +508,12 @@ class Session:
             )
         if self.link_state != LinkState.UP and not self._thread_alive():
             raise LinkLost(f"the link to {self.config.port} is closed")
+        if self.link_state != LinkState.UP:
+            if not self.config.reconnect:
+                raise LinkLost(f"the link to {self.config.port} is {self.link_state.value}")
+            # the link is being re-established: wait for the handshake and safe stop, not interleave with it
+            self._wait(lambda: self.link_state == LinkState.UP, self.config.reconnect_timeout_s,
+                       f"the link to {self.config.port} to come back", check_link=False)
         p = self._submit(msg, priority)
         budget = (
             timeout_s
@@ -545,8 +564,11 @@ class Session:
         self.command(Estop(), check=False, priority=True)
 
     def clear_faults(self) -> None:
+        """CLEAR_FAULTS (logged): the device returns to IDLE, disarmed."""
         self.command(ClearFaults())
         self.device_faults = 0
+        self._trip = None
+        self._event("faults_cleared")
 
     def start_scenario(
         self,
@@ -595,7 +617,14 @@ class Session:
                 raise LinkLost(f"the link to {self.config.port} is {self.link_state.value}")
             self._starting = True
         try:
-            if msg is not None and self.device_state not in (DeviceState.ARMED, DeviceState.RUNNING):
+            # coils-off commands of an interlock trip go out (and are answered) before anything new
+            self._wait(
+                lambda: all(p.done.is_set() for p in self._safety_pending),
+                5.0,
+                "the interlock's ESTOP/DISARM",
+            )
+            self._safety_pending.clear()
+            if msg is not None and self.device_state != DeviceState.ARMED:
                 self.arm()
             with self._run_lock:
                 run = self._begin_run(kind, scenario, law, **kw)
@@ -616,22 +645,39 @@ class Session:
         if self._run is not None:
             self._finish_run("abort", "stopped by the host (STOP_SCENARIO)")
 
-    def wait_for_run(self, run_id: str, timeout_s: float = 60.0) -> RunResult:
-        """Wait (on the session clock) for a run to end; on timeout the scenario is stopped, the run fails."""
+    def wait_run_done(self, run_id: str, timeout_s: float) -> RunResult | None:
+        """Wait up to ``timeout_s`` (session clock) for a run to end; None if it is still running."""
         with self._run_lock:
             run = self._run if self._run is not None and self._run.run_id == run_id else None
-        if run is None:
-            return self._result_of(run_id)
-        try:
-            self._wait(run.done.is_set, timeout_s, f"run {run_id[:8]}", check_link=False)
-        except DeviceTimeout:
+        if run is not None:
             try:
-                self.command(StopScenario(), check=False, priority=True)
-            except Exception as exc:  # noqa: BLE001 - the run fails either way; record why
-                self._event("stop_error", error=str(exc))
-            self._finish_run("fail", f"host timeout: no result within {timeout_s:g} s")
-        assert run.result is not None
-        return run.result
+                self._wait(run.done.is_set, timeout_s, f"run {run_id[:8]}", check_link=False)
+            except DeviceTimeout:
+                if not run.done.is_set():
+                    return None
+        # a run aborted by an interlock is over once its coils-off commands are answered
+        pending = list(self._safety_pending)
+        if pending:
+            try:
+                self._wait(lambda: all(p.done.is_set() for p in pending), 5.0, "the interlock's ESTOP/DISARM",
+                           check_link=False)
+            except DeviceTimeout as exc:
+                self._event("safe_stop_error", error=str(exc), why="interlock")
+        return run.result if run is not None else self._result_of(run_id)
+
+    def wait_for_run(self, run_id: str, timeout_s: float = 60.0) -> RunResult:
+        """Wait (on the session clock) for a run to end; on timeout the scenario is stopped, the run fails."""
+        result = self.wait_run_done(run_id, timeout_s)
+        if result is not None:
+            return result
+        try:
+            self.command(StopScenario(), check=False, priority=True)
+        except Exception as exc:  # noqa: BLE001 - the run fails either way; record why
+            self._event("stop_error", error=str(exc))
+        self._finish_run("fail", f"host timeout: no result within {timeout_s:g} s")
+        result = self.wait_run_done(run_id, 0.0)
+        assert result is not None
+        return result
 
     def wait(self, seconds: float) -> None:
         """Let ``seconds`` pass on the session clock (streams keep flowing and being logged)."""
@@ -722,7 +768,7 @@ class Session:
         )
         self.interlocks.cfg = new
         self.interlocks.thermal.cfg = new
-        self._event("interlock_disabled", name=name, by=by)
+        self._event("interlock_disabled", interlock=name, by=by)
 
     # ------------------------------------------------------------------------------------------ runs
     def _run_message(
@@ -971,6 +1017,7 @@ class Session:
     def _io_main(self) -> None:
         try:
             self._connect(initial=True)
+            self.link_state = LinkState.UP
             self._ready.set()
             while not self._stop.is_set():
                 self._step()
@@ -1164,6 +1211,11 @@ class Session:
             run = self._run
             if run is not None and run.cmd is p.msg and t is Ack:
                 run.acked = True
+            if t is Ack:
+                # the ACK is authoritative for the state it implies; heartbeats confirm it later
+                implied = _STATE_AFTER_ACK.get(int(msg.acked_type))
+                if implied is not None:
+                    self.device_state = implied
             p.reply = msg
             p.done.set()
             return
@@ -1189,6 +1241,7 @@ class Session:
 
     def _on_status(self, st: ScenarioStatus, now: float) -> None:
         self.last_status = st
+        self.angles_deg = (st.angle1_cdeg / 100.0, st.angle2_cdeg / 100.0)
         run = self._run
         if run is not None and run.scenario is not None and int(st.scenario) == run.scenario and run.acked:
             if st.state == ScenarioState.RUNNING:
@@ -1200,7 +1253,10 @@ class Session:
                 elif st.state == ScenarioState.ABORTED:
                     self._finish_run("abort", f"the device aborted the scenario ({_name(st.result)})", st)
                 else:
-                    self._finish_run("fail", f"the scenario failed: {_name(st.result)}", st)
+                    why = _name(st.result)
+                    if st.result == ScenarioResult.FAULT and self._last_fault:
+                        why += f": device fault {self._last_fault}"
+                    self._finish_run("fail", f"the scenario failed: {why}", st)
         self._notify_status()
 
     def _on_fault(self, f: Fault) -> None:
@@ -1208,8 +1264,10 @@ class Session:
         self._event("fault", code=code, detail=int(f.detail))
         for cb in self._event_cbs:
             _safe_cb(cb, "fault", {"code": code, "detail": int(f.detail)})
+        self._last_fault = f"{code} (detail {int(f.detail)})"
         if int(f.code) in LATCHING_FAULTS:
             self.device_faults |= 1 << (int(f.code) - 1)
+            self.device_state = DeviceState.FAULT  # latched: do not wait for the next heartbeat to know it
             if self._run is not None:
                 self._finish_run("fail", f"device fault {code} (detail {int(f.detail)}): coils are off")
 
@@ -1222,10 +1280,10 @@ class Session:
             return  # already tripped and safe: do not flood the log with the same trip
         self._trip = trip
         self.counters[f"trip_{trip.name}"] += 1
-        self._event("interlock_trip", name=trip.name, reason=trip.reason)
+        self._event("interlock_trip", interlock=trip.name, reason=trip.reason)
         # coils off at once (no waiting on this thread): ESTOP first, then DISARM, both retried
         for msg in (Disarm(), Estop()):  # each goes to the front: ESTOP is sent first, then DISARM
-            self._submit(msg, priority=True)
+            self._safety_pending.append(self._submit(msg, priority=True))
         for cb in self._event_cbs:
             _safe_cb(cb, "interlock_trip", {"name": trip.name, "reason": trip.reason})
         if self._run is not None:
@@ -1254,7 +1312,8 @@ class Session:
         now = self.clock.monotonic()
         self._last_rx_s = now
         self._next_hb_s = now
-        self.link_state = LinkState.UP
+        # CONNECTING until the handshake (and, on a reconnect, the safe stop) is done: callers' commands wait
+        self.link_state = LinkState.CONNECTING
         hello = self._inline_command(Hello(host_protocol=PROTOCOL_VERSION))
         if isinstance(hello, Nack):
             raise VersionMismatch(
@@ -1314,11 +1373,11 @@ class Session:
                 raise LinkLost(f"read from {self.config.port} failed during the handshake: {exc}") from exc
             if data:
                 self._ingest(data, time.perf_counter())
-            if self.link_state != LinkState.UP:
+            if self.link_state == LinkState.DOWN:
                 raise LinkLost(f"the link to {self.config.port} failed during the handshake")
 
     def _on_link_lost(self, reason: str) -> None:
-        if self.link_state != LinkState.UP:
+        if self.link_state in (LinkState.DOWN, LinkState.CLOSED):
             return
         now = self.clock.monotonic()
         self.link_state = LinkState.DOWN
@@ -1384,6 +1443,7 @@ class Session:
                 self._inline_command(msg)
             except Exception as exc:  # noqa: BLE001
                 self._event("safe_stop_error", command=msg.NAME, error=str(exc), why="reconnect")
+        self.link_state = LinkState.UP
         self._event("link_restored", gap_s=gap, attempts=self.counters["reconnect_attempts"])
         for cb in self._event_cbs:
             _safe_cb(cb, "link_restored", {"gap_s": gap})
