@@ -18,6 +18,9 @@
  *   f ADDR                     profile the function at ADDR: cycles from its entry to its return
  *   S                          statistics: "ws ADDR COUNT MIN MAX SUM" / "fs ..." lines, then "k CYCLE"
  *   c                          "k CYCLE" (current cycle)
+ *   M ADDR LEN                 "mem HEX": LEN raw bytes of the data space from ADDR (hex), no side effects
+ *   I ADDR                     "mem HEX": one I/O register read through simavr as the CPU would read it
+ *                              (timer counters are computed on read); not for UDRn/TWDR (reading consumes)
  *   q                          quit
  * Events: "p PORT VALUE CYCLE" (output level of a port changed), "u UART HEXBYTE CYCLE" (byte sent by the
  * firmware on a UART in pipe mode), "t ADDR RW REG CYCLE" (an I2C transaction started), "R CYCLE" (the MCU
@@ -677,6 +680,31 @@ static void handle_line(char *line) {
 		}
 		out_printf("k %llu\n", (unsigned long long)avr->cycle);
 		break;
+	case 'M': {
+		/* raw SRAM / register file bytes, no side effects */
+		uint32_t addr = a1 ? (uint32_t)strtoul(a1, NULL, 16) : 0, len = a2 ? (uint32_t)strtoul(a2, NULL, 10) : 0;
+		if (!a2 || len == 0 || len > 4096 || addr + len > (uint32_t)avr->ramend + 1) {
+			out_printf("e M needs ADDR(hex) LEN(1..4096) inside the data space\n");
+			break;
+		}
+		out_printf("mem ");
+		for (uint32_t k = 0; k < len; k++) out_printf("%02x", avr->data[addr + k]);
+		out_printf("\n");
+		break;
+	}
+	case 'I': {
+		/* one I/O register read as the CPU would read it (timer counters are computed on read); only for
+		 * registers whose read has no side effect (not UDRn, TWDR) */
+		uint32_t addr = a1 ? (uint32_t)strtoul(a1, NULL, 16) : 0;
+		if (!a1 || addr < 0x20 || addr >= 0x20 + MAX_IOs) {
+			out_printf("e I needs an I/O register address 0x20..0x%x\n", 0x20 + MAX_IOs - 1);
+			break;
+		}
+		avr_io_addr_t io = AVR_DATA_TO_IO(addr);
+		uint8_t v = avr->io[io].r.c ? avr->io[io].r.c(avr, (avr_io_addr_t)addr, avr->io[io].r.param) : avr->data[addr];
+		out_printf("mem %02x\n", v);
+		break;
+	}
 	case 'q':
 		out_flush();
 		exit(0);

@@ -140,9 +140,10 @@ class EmulatedBoard:
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
-            bufsize=1,
+            bufsize=1 << 16,
         )
         self._closed = False
+        self._pending: list[str] = []
         self.cycle = 0
         hello = self._readline()
         if not hello.startswith("hello emass_emu "):
@@ -170,12 +171,22 @@ class EmulatedBoard:
             raise EmulatorError(f"emulator exited (code {self._proc.poll()}): {self._stderr_tail()}")
         return line.rstrip("\n")
 
-    def _send(self, line: str) -> None:
+    def _send(self, line: str, *, flush: bool = False) -> None:
+        """Queue a command line; ``flush`` sends everything queued in one write.
+
+        Commands without a reply (pins, UART bytes, IMU values) wait for the next run or query, so that one
+        lockstep step costs one write and one wake-up of the emulator, not one per command.
+        """
         if self._closed:
             raise EmulatorError("emulated board is closed")
+        self._pending.append(line)
+        if not flush:
+            return
         assert self._proc.stdin is not None
+        data = "\n".join(self._pending) + "\n"
+        self._pending.clear()
         try:
-            self._proc.stdin.write(line + "\n")
+            self._proc.stdin.write(data)
             self._proc.stdin.flush()
         except BrokenPipeError as exc:
             raise EmulatorError(f"emulator exited: {self._stderr_tail()}") from exc
@@ -208,7 +219,7 @@ class EmulatedBoard:
 
     def run_until(self, cycle: int) -> RunResult:
         """Run the AVR until its cycle counter reaches ``cycle`` (it may end a few cycles later)."""
-        self._send(f"r {int(cycle)}")
+        self._send(f"r {int(cycle)}", flush=True)
         return self._expect_k(RunResult(cycle=self.cycle))
 
     def set_pins(self, port: str, mask: int, value: int, cycle: int | None = None) -> None:
@@ -252,7 +263,7 @@ class EmulatedBoard:
 
     def stats(self) -> list[CycleStats]:
         """Statistics of every watch and profile, in the order they were added."""
-        self._send("S")
+        self._send("S", flush=True)
         stats: list[CycleStats] = []
         while True:
             line = self._readline()
@@ -266,6 +277,24 @@ class EmulatedBoard:
                 )
             elif parts[0] == "e":
                 raise EmulatorError(f"emulator refused a command: {line[2:]}")
+
+    def _mem_reply(self) -> bytes:
+        line = self._readline()
+        if line.startswith("e "):
+            raise EmulatorError(f"emulator refused a command: {line[2:]}")
+        if not line.startswith("mem "):
+            raise EmulatorError(f"unexpected line from the emulator: {line!r}")
+        return bytes.fromhex(line[4:])
+
+    def read_memory(self, address: int, length: int) -> bytes:
+        """``length`` raw bytes of the data space (SRAM, registers) from ``address`` (0x200.. is SRAM)."""
+        self._send(f"M {address:x} {int(length)}", flush=True)
+        return self._mem_reply()
+
+    def read_io(self, address: int) -> int:
+        """One I/O register (data address) read as the CPU reads it: timer counters are up to date."""
+        self._send(f"I {address:x}", flush=True)
+        return self._mem_reply()[0]
 
     def seconds(self, cycle: int | None = None) -> float:
         """AVR time in seconds at ``cycle`` (default: now)."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -12,7 +13,8 @@ REPO = Path(__file__).resolve().parents[2]
 FIXTURES = Path(__file__).parent / "fixtures"
 EMULATOR_DIR = REPO / "firmware_arduino" / "emulator"
 FIRMWARE_ELF = REPO / "firmware_arduino" / "build" / "emass_fw.elf"
-FIRMWARE_PINMAP = REPO / "firmware_arduino" / "docs" / "pinmap.json"
+# the firmware's pin map; EMASS_FW_PINMAP points at another copy (for trying a firmware branch)
+FIRMWARE_PINMAP = Path(os.environ.get("EMASS_FW_PINMAP", REPO / "firmware_arduino" / "docs" / "pinmap.json"))
 
 
 @pytest.fixture(scope="session")
@@ -48,6 +50,17 @@ def firmware_elf(emulator_built: Path) -> Path:
         subprocess.run(["make", "-s", "-C", str(REPO / "firmware_arduino"), "all"], check=False)
     if not FIRMWARE_ELF.exists():
         pytest.skip(f"firmware not built: {FIRMWARE_ELF} missing (issue 5)")
+    return FIRMWARE_ELF
+
+
+@pytest.fixture(scope="session")
+def firmware_pinmap(firmware_elf: Path) -> Path:
     if not FIRMWARE_PINMAP.exists():
         pytest.skip(f"firmware pin map {FIRMWARE_PINMAP} missing (issue 5)")
-    return FIRMWARE_ELF
+    return FIRMWARE_PINMAP
+
+
+@pytest.fixture(scope="session")
+def firmware(firmware_elf: Path, firmware_pinmap: Path) -> tuple[Path, Path]:
+    """(ELF, pin map) of the real firmware."""
+    return firmware_elf, firmware_pinmap

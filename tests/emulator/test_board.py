@@ -196,3 +196,14 @@ def test_bad_arguments_are_named(echo_elf: Path) -> None:
         board.send_uart(1, b"x")  # UART1 is not in pipe mode here: the emulator refuses
         with pytest.raises(EmulatorError, match="pipe mode"):
             board.run_until(1000)
+
+
+def test_memory_and_io_reads(echo_elf: Path) -> None:
+    with EmulatedBoard(echo_elf) as board:
+        board.run_until(1 * MS)
+        board.set_pins("K", 0xFF, 0xA5)
+        board.run_until(2 * MS)
+        assert board.read_io(0x106) == 0xA5  # PINK as the CPU reads it
+        assert board.read_memory(0x22, 1) == b"\xa5"  # PORTA, mirrored by the program
+        with pytest.raises(EmulatorError, match="inside the data space"):
+            board.read_memory(0x21FF, 2)
