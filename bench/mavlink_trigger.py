@@ -446,7 +446,9 @@ class MavlinkTrigger:
         self._next_heartbeat = 0.0
         self._next_telemetry = 0.0
         self._last_snapshot: TargetSnapshot | None = None
-        self.trigger_log: deque[tuple[TriggerInfo, str]] = deque(maxlen=100_000)
+        # executed requests: (trigger, "start I".."start IV" | "neutral", time.monotonic_ns() when the
+        # target was called); the latency benchmark splits trigger -> RUN_SCENARIO at that instant
+        self.trigger_log: deque[tuple[TriggerInfo, str, int]] = deque(maxlen=100_000)
         self.on_ack: Callable[[int, int], None] | None = None  # hook for tests/benchmarks: (command, result)
         # (source, MAV_RESULT, explanation) of every executed (non-duplicate) trigger: the CLI prints them
         self.on_decision: Callable[[str, int, str], None] | None = None
@@ -692,6 +694,7 @@ class MavlinkTrigger:
             return MAV_RESULT_TEMPORARILY_REJECTED, f"motor {busy} failure active; clear it first (OK)"
         trigger = TriggerInfo(trigger.source, trigger.sender_system, trigger.sender_component,
                               autopilot_motor, trigger.rx_monotonic_ns, trigger.detail)
+        called_ns = time.monotonic_ns()
         try:
             self.target.start_scenario(paper, trigger)
         except FaultTargetBusy as exc:
@@ -701,7 +704,7 @@ class MavlinkTrigger:
         self._generation += 1
         self._active_paper_motor = paper
         self.stats.scenarios_started += 1
-        self.trigger_log.append((trigger, f"start {name}"))
+        self.trigger_log.append((trigger, f"start {name}", called_ns))
         self._send_statustext(MAV_SEVERITY_NOTICE, f"EMASS: motor {autopilot_motor} failed, scenario {name}")
         return MAV_RESULT_ACCEPTED, f"scenario {name} started"
 
@@ -714,6 +717,7 @@ class MavlinkTrigger:
             return MAV_RESULT_ACCEPTED, f"{request.describe()}: no such failure active, nothing to do"
         if active is None and snap.scenario in (0, SCENARIO_NEUTRAL):
             return MAV_RESULT_ACCEPTED, "already neutral"
+        called_ns = time.monotonic_ns()
         try:
             self.target.return_to_neutral(trigger)
         except FaultTargetBusy as exc:
@@ -724,7 +728,7 @@ class MavlinkTrigger:
         self._active_paper_motor = None
         self._watchers.reset()
         self.stats.neutral_requests += 1
-        self.trigger_log.append((trigger, "neutral"))
+        self.trigger_log.append((trigger, "neutral", called_ns))
         self._send_statustext(MAV_SEVERITY_NOTICE, "EMASS: failure cleared, magnets to neutral")
         return MAV_RESULT_ACCEPTED, "returning to neutral"
 

@@ -1,0 +1,276 @@
+#!/usr/bin/env python3
+"""Latency of the MAVLink fault trigger: trigger datagram received -> RUN_SCENARIO on the coil-driver link.
+
+    .venv/bin/python tests/benchmarks/bench_mavlink.py --out build/bench/mavlink.json   # make bench-mavlink
+
+The whole product path, as ``emass mavlink`` runs it: a pymavlink ground station sends
+MAV_CMD_INJECT_FAILURE over 127.0.0.1 UDP to the endpoint (:class:`MavlinkTrigger`), which drives the real
+bench :class:`Session` (run log, catalogue, pre-armed device) through :class:`SessionFaultTarget`; the session
+talks over TCP (``socket://``) to the simulated coil driver (``emass sim serve --tcp``, a separate process).
+
+Where the two instants are taken:
+
+* *trigger received*: the endpoint's ``TriggerInfo.rx_monotonic_ns`` = ``time.monotonic_ns()`` right after
+  ``select()`` reported the UDP socket readable (before pymavlink reads and parses it);
+* *RUN_SCENARIO written*: a relay process sits on the coil-driver link between the session and the
+  simulated device (the device end of the link); it decodes the host->device byte stream and stamps
+  ``time.monotonic_ns()`` when the ``recv()`` that completes a RUN_SCENARIO frame returns, then forwards
+  the bytes. Both are CLOCK_MONOTONIC of the same machine, so they are directly comparable across processes.
+
+Each cycle: OFF for motor m (-> RUN_SCENARIO m'), the harness stops the scenario (STOP_SCENARIO, as an
+operator would), OK (-> RUN_SCENARIO 5, neutral), stop again; m cycles 1..4. ``--cycles`` OFF triggers
+(default 1000) and as many OK triggers are measured. The i-th executed trigger is paired with the i-th
+distinct-seq RUN_SCENARIO frame and their scenario ids are checked to agree.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+TARGET_P99_MS = 5.0  # issue 8
+
+
+# ---------------------------------------------------------------- relay (runs as its own process)
+
+
+def relay_main(upstream: str, stamps_path: str) -> int:
+    """Listen on 127.0.0.1:0, print the port, forward one client to ``upstream``, stamp RUN_SCENARIOs."""
+    import select
+
+    from emass.protocol.frames import Decoder
+    from emass.protocol.messages import TO_DEVICE, MsgType
+
+    host, port = upstream.rsplit(":", 1)
+    server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    print(server.getsockname()[1], flush=True)
+    run_type = int(MsgType.RUN_SCENARIO)
+    with open(stamps_path, "w", encoding="utf-8") as out:
+        while True:  # one client at a time; a reconnecting session gets a fresh upstream connection
+            client, _ = server.accept()
+            device = socket.create_connection((host, int(port)))
+            for s in (client, device):
+                s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            decoder = Decoder(TO_DEVICE)
+            open_ = True
+            while open_:
+                readable, _, _ = select.select([client, device], [], [])
+                if client in readable:
+                    data = client.recv(65536)
+                    t_ns = time.monotonic_ns()
+                    if not data:
+                        break
+                    device.sendall(data)
+                    for frame in decoder.feed(data):
+                        if frame.type == run_type:
+                            out.write(f"{t_ns} {frame.seq} {frame.message.scenario}\n")
+                            out.flush()
+                if device in readable:
+                    data = device.recv(65536)
+                    if not data:
+                        open_ = False
+                        continue
+                    client.sendall(data)
+            client.close()
+            device.close()
+
+
+# ---------------------------------------------------------------- measurement
+
+
+def percentile(values: list[float], q: float) -> float:
+    s = sorted(values)
+    k = (len(s) - 1) * q / 100.0
+    lo, hi = int(k), min(int(k) + 1, len(s) - 1)
+    return s[lo] + (s[hi] - s[lo]) * (k - lo)
+
+
+def summary(values_ms: list[float]) -> dict[str, float]:
+    return {"n": len(values_ms), "p50": round(percentile(values_ms, 50), 4),
+            "p99": round(percentile(values_ms, 99), 4), "max": round(max(values_ms), 4),
+            "mean": round(statistics.fmean(values_ms), 4), "min": round(min(values_ms), 4)}
+
+
+def run_benchmark(cycles: int, workdir: Path) -> dict[str, Any]:
+    from emass.bench.mavlink_dialect import DIALECT_NAME
+    from emass.bench.mavlink_session import SessionFaultTarget
+    from emass.bench.mavlink_trigger import MAV_RESULT_ACCEPTED, MavlinkTrigger, TriggerConfig
+    from emass.bench.session import Session, SessionConfig
+    from pymavlink import mavutil
+
+    py = sys.executable
+    sim = subprocess.Popen([py, "-m", "emass.bench.cli", "sim", "serve", "--tcp", "0", "--ideal-sensing"],
+                           stdout=subprocess.PIPE, text=True)
+    stamps = workdir / "run_scenario_stamps.txt"
+    relay = None
+    try:
+        assert sim.stdout is not None
+        sim_addr = sim.stdout.readline().strip()
+        if not sim_addr:
+            raise RuntimeError("emass sim serve printed no address")
+        # keep draining its stdout so that it can never block on a full pipe
+        threading.Thread(target=sim.stdout.read, daemon=True).start()
+        relay = subprocess.Popen([py, __file__, "--relay", sim_addr, "--stamps", str(stamps)],
+                                 stdout=subprocess.PIPE, text=True)
+        assert relay.stdout is not None
+        relay_port = int(relay.stdout.readline())
+        udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        udp.bind(("127.0.0.1", 0))
+        mav_port = udp.getsockname()[1]
+        udp.close()
+
+        cfg = SessionConfig(port=f"socket://127.0.0.1:{relay_port}", data_dir=str(workdir / "runs"),
+                            install_signal_handlers=False, operator_note="bench_mavlink")
+        with Session(cfg) as session:
+            session.arm()  # as `emass mavlink` does: a trigger never waits for ARM
+            link_events: list[str] = []
+            session.add_event_callback(lambda name, fields: link_events.append(
+                f"{name}: {fields.get('reason', '')}") if name.startswith("link_") and name != "link_stats"
+                else None)
+            target = SessionFaultTarget(session)
+            endpoint = MavlinkTrigger(TriggerConfig(mav_url=f"udpin:127.0.0.1:{mav_port}",
+                                                    failure_enabled=True, telemetry_rate_hz=4.0),
+                                      target).start()
+            gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{mav_port}", source_system=255,
+                                             source_component=190, dialect=DIALECT_NAME)
+            failures = 0
+
+            def trigger(ftype: int, motor: int) -> int:
+                gcs.mav.command_long_send(0, 0, 420, 0, 101, ftype, motor, 0, 0, 0, 0)
+                ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=5.0)
+                if ack is None:
+                    raise RuntimeError(f"no COMMAND_ACK for INJECT_FAILURE type {ftype} motor {motor}")
+                return int(ack.result)
+
+            rearms = 0
+
+            def stop_and_rearm() -> None:
+                """Operator stop; then make sure the device is armed again before the next trigger, so that
+                every trigger meets the state `emass mavlink` keeps (pre-armed): a disarmed device would add
+                an ARM round trip, which is measured separately by the session's own benchmark."""
+                nonlocal rearms
+                session.stop_scenario()
+                end = time.monotonic() + 2.0
+                while time.monotonic() < end and session.scenario_state().state == "RUNNING":
+                    time.sleep(0.0005)
+                if session.device_faults:
+                    session.clear_faults()
+                # the device reports its state in its 5 Hz HEARTBEAT: RUNNING until the next one is fine
+                if session.scenario_state().device_state not in ("ARMED", "RUNNING"):
+                    rearms += 1
+                    session.arm()
+
+            # the simulated mechanism's host-side magnet-lost interlock trips when a scenario is stopped
+            # after a few ms (the magnets coast between gates); irrelevant to this latency: off, and logged
+            session.disable_interlock("magnet_lost", by="bench_mavlink")
+            t0 = time.monotonic()
+            for i in range(cycles):
+                motor = i % 4 + 1
+                if trigger(1, motor) != MAV_RESULT_ACCEPTED:
+                    failures += 1
+                stop_and_rearm()
+                if trigger(0, motor) != MAV_RESULT_ACCEPTED:
+                    failures += 1
+                stop_and_rearm()
+            wall_s = time.monotonic() - t0
+            endpoint.stop()
+            gcs.close()
+            triggers = list(endpoint.trigger_log)
+            stats = endpoint.stats
+        time.sleep(0.2)  # the relay has flushed every line before the session closed the link
+    finally:
+        if relay is not None:
+            relay.terminate()
+            relay.wait(timeout=5)
+        sim.terminate()
+        sim.wait(timeout=5)
+
+    frames: list[tuple[int, int, int]] = []
+    seen_seq: set[int] = set()
+    for line in stamps.read_text().splitlines():
+        t_ns, seq, scen = map(int, line.split())
+        if seq in seen_seq:
+            continue  # a retransmission (same seq) of a command already stamped
+        seen_seq.add(seq)
+        frames.append((t_ns, seq, scen))
+    if len(frames) != len(triggers):
+        raise RuntimeError(f"{len(triggers)} executed triggers but {len(frames)} RUN_SCENARIO frames "
+                           "on the link")
+    off_ms: list[float] = []
+    ok_ms: list[float] = []
+    endpoint_ms: list[float] = []
+    for (info, action, called_ns), (t_ns, _seq, scen) in zip(triggers, frames, strict=True):
+        expected = 5 if action == "neutral" else {"I": 1, "II": 2, "III": 3, "IV": 4}[action.split()[1]]
+        if scen != expected:
+            raise RuntimeError(f"trigger {action} paired with RUN_SCENARIO {scen}: the pairing is off")
+        (ok_ms if action == "neutral" else off_ms).append((t_ns - info.rx_monotonic_ns) / 1e6)
+        # the endpoint's share: datagram readable -> the session's start_scenario/neutral called
+        endpoint_ms.append((called_ns - info.rx_monotonic_ns) / 1e6)
+    both = off_ms + ok_ms
+    return {
+        "trigger_to_command_ms_p50": summary(off_ms)["p50"],
+        "trigger_to_command_ms_p99": summary(off_ms)["p99"],
+        "target_p99_ms": TARGET_P99_MS,
+        "meets_target": summary(off_ms)["p99"] <= TARGET_P99_MS,
+        "off_triggers": summary(off_ms),
+        "ok_triggers": summary(ok_ms) if ok_ms else None,
+        "all_triggers": summary(both),
+        "endpoint_share_ms": summary(endpoint_ms),
+        "cycles": cycles,
+        "failed_triggers": failures,
+        "rearms_between_triggers": rearms,
+        "link_events": link_events,
+        "duplicates": stats.duplicates,
+        "acks": stats.acks,
+        "wall_s": round(wall_s, 2),
+        "path": "pymavlink GCS -UDP-> MavlinkTrigger -> Session -TCP-> relay (stamp) -TCP-> emass sim serve",
+        "machine": {"python": platform.python_version(), "platform": platform.platform(),
+                    "cpus": os.cpu_count()},
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=Path, default=Path("build/bench/mavlink.json"))
+    parser.add_argument("--cycles", type=int, default=1000, help="OFF triggers to measure (>= 1000 for the "
+                        "issue's figure); each cycle also measures one OK trigger")
+    parser.add_argument("--relay", help=argparse.SUPPRESS)
+    parser.add_argument("--stamps", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.relay:
+        return relay_main(args.relay, args.stamps)
+    with tempfile.TemporaryDirectory(prefix="emass-bench-mavlink-") as tmp:
+        result = run_benchmark(args.cycles, Path(tmp))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    off, ok = result["off_triggers"], result["ok_triggers"]
+    print(f"trigger -> RUN_SCENARIO on the coil-driver link, {off['n']} OFF triggers: "
+          f"p50 {off['p50']:.3f} ms, p99 {off['p99']:.3f} ms, max {off['max']:.3f} ms "
+          f"(target p99 <= {TARGET_P99_MS} ms)")
+    if ok:
+        print(f"  {ok['n']} OK triggers (-> RUN_SCENARIO neutral): p50 {ok['p50']:.3f} ms, "
+              f"p99 {ok['p99']:.3f} ms")
+    ep = result["endpoint_share_ms"]
+    print(f"  of which the MAVLink endpoint (datagram -> session call): p50 {ep['p50']:.3f} ms, "
+          f"p99 {ep['p99']:.3f} ms; the rest is the session's (queue to its I/O thread, write)")
+    print(f"  triggers not ACCEPTED {result['failed_triggers']}, re-arms between triggers "
+          f"{result['rearms_between_triggers']}, wall {result['wall_s']} s; written {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
