@@ -695,25 +695,24 @@ class Message:
 
     @classmethod
     def from_payload(cls, payload: bytes) -> Self:
-        """Parse a payload; :class:`MessageError` if it is too short for this type (``bad_length``)."""
+        """Parse a payload; :class:`MessageError` if it is too short for this type (``bad_length``).
+
+        (Replaced per class by generated code of the same behaviour, see :func:`_compile_decoder`.)
+        """
         if len(payload) < cls.MIN_PAYLOAD:
-            raise MessageError(
-                f"{cls.NAME} payload of {len(payload)} bytes is shorter than "
-                f"its {cls.MIN_PAYLOAD}-byte fixed part"
-            )
-        values = cls._STRUCT.unpack_from(payload)
-        return cls._build(values)
+            raise _too_short(cls, len(payload))
+        return cls._build(cls._STRUCT.unpack_from(payload))
 
     @classmethod
     def _build(cls, values: Sequence[Any]) -> Self:
+        """An instance holding ``values`` (fixed fields in wire order), without validation."""
         obj = object.__new__(cls)
-        setattr_ = object.__setattr__
         if cls._CONVERT:
             values = list(values)
             for i, enum in cls._CONVERT:
                 values[i] = _enum_or_int(enum, values[i])
         for name, value in zip(cls._NAMES, values, strict=True):
-            setattr_(obj, name, value)
+            object.__setattr__(obj, name, value)
         return obj
 
     def to_fields(self) -> dict[str, Any]:
@@ -760,6 +759,53 @@ class Message:
     _DERIVED_FIELDS: ClassVar[tuple[str, ...]] = ()
 
 
+def _too_short(cls: type[Message], n: int) -> MessageError:
+    return MessageError(
+        f"{cls.NAME} payload of {n} bytes is shorter than its {cls.MIN_PAYLOAD}-byte fixed part"
+    )
+
+
+def _compile_decoder(cls: type[Message], *, override_from_payload: bool) -> None:
+    """Generate straight-line ``_build`` (and ``from_payload`` for fixed layouts) for ``cls``.
+
+    Decoding is the host's hot path (issue 2: >= 200000 frames/s); like :mod:`dataclasses`, we generate
+    the code once per class instead of looping over fields for every frame. Behaviour is that of the
+    generic :meth:`Message._build` / :meth:`Message.from_payload`; field names come from our own classes.
+    """
+    ns: dict[str, Any] = {
+        "_new": object.__new__,
+        "_cls": cls,
+        "_eoi": _enum_or_int,
+        "_unpack": cls._STRUCT.unpack_from,
+        "_size": cls._STRUCT.size,
+        "_short": _too_short,
+    }
+    body = ["    o = _new(_cls)"]
+    names = cls._NAMES
+    if names:
+        body.insert(0, "    " + ", ".join(f"v{i}" for i in range(len(names))) + ", = values")
+    for i, (name, meta) in enumerate(zip(names, cls._META, strict=True)):
+        enum = meta["enum"]
+        if enum is None:
+            expr = f"v{i}"
+        elif issubclass(enum, IntFlag):  # combinations are created on demand: go through the constructor
+            ns[f"_e{i}"] = enum
+            expr = f"_eoi(_e{i}, v{i})"
+        else:
+            ns[f"_m{i}"] = enum._value2member_map_
+            expr = f"_m{i}.get(v{i}, v{i})"
+        body.append(f"    o.{name} = {expr}")
+    body.append("    return o")
+    src = "def _build(values):\n" + "\n".join(body) + "\n"
+    src += "def from_payload(payload):\n"
+    src += "    if len(payload) < _size:\n        raise _short(_cls, len(payload))\n"
+    src += "    values = _unpack(payload)\n" + "\n".join(body) + "\n"
+    exec(src, ns)  # generated from our own field names (see the docstring)
+    cls._build = staticmethod(ns["_build"])  # type: ignore[method-assign,assignment]
+    if override_from_payload:
+        cls.from_payload = staticmethod(ns["from_payload"])  # type: ignore[method-assign,assignment]
+
+
 def _all_field_names(cls: type) -> list[str]:
     return [f.name for f in fields(cls)]  # type: ignore[arg-type]
 
@@ -799,6 +845,7 @@ def _message(
             else ((lambda o, _g=attrgetter(names[0]): (_g(o),)) if names else (lambda o: ()))
         )
         cls._CONVERT = tuple((i, m["enum"]) for i, m in enumerate(metas) if m["enum"] is not None)
+        _compile_decoder(cls, override_from_payload="from_payload" not in cls.__dict__)
         registry = MESSAGES_TO_HOST if direction == TO_HOST else MESSAGES_TO_DEVICE
         if msg_type in registry:
             raise RuntimeError(f"two message classes for type 0x{msg_type:02x} {direction}")

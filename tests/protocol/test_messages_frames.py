@@ -355,3 +355,23 @@ def test_from_fields_checks_names_and_derived_counts() -> None:
     assert HelloReply.from_fields(
         HelloReply(1, 0, 0, 1, 0, bytes(range(8)), 1, 32, 32, 0, 5, 96).to_fields()
     ).build_hash == bytes(range(8))
+
+
+def test_generated_decoders_equal_the_generic_code(message_vectors: dict) -> None:
+    from emass.protocol.messages import Message, message_class
+
+    generic_build = Message.__dict__["_build"].__func__
+    checked = set()
+    for vec in message_vectors["messages"]:
+        cls = message_class(vec["type"], vec["direction"])
+        payload = bytes.fromhex(vec["payload_hex"])
+        values = cls._STRUCT.unpack_from(payload)
+        fast, slow = cls._build(values), generic_build(cls, values)
+        for name in cls._NAMES:
+            a, b = getattr(fast, name), getattr(slow, name)
+            assert a == b and type(a) is type(b), (cls.NAME, name)
+        # unknown enum values stay ints in both
+        checked.add(cls)
+    assert len(checked) == len(MESSAGES_TO_HOST) + len(MESSAGES_TO_DEVICE)
+    odd = DeviceHeartbeat._build((1, 77, 0, 0, 0, 0))
+    assert odd.state == 77 and type(odd.state) is int
