@@ -560,31 +560,32 @@ def _wire(
     return field(default=default, metadata=meta)
 
 
-def u8(**kw: Any) -> Any:
+# Field constructors by wire type; keywords: lo, hi (meaningful range), enum, default.
+def _u8(**kw: Any) -> Any:
     return _wire("B", **kw)
 
 
-def i8(**kw: Any) -> Any:
+def _i8(**kw: Any) -> Any:
     return _wire("b", **kw)
 
 
-def u16(**kw: Any) -> Any:
+def _u16(**kw: Any) -> Any:
     return _wire("H", **kw)
 
 
-def i16(**kw: Any) -> Any:
+def _i16(**kw: Any) -> Any:
     return _wire("h", **kw)
 
 
-def u32(**kw: Any) -> Any:
+def _u32(**kw: Any) -> Any:
     return _wire("I", **kw)
 
 
-def f32(**kw: Any) -> Any:
+def _f32(**kw: Any) -> Any:
     return _wire("f", **kw)
 
 
-def angle_cdeg(**kw: Any) -> Any:
+def _angle_cdeg(**kw: Any) -> Any:
     return _wire("H", lo=0, hi=ANGLE_CDEG_MAX, **kw)
 
 
@@ -864,7 +865,7 @@ def _message(
 class Hello(Message):
     """Start of a session; the device answers ACK + HELLO_REPLY."""
 
-    host_protocol: int = u8(default=PROTOCOL_VERSION)
+    host_protocol: int = _u8(default=PROTOCOL_VERSION)
 
 
 @_message(MsgType.HEARTBEAT, TO_DEVICE)
@@ -872,7 +873,7 @@ class Hello(Message):
 class HostHeartbeat(Message):
     """Host keep-alive (watchdog, SPEC §4); never acknowledged."""
 
-    host_time_ms: int = u32()
+    host_time_ms: int = _u32()
 
 
 @_message(MsgType.ARM, TO_DEVICE)
@@ -898,8 +899,8 @@ class Estop(Message):
 class SetParam(Message):
     """Set one parameter (SPEC §3.4); validated against :data:`PARAM_SPECS` on construction."""
 
-    param: int = u8(enum=Param)
-    value: float = f32()
+    param: int = _u8(enum=Param)
+    value: float = _f32()
 
     def _validate_extra(self, semantic: bool) -> None:
         if semantic:
@@ -914,7 +915,7 @@ class SetParam(Message):
 class GetParam(Message):
     """Ask for one parameter, or all of them with ``param = GET_PARAM_ALL`` (0xFF)."""
 
-    param: int = u8(default=GET_PARAM_ALL)
+    param: int = _u8(default=GET_PARAM_ALL)
 
     def _validate_extra(self, semantic: bool) -> None:
         if semantic and self.param != GET_PARAM_ALL and self.param not in Param._value2member_map_:
@@ -932,9 +933,9 @@ class GetParam(Message):
 class SetCoil(Message):
     """Energise one coil (0-based index) with a signed set-point in mA; 0 switches it off."""
 
-    coil: int = u8(hi=MAX_COIL_INDEX)
-    current_ma: int = i16(lo=-10000, hi=10000)  # I_MAX_A can be at most 10 A (SPEC §3.4)
-    max_on_ms: int = u16(hi=60000, default=0)  # COIL_MAX_ON_S is at most 60 s; 0 = COIL_MAX_ON_S
+    coil: int = _u8(hi=MAX_COIL_INDEX)
+    current_ma: int = _i16(lo=-10000, hi=10000)  # I_MAX_A can be at most 10 A (SPEC §3.4)
+    max_on_ms: int = _u16(hi=60000, default=0)  # COIL_MAX_ON_S is at most 60 s; 0 = COIL_MAX_ON_S
 
 
 @_message(MsgType.RUN_SCENARIO, TO_DEVICE, fixed=("scenario", "law", "flags", "target1_cdeg", "target2_cdeg"))
@@ -945,11 +946,11 @@ class RunScenario(Message):
     Wire layout: the fixed fields, then ``n1:u8 n2:u8 coils1:u8[n1] coils2:u8[n2]`` (SPEC §3.3).
     """
 
-    scenario: int = u8(enum=Scenario)
-    law: int = u8(enum=ControlLaw, default=ControlLaw.DEFAULT)
-    flags: int = u8(enum=RunFlags, default=RunFlags.NONE)
-    target1_cdeg: int = angle_cdeg(default=0)
-    target2_cdeg: int = angle_cdeg(default=0)
+    scenario: int = _u8(enum=Scenario)
+    law: int = _u8(enum=ControlLaw, default=ControlLaw.DEFAULT)
+    flags: int = _u8(enum=RunFlags, default=RunFlags.NONE)
+    target1_cdeg: int = _angle_cdeg(default=0)
+    target2_cdeg: int = _angle_cdeg(default=0)
     coils1: tuple[int, ...] = ()
     coils2: tuple[int, ...] = ()
 
@@ -1050,8 +1051,8 @@ class TareTilt(Message):
 class StepMagnet(Message):
     """Move one magnet (0 or 1) by ``steps`` coils (signed: positive = increasing angle)."""
 
-    magnet: int = u8(hi=1)
-    steps: int = i8()
+    magnet: int = _u8(hi=1)
+    steps: int = _i8()
 
 
 @_message(MsgType.SET_ESTIMATE, TO_DEVICE)
@@ -1059,8 +1060,8 @@ class StepMagnet(Message):
 class SetEstimate(Message):
     """Tell the device where the magnets are (only while no scenario runs)."""
 
-    angle1_cdeg: int = angle_cdeg()
-    angle2_cdeg: int = angle_cdeg()
+    angle1_cdeg: int = _angle_cdeg()
+    angle2_cdeg: int = _angle_cdeg()
 
 
 @_message(MsgType.CLEAR_FAULTS, TO_DEVICE)
@@ -1077,12 +1078,12 @@ class ClearFaults(Message):
 class DeviceHeartbeat(Message):
     """Device keep-alive at 5 Hz with its state and link counters."""
 
-    device_time_us: int = u32()
-    state: int = u8(enum=DeviceState)
-    faults: int = u16(hi=(1 << len(FaultCode)) - 1)
-    rx_frames: int = u16()
-    rx_errors: int = u16()
-    tx_dropped: int = u16()
+    device_time_us: int = _u32()
+    state: int = _u8(enum=DeviceState)
+    faults: int = _u16(hi=(1 << len(FaultCode)) - 1)
+    rx_frames: int = _u16()
+    rx_errors: int = _u16()
+    tx_dropped: int = _u16()
 
 
 @_message(MsgType.HELLO_REPLY, TO_HOST)
@@ -1090,18 +1091,18 @@ class DeviceHeartbeat(Message):
 class HelloReply(Message):
     """Who the device is: protocol, firmware version and build, board, sizes, capabilities, clock."""
 
-    protocol: int = u8()
-    protocol_minor: int = u8()
-    fw_major: int = u8()
-    fw_minor: int = u8()
-    fw_patch: int = u8()
+    protocol: int = _u8()
+    protocol_minor: int = _u8()
+    fw_major: int = _u8()
+    fw_minor: int = _u8()
+    fw_patch: int = _u8()
     build_hash: bytes = _wire("8s")
-    board: int = u8(enum=Board)
-    coil_count: int = u8(hi=COIL_COUNT)
-    gate_count: int = u8(hi=GATE_COUNT)
-    capabilities: int = u16(enum=Capability)
-    device_time_us: int = u32()
-    max_payload: int = u8()
+    board: int = _u8(enum=Board)
+    coil_count: int = _u8(hi=COIL_COUNT)
+    gate_count: int = _u8(hi=GATE_COUNT)
+    capabilities: int = _u16(enum=Capability)
+    device_time_us: int = _u32()
+    max_payload: int = _u8()
 
     @property
     def firmware_version(self) -> str:
@@ -1113,8 +1114,8 @@ class HelloReply(Message):
 class Ack(Message):
     """The command (seq, type) was executed."""
 
-    acked_seq: int = u16()
-    acked_type: int = u8(enum=MsgType)
+    acked_seq: int = _u16()
+    acked_type: int = _u8(enum=MsgType)
 
 
 @_message(MsgType.NACK, TO_HOST)
@@ -1122,9 +1123,9 @@ class Ack(Message):
 class Nack(Message):
     """The command (seq, type) was refused; ``error`` says why (SPEC §3.5)."""
 
-    acked_seq: int = u16()
-    acked_type: int = u8()
-    error: int = u8(enum=ErrorCode)
+    acked_seq: int = _u16()
+    acked_type: int = _u8()
+    error: int = _u8(enum=ErrorCode)
 
     @classmethod
     def from_payload(cls, payload: bytes) -> Self:
@@ -1138,8 +1139,8 @@ class Nack(Message):
 class ParamValue(Message):
     """The value of one parameter, after SET_PARAM or GET_PARAM."""
 
-    param: int = u8(enum=Param)
-    value: float = f32()
+    param: int = _u8(enum=Param)
+    value: float = _f32()
 
 
 @_message(MsgType.SCENARIO_STATUS, TO_HOST)
@@ -1147,15 +1148,15 @@ class ParamValue(Message):
 class ScenarioStatus(Message):
     """Progress of the running scenario, on every state change and at STATUS_RATE_HZ."""
 
-    device_time_us: int = u32()
-    scenario: int = u8(enum=Scenario)
-    law: int = u8(enum=ControlLaw)
-    state: int = u8(enum=ScenarioState)
-    result: int = u8(enum=ScenarioResult)
-    progress_pct: int = u8(hi=100)
-    elapsed_us: int = u32()
-    angle1_cdeg: int = angle_cdeg()
-    angle2_cdeg: int = angle_cdeg()
+    device_time_us: int = _u32()
+    scenario: int = _u8(enum=Scenario)
+    law: int = _u8(enum=ControlLaw)
+    state: int = _u8(enum=ScenarioState)
+    result: int = _u8(enum=ScenarioResult)
+    progress_pct: int = _u8(hi=100)
+    elapsed_us: int = _u32()
+    angle1_cdeg: int = _angle_cdeg()
+    angle2_cdeg: int = _angle_cdeg()
 
 
 @_message(MsgType.GATE_EVENT, TO_HOST)
@@ -1163,10 +1164,10 @@ class ScenarioStatus(Message):
 class GateEvent(Message):
     """An optical gate changed: ``blocked`` 1 when a magnet starts covering it, 0 when it clears."""
 
-    counter: int = u16()
-    device_time_us: int = u32()
-    gate: int = u8(hi=MAX_COIL_INDEX)
-    blocked: int = u8(hi=1)
+    counter: int = _u16()
+    device_time_us: int = _u32()
+    gate: int = _u8(hi=MAX_COIL_INDEX)
+    blocked: int = _u8(hi=1)
 
 
 @_message(MsgType.TILT_SAMPLE, TO_HOST)
@@ -1174,10 +1175,10 @@ class GateEvent(Message):
 class TiltSample(Message):
     """Roll and pitch in centidegrees about the paper's x and y axes, after tare."""
 
-    counter: int = u16()
-    device_time_us: int = u32()
-    roll_cdeg: int = i16()
-    pitch_cdeg: int = i16()
+    counter: int = _u16()
+    device_time_us: int = _u32()
+    roll_cdeg: int = _i16()
+    pitch_cdeg: int = _i16()
 
 
 @_message(MsgType.COIL_STATE, TO_HOST, fixed=("counter", "device_time_us", "energised"))
@@ -1185,9 +1186,9 @@ class TiltSample(Message):
 class CoilState(Message):
     """Energised coils (bit i = coil index i) and their set-points in mA, ascending coil index."""
 
-    counter: int = u16()
-    device_time_us: int = u32()
-    energised: int = u32()
+    counter: int = _u16()
+    device_time_us: int = _u32()
+    energised: int = _u32()
     current_ma: tuple[int, ...] = ()
 
     def _validate_extra(self, semantic: bool) -> None:
@@ -1254,13 +1255,13 @@ class CoilState(Message):
 class MagnetState(Message):
     """The device's estimate of both magnets: angles (cdeg) and velocities (decidegrees/s)."""
 
-    counter: int = u16()
-    device_time_us: int = u32()
-    angle1_cdeg: int = angle_cdeg()
-    velocity1_ddeg_s: int = i16()
-    angle2_cdeg: int = angle_cdeg()
-    velocity2_ddeg_s: int = i16()
-    flags: int = u8(enum=MagnetFlags)
+    counter: int = _u16()
+    device_time_us: int = _u32()
+    angle1_cdeg: int = _angle_cdeg()
+    velocity1_ddeg_s: int = _i16()
+    angle2_cdeg: int = _angle_cdeg()
+    velocity2_ddeg_s: int = _i16()
+    flags: int = _u8(enum=MagnetFlags)
 
 
 @_message(MsgType.FAULT, TO_HOST)
@@ -1268,9 +1269,9 @@ class MagnetState(Message):
 class Fault(Message):
     """A fault (SPEC §3.6); every coil was de-energised before it was sent."""
 
-    device_time_us: int = u32()
-    code: int = u8(enum=FaultCode)
-    detail: int = u8()
+    device_time_us: int = _u32()
+    code: int = _u8(enum=FaultCode)
+    detail: int = _u8()
 
 
 @_message(MsgType.TEXT, TO_HOST, fixed=("level",))
@@ -1278,7 +1279,7 @@ class Fault(Message):
 class Text(Message):
     """A log line from the device (UTF-8, at most 95 bytes, not NUL-terminated)."""
 
-    level: int = u8(enum=TextLevel)
+    level: int = _u8(enum=TextLevel)
     text: str = ""
 
     def _validate_extra(self, semantic: bool) -> None:
