@@ -12,7 +12,7 @@ from __future__ import annotations
 from binascii import crc_hqx
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 from cobs import cobs
 from emass.protocol.errors import FrameError, MessageError
@@ -117,7 +117,7 @@ class DecoderStats:
     bytes_received: int = 0
     """Every byte fed, delimiters included."""
 
-    ERROR_COUNTERS = (
+    ERROR_COUNTERS: ClassVar[tuple[str, ...]] = (
         "bad_cobs",
         "too_short",
         "bad_crc",
