@@ -10,6 +10,8 @@ import argparse
 import importlib
 import sys
 
+from emass.protocol.errors import EmassError
+
 from emass import __version__
 
 # (module, attribute): modules that define `register(subparsers)`. Missing modules are skipped so that a
@@ -56,6 +58,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rc = args.func(args)
     except CliError as exc:
+        print(f"emass: error: {exc}", file=sys.stderr)
+        return 2
+    except EmassError as exc:
+        # Every project error names what was wrong; the user gets that, not a traceback.
         print(f"emass: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
