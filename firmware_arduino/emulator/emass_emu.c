@@ -21,6 +21,7 @@
  *   M ADDR LEN                 "mem HEX": LEN raw bytes of the data space from ADDR (hex), no side effects
  *   I ADDR                     "mem HEX": one I/O register read through simavr as the CPU would read it
  *                              (timer counters are computed on read); not for UDRn/TWDR (reading consumes)
+ *   H on | H off               cycle profile by flash address; "H [N]" lists the N hottest "h ADDR CYCLES"
  *   q                          quit
  * Events: "p PORT VALUE CYCLE" (output level of a port changed), "u UART HEXBYTE CYCLE" (byte sent by the
  * firmware on a UART in pipe mode), "t ADDR RW REG CYCLE" (an I2C transaction started), "R CYCLE" (the MCU
@@ -192,6 +193,12 @@ typedef struct {
 } watch_t;
 
 static watch_t watches[MAX_WATCH];
+
+/* Cycle profile: cycles spent at each flash word address while enabled ("H on"), for "where does the time
+ * go" questions; dumped by "H" as the addresses with the most cycles. */
+#define FLASH_WORDS (256 * 1024 / 2)
+static uint32_t *profile_cycles;
+static int profiling;
 static int n_watch;
 static uint64_t next_event_cycle = UINT64_MAX;
 
@@ -462,7 +469,10 @@ static void run_until(uint64_t target) {
 		if (avr->cycle >= next_event_cycle) fire_due();
 		feed_uarts();
 		uint32_t pc_before = avr->pc;
+		uint64_t cycle_before = avr->cycle;
 		int state = avr_run(avr);
+		if (profiling && pc_before / 2 < FLASH_WORDS)
+			profile_cycles[pc_before / 2] += (uint32_t)(avr->cycle - cycle_before);
 		if (avr->pc == 0 && pc_before != 0) {
 			/* reset (watchdog, or a jump to the reset vector): cycle timers were cleared */
 			out_printf("R %llu\n", (unsigned long long)avr->cycle);
@@ -703,6 +713,32 @@ static void handle_line(char *line) {
 		avr_io_addr_t io = AVR_DATA_TO_IO(addr);
 		uint8_t v = avr->io[io].r.c ? avr->io[io].r.c(avr, (avr_io_addr_t)addr, avr->io[io].r.param) : avr->data[addr];
 		out_printf("mem %02x\n", v);
+		break;
+	}
+	case 'H': {
+		if (a1 && (!strcmp(a1, "on") || !strcmp(a1, "off"))) {
+			if (!profile_cycles) profile_cycles = calloc(FLASH_WORDS, sizeof(uint32_t));
+			if (!profile_cycles) die("out of memory for the cycle profile");
+			profiling = !strcmp(a1, "on");
+			break;
+		}
+		/* the N (default 40) addresses with the most cycles: "h BYTE_ADDR CYCLES" */
+		int n = a1 ? atoi(a1) : 40;
+		if (!profile_cycles || n <= 0) {
+			out_printf("k %llu\n", (unsigned long long)avr->cycle);
+			break;
+		}
+		static uint8_t taken[FLASH_WORDS];
+		memset(taken, 0, sizeof(taken));
+		for (int k = 0; k < n; k++) {
+			uint32_t best = 0, at = 0;
+			for (uint32_t w = 0; w < FLASH_WORDS; w++)
+				if (!taken[w] && profile_cycles[w] > best) best = profile_cycles[w], at = w;
+			if (!best) break;
+			taken[at] = 1;
+			out_printf("h %x %u\n", at * 2, best);
+		}
+		out_printf("k %llu\n", (unsigned long long)avr->cycle);
 		break;
 	}
 	case 'q':

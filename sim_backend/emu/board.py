@@ -296,6 +296,24 @@ class EmulatedBoard:
         self._send(f"I {address:x}", flush=True)
         return self._mem_reply()[0]
 
+    def set_profiling(self, enabled: bool) -> None:
+        """Start or stop counting the cycles spent at each flash address (see :meth:`hot_spots`)."""
+        self._send("H on" if enabled else "H off")
+
+    def hot_spots(self, count: int = 40) -> list[tuple[int, int]]:
+        """The ``count`` flash byte addresses with the most cycles while profiling: (address, cycles)."""
+        self._send(f"H {int(count)}", flush=True)
+        spots: list[tuple[int, int]] = []
+        while True:
+            parts = self._readline().split()
+            if parts[0] == "k":
+                self.cycle = int(parts[1])
+                return spots
+            if parts[0] == "h":
+                spots.append((int(parts[1], 16), int(parts[2])))
+            elif parts[0] == "e":
+                raise EmulatorError(f"emulator refused a command: {' '.join(parts[1:])}")
+
     def seconds(self, cycle: int | None = None) -> float:
         """AVR time in seconds at ``cycle`` (default: now)."""
         return (self.cycle if cycle is None else cycle) / self.frequency_hz
@@ -339,6 +357,23 @@ def avr_tool(name: str) -> str:
     if path is None:
         raise EmulatorNotAvailable(f"{name} not found: install the Debian packages gcc-avr and binutils-avr")
     return path
+
+
+def function_ranges(elf: str | os.PathLike[str]) -> list[tuple[int, int, str]]:
+    """(start, end, name) of every sized text symbol of an AVR ELF, sorted by start (for cycle profiles)."""
+    out = subprocess.run(
+        [avr_tool("avr-nm"), "--defined-only", "-C", "-S", str(elf)],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    ranges = []
+    for line in out.splitlines():
+        parts = line.split(maxsplit=3)
+        if len(parts) == 4 and parts[2] in "tTwW":
+            start = int(parts[0], 16)
+            ranges.append((start, start + int(parts[1], 16), parts[3]))
+    return sorted(ranges)
 
 
 def elf_symbols(elf: str | os.PathLike[str]) -> dict[str, int]:

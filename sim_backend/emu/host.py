@@ -48,13 +48,18 @@ class ProtocolHost:
         self._seq = 0
         self._next_heartbeat = self.clock.monotonic()
         self.last_sent_cycle = 0
+        self.last_sent_bytes = 0
 
-    def send(self, msg: Message) -> int:
-        """Send one message; returns its seq."""
-        seq = self._seq
-        self._seq = (self._seq + 1) & 0xFFFF
+    def send(self, msg: Message, seq: int | None = None, *, resync: bool = False) -> int:
+        """Send one message (a new seq unless given); ``resync`` puts a 0x00 first (SPEC §2) so that a
+        receiver left mid-frame by noise starts afresh. Returns the seq."""
+        if seq is None:
+            seq = self._seq
+            self._seq = (self._seq + 1) & 0xFFFF
+        wire = (b"\x00" if resync else b"") + encode_message(msg, seq)
         self.last_sent_cycle = self.link.board.cycle
-        self.link.write(encode_message(msg, seq))
+        self.last_sent_bytes = len(wire)
+        self.link.write(wire)
         return seq
 
     def _heartbeat_if_due(self) -> None:
@@ -80,17 +85,22 @@ class ProtocolHost:
             got += self.poll(min(step_s, end - self.clock.monotonic()))
         return got
 
-    def command(self, msg: Message, timeout_s: float = 0.5) -> Reply:
-        """Send a command and wait for its ACK/NACK (SPEC §4); raises DeviceTimeout naming it."""
-        seq = self.send(msg)
-        sent = self.last_sent_cycle
-        end = self.clock.monotonic() + timeout_s
-        while self.clock.monotonic() < end:
-            for f in self.poll(min(0.01, end - self.clock.monotonic())):
-                m = f.message
-                if isinstance(m, Ack | Nack) and m.acked_seq == seq and m.acked_type == msg.TYPE:
-                    return Reply(f, sent)
-        raise DeviceTimeout(f"no ACK/NACK for {type(msg).__name__} (seq {seq}) within {timeout_s} s")
+    def command(self, msg: Message, timeout_s: float = 0.5, retries: int = 0) -> Reply:
+        """Send a command and wait for its ACK/NACK (SPEC §4), retransmitting it ``retries`` times with the
+        same seq (after a 0x00, SPEC §2); raises DeviceTimeout naming it."""
+        seq: int | None = None
+        for attempt in range(retries + 1):
+            seq = self.send(msg, seq, resync=attempt > 0)
+            sent = self.last_sent_cycle
+            end = self.clock.monotonic() + timeout_s
+            while self.clock.monotonic() < end:
+                for f in self.poll(min(0.01, end - self.clock.monotonic())):
+                    m = f.message
+                    if isinstance(m, Ack | Nack) and m.acked_seq == seq and m.acked_type == msg.TYPE:
+                        return Reply(f, sent)
+        raise DeviceTimeout(
+            f"no ACK/NACK for {type(msg).__name__} (seq {seq}) within {retries + 1} x {timeout_s} s"
+        )
 
     def messages(self, kind: type[Message]) -> list[tuple[float, Message]]:
         """Every received message of ``kind`` with its receive time."""

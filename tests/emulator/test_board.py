@@ -207,3 +207,22 @@ def test_memory_and_io_reads(echo_elf: Path) -> None:
         assert board.read_memory(0x22, 1) == b"\xa5"  # PORTA, mirrored by the program
         with pytest.raises(EmulatorError, match="inside the data space"):
             board.read_memory(0x21FF, 2)
+
+
+def test_cycle_profile_finds_the_busy_function(echo_elf: Path) -> None:
+    from emass.sim_backend.emu.board import function_ranges
+
+    ranges = function_ranges(echo_elf)
+    with EmulatedBoard(echo_elf) as board:
+        board.set_profiling(True)
+        board.run_until(5 * MS)
+        spots = board.hot_spots(50)
+    assert spots and sum(c for _a, c in spots) <= 5 * MS
+    by_name: dict[str, int] = {}
+    for addr, cycles in spots:
+        for start, end, name in ranges:
+            if start <= addr < end:
+                by_name[name] = by_name.get(name, 0) + cycles
+    # the test program spends its time in main's polling loop (loop_marker is a 5-cycle call)
+    assert max(by_name, key=lambda n: by_name[n]) == "main"
+    assert "loop_marker" in by_name

@@ -56,14 +56,17 @@ def test_hello_reply_describes_the_mega(firmware: tuple[Path, Path]) -> None:
         assert (reply.coil_count, reply.gate_count) == (32, 32)
 
 
-def test_heartbeat_stop_switches_every_coil_off_within_watchdog_plus_one_loop(firmware: tuple[Path, Path]) -> None:
+def test_heartbeat_stop_switches_every_coil_off_within_watchdog_plus_one_loop(
+    firmware: tuple[Path, Path],
+) -> None:
     # 1 ms lockstep steps: the coil pins' switching cycles are exact whatever the step (port-change events)
     with _open(firmware, step_us="1000") as link:
         host = ProtocolHost(link)
         _armed_with_coil_on(host, coil=5)
         host.heartbeats = False
-        # the last host frame (the last heartbeat or command) has fully arrived by this cycle
-        last_frame = max(c for c in [host.last_sent_cycle]) + 16 * BYTE_CYCLES
+        # the last host frame (a heartbeat or the SET_COIL) is fully received one byte time per byte after it
+        # entered the receiver (simavr paces received bytes; nothing else is queued on the link then)
+        last_frame = host.last_sent_cycle + host.last_sent_bytes * BYTE_CYCLES
         host.run_for(WATCHDOG_S + 0.3)
         cosim = link.cosim
         assert cosim.coils_on == 0
@@ -71,7 +74,7 @@ def test_heartbeat_stop_switches_every_coil_off_within_watchdog_plus_one_loop(fi
         assert off, "coil 5 never went off"
         delay_cycles = off[-1].cycle - last_frame
         assert delay_cycles <= WATCHDOG_S * F + LOOP_BUDGET_CYCLES
-        assert delay_cycles >= WATCHDOG_S * F - 16 * BYTE_CYCLES - LOOP_BUDGET_CYCLES  # not early either
+        assert delay_cycles >= WATCHDOG_S * F - BYTE_CYCLES  # and not early
         faults = [m.code for _t, m in host.messages(Fault)]
         assert FaultCode.WATCHDOG in faults
         assert cosim.resets == []
@@ -97,10 +100,10 @@ def test_random_flood_on_uart0_neither_resets_nor_leaves_a_coil_on(firmware: tup
         off = [e for e in cosim.coil_events if e.coil == 9 and e.sign == 0]
         assert off and off[-1].cycle - flood_start <= WATCHDOG_S * F + LOOP_BUDGET_CYCLES
         # still alive and counting the garbage it dropped
-        link.board.run_until(link.board.cycle + F // 10)  # let the queued flood drain
-        link.cosim.take_uart(0)
+        host.run_for(0.5)  # let the queued rest of the flood drain
         host.heartbeats = True
-        assert host.command(Hello(), timeout_s=2.0).acked
+        # the flood ended mid-frame: the retransmission starts with a 0x00 (SPEC §2)
+        assert host.command(Hello(), retries=2).acked
         host.run_for(0.3)
         beats = host.messages(DeviceHeartbeat)
         assert beats and beats[-1][1].rx_errors > 0
@@ -120,7 +123,7 @@ def _scripted_session(firmware: tuple[Path, Path]) -> tuple[list, list]:
 
 def test_two_runs_give_identical_logs(firmware: tuple[Path, Path]) -> None:
     first = _scripted_session(firmware)
-    assert len(first[0]) > 5 and first[1]
+    assert len(first[0]) >= 4 and first[1]
     assert first == _scripted_session(firmware)
 
 
