@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import subprocess
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -85,6 +86,10 @@ FW_VERSION = (0, 1, 0)
 """Version of the simulated driver reported in HELLO_REPLY."""
 HEARTBEAT_PERIOD_S = 0.2
 """Device HEARTBEAT at 5 Hz (SPEC §4)."""
+IMU_RATE_HZ = 100.0
+"""The IMU is read at least this often (the TILT_LIMIT interlock), whatever TILT_RATE_HZ is."""
+PLANT_BATCH_S = 0.01
+"""Longest deferral of the plant while it rests with every coil off (see SimDevice._advance_plant)."""
 TX_BUFFER_BYTES = 512
 """Transmit ring of the simulated firmware (the real one has a comparable ring per UART)."""
 DUPLICATE_MEMORY = 8
@@ -217,6 +222,9 @@ class SimDevice:
         self._run: _Run | None = None
         self._hold_coils: dict[int, float] = {}
         self._tilt_tare = (0.0, 0.0)
+        self._plant_t_s = start_s
+        self._next_imu_s = start_s
+        self._imu_tilt = self.plant.tilt_deg() if self.options.imu else (0.0, 0.0)
         geo = self.mechanism.geometry
         self.estimator = GateEstimator(
             (self.params[Param.PARK_DEG_1], self.params[Param.PARK_DEG_2]),
@@ -255,14 +263,42 @@ class SimDevice:
 
     def _tick(self, t_s: float) -> None:
         dt = t_s - self.t_s
-        for edge in self.plant.advance(dt):
-            self._raw_gate_edge(edge.gate, edge.blocked, self._boot_s + edge.t_s)
         self.t_s = t_s
+        self._advance_plant(t_s)
+        self._read_imu(t_s)
         self._poll_rx(t_s)
         self._debounce(t_s)
         self._watchdog(t_s)
         self._control(t_s, dt)
         self._streams(t_s)
+
+    def _advance_plant(self, t_s: float, force: bool = False) -> None:
+        """Bring the plant to ``t_s``. While it is at rest with every coil off nothing can change but the
+        (damped) tilt, so the plant is then advanced in batches of up to PLANT_BATCH_S: a simulation-speed
+        measure only, it does not change what the device sees beyond delaying a magnet pushed off its rest
+        by the other's repulsion by at most that long."""
+        dt = t_s - self._plant_t_s
+        if dt <= 0:
+            return
+        if not force and dt < PLANT_BATCH_S and not any(self._coil_a):
+            v = self.plant.velocities_deg_s
+            if v[0] == 0.0 and v[1] == 0.0:
+                return
+        self._plant_t_s = t_s
+        for edge in self.plant.advance(dt):
+            self._raw_gate_edge(edge.gate, edge.blocked, self._boot_s + edge.t_s)
+
+    def _read_imu(self, t_s: float) -> None:
+        """Sample the IMU at IMU_RATE_HZ (or the faster TILT_RATE_HZ) and apply the TILT_LIMIT interlock."""
+        if not self.options.imu or t_s < self._next_imu_s:
+            return
+        rate = max(IMU_RATE_HZ, self.params[Param.TILT_RATE_HZ])
+        self._next_imu_s = max(self._next_imu_s + 1.0 / rate, t_s)
+        self._advance_plant(t_s, force=True)
+        self._imu_tilt = self.plant.tilt_deg()
+        tilt = max(abs(self._imu_tilt[0]), abs(self._imu_tilt[1]))
+        if self._armed() and tilt > self.params[Param.TILT_LIMIT_DEG]:
+            self._fault(FaultCode.TILT_LIMIT, 0)
 
     def _poll_rx(self, t_s: float) -> None:
         data = self.link.to_device.receive(t_s)
@@ -326,6 +362,7 @@ class SimDevice:
 
     def _apply(self, currents_a: list[float]) -> None:
         """Command the coils (plant) and tell the estimator (it predicts from the device's own commands)."""
+        self._advance_plant(self.t_s, force=True)  # the old currents acted until now
         self._coil_a = currents_a
         self.plant.set_coil_currents(currents_a)
         self.estimator.set_coil_currents(currents_a, self.t_s)
@@ -377,14 +414,10 @@ class SimDevice:
         if event is not None:
             self._fault(FaultCode.COIL_ON_TIME if event.kind == "on_time" else FaultCode.OVER_TEMPERATURE,
                         event.coil)
-            return
-        if self.options.imu:
-            roll, pitch = self.plant.tilt_deg()
-            if max(abs(roll), abs(pitch)) > p[Param.TILT_LIMIT_DEG]:
-                self._fault(FaultCode.TILT_LIMIT, 0)
 
     def _positions(self, ideal: bool) -> tuple[tuple[float, float], tuple[float, float]]:
         if ideal:
+            self._advance_plant(self.t_s, force=True)
             a = self.plant.angles_deg
             v = self.plant.velocities_deg_s
             return (float(a[0]), float(a[1])), (float(v[0]), float(v[1]))
@@ -438,7 +471,7 @@ class SimDevice:
         rate = p[Param.TILT_RATE_HZ]
         if self.options.imu and rate > 0 and t_s >= self._next_tilt_s:
             self._next_tilt_s = max(self._next_tilt_s + 1.0 / rate, t_s)
-            roll, pitch = self.plant.tilt_deg()
+            roll, pitch = self._imu_tilt
             r = _clamp_i16(round((roll - self._tilt_tare[0]) * 100))
             q = _clamp_i16(round((pitch - self._tilt_tare[1]) * 100))
             self._send_stream(TiltSample(counter=0, device_time_us=self.device_time_us(), roll_cdeg=r,
@@ -502,7 +535,13 @@ class SimDevice:
         if not is_command(msg_type):
             return
         error = ErrorCode.UNKNOWN_TYPE if reason == "unknown_type" else ErrorCode.BAD_LENGTH
-        self._reply_once(seq, msg_type, lambda: [Nack(acked_seq=seq, acked_type=msg_type, error=error)])
+
+        def refuse() -> list[Message]:
+            nack = Nack(acked_seq=seq, acked_type=msg_type, error=error)
+            self._send(nack)
+            return [nack]
+
+        self._reply_once(seq, msg_type, refuse)
 
     def _handle(self, frame: Frame) -> None:
         if frame.type == MsgType.HEARTBEAT:
@@ -513,8 +552,10 @@ class SimDevice:
         assert msg is not None
         self._reply_once(frame.seq, frame.type, lambda: self._execute(frame.seq, msg))
 
-    def _reply_once(self, seq: int, msg_type: int, execute) -> None:  # type: ignore[no-untyped-def]
-        """Execute (seq, type) once; a repeat within the last 8 commands re-sends the remembered reply."""
+    def _reply_once(self, seq: int, msg_type: int, execute: Callable[[], list[Message]]) -> None:
+        """Execute (seq, type) once; a repeat within the last 8 commands re-sends the remembered reply.
+
+        ``execute`` runs the command, sends its reply and returns it (to be remembered)."""
         key = (seq, msg_type)
         remembered = self._replies.get(key)
         if remembered is not None:
@@ -676,7 +717,7 @@ class SimDevice:
     def _cmd_tare_tilt(self, msg: Message) -> _Result:
         if not self.options.imu:
             return ErrorCode.NO_IMU, [], None
-        self._tilt_tare = tuple(float(x) for x in self.plant.tilt_deg())  # type: ignore[assignment]
+        self._tilt_tare = self._imu_tilt
         return None, [], None
 
     def _cmd_step_magnet(self, msg: Message) -> _Result:

@@ -212,6 +212,14 @@ class GateEstimator:
         assert self.model is not None
         cfg = self.config
         step = cfg.model_step_s
+        if not any(self._currents) and all(m.velocity_deg_s == 0.0 for m in self.magnets):
+            acc, lim = self.model.accelerations(self.angles_deg(), (0.0, 0.0), self._currents)
+            if abs(acc[0]) <= lim[0] and abs(acc[1]) <= lim[1]:
+                # at rest, coils off, repulsion within static friction: nothing moves
+                self._t = max(self._t, time_s)
+                for m in self.magnets:
+                    m.last_update_s = self._t
+                return
         while self._t < time_s - 1e-12:
             h = min(step, time_s - self._t)
             self._t += h

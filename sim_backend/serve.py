@@ -196,7 +196,11 @@ def serve(engine: SimEngine, endpoint: _Endpoint, duration_s: float = 0.0, perio
             now = time.monotonic() - t0
             data = endpoint.service(readable)
             if data:
-                engine.host_write(data, now)
+                # The bytes arrived at some time since the last pass; if this process was starved of CPU,
+                # the simulation is behind the wall clock and catches up below. Delivering them at the start
+                # of the catch-up (not at its end) keeps a starved server from seeing a host that fell silent
+                # (a false watchdog).
+                engine.host_write(data, engine.t_s)
             engine.run_until(now)
             out = engine.host_read(now)
             if out:
@@ -243,3 +247,23 @@ def register_sim_commands(sim_subparsers: argparse._SubParsersAction) -> None:
                    help="stop after S seconds of wall-clock time (default: run until interrupted)")
     add_device_arguments(p)
     p.set_defaults(func=_serve_command)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m emass.sim_backend.serve --pty``: the same as ``emass sim serve``, without the rest of the
+    command line."""
+    from emass.bench.cli import CliError
+
+    parser = argparse.ArgumentParser(prog="python -m emass.sim_backend.serve")
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    register_sim_commands(sub)
+    args = parser.parse_args(["serve", *(sys.argv[1:] if argv is None else argv)])
+    try:
+        return int(args.func(args))
+    except CliError as exc:
+        print(f"emass sim serve: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,68 @@
+"""Backends of the conformance suite: every test runs against each device URL listed here.
+
+* ``sim``: the simulated coil driver in-process, lockstep on a virtual clock (``sim://?clock=virtual``);
+* ``sim-pty``: the same driver behind ``emass sim serve --pty`` in its own process, real time, reached as a
+  serial port (the path it prints);
+* anything in ``EMASS_CONFORMANCE_URLS`` (comma-separated transport URLs, e.g. the emulated firmware's
+  ``emu://...``), so another backend joins without editing this file.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from emass.protocol.messages import Disarm, Estop
+from emass.protocol.transport import open_transport
+from emass.sim_backend.hostlink import HostLink
+
+sys.path.insert(0, str(Path(__file__).parent))
+from conformance_helper import Device  # noqa: E402
+
+BACKENDS = ["sim", "sim-pty"] + [u.strip() for u in os.environ.get("EMASS_CONFORMANCE_URLS", "").split(",")
+                                 if u.strip()]
+
+
+def _start_pty_server() -> tuple[subprocess.Popen[str], str]:
+    proc = subprocess.Popen([sys.executable, "-m", "emass.sim_backend.serve", "--pty", "--duration", "120"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    path = proc.stdout.readline().strip()
+    if not path.startswith("/dev/"):
+        proc.kill()
+        raise RuntimeError(f"emass sim serve --pty printed {path!r}; stderr: {proc.stderr.read()}")
+    return proc, path
+
+
+@pytest.fixture(params=BACKENDS)
+def device(request: pytest.FixtureRequest) -> Iterator[Device]:
+    """A fresh device (just reset: disarmed, magnets parked) and a host link to it."""
+    proc = None
+    if request.param == "sim":
+        url = "sim://?clock=virtual"
+    elif request.param == "sim-pty":
+        proc, url = _start_pty_server()
+    else:
+        url = request.param
+    transport = open_transport(url)
+    link = HostLink(transport)
+    try:
+        yield Device(link, request.param)
+    finally:
+        try:
+            # SPEC §6: at the end the host sends ESTOP then DISARM
+            link.send(Estop())
+            link.send(Disarm())
+        finally:
+            transport.close()
+            if proc is not None:
+                proc.terminate()
+                try:
+                    proc.wait(timeout=5)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
