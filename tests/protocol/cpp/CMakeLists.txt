@@ -32,3 +32,12 @@ set_tests_properties(protocol_cpp_avr_vs_host PROPERTIES TIMEOUT 180)
 add_executable(emass_protocol_bench bench_decoder.cpp)
 set_target_properties(emass_protocol_bench PROPERTIES CXX_STANDARD 17 CXX_STANDARD_REQUIRED ON)
 target_link_libraries(emass_protocol_bench PRIVATE emass_protocol)
+
+# The libFuzzer target's invariants replayed on the seed corpus with the ordinary compiler.
+add_executable(emass_fuzz_replay ${CMAKE_CURRENT_SOURCE_DIR}/../fuzz/fuzz_frame_decoder.cpp
+                                 ${CMAKE_CURRENT_SOURCE_DIR}/../fuzz/replay_main.cpp)
+set_target_properties(emass_fuzz_replay PROPERTIES CXX_STANDARD 17 CXX_STANDARD_REQUIRED ON)
+target_link_libraries(emass_fuzz_replay PRIVATE emass_protocol)
+add_test(NAME protocol_cpp_fuzz_corpus_replay
+         COMMAND emass_fuzz_replay ${CMAKE_SOURCE_DIR}/protocol/vectors/corpus)
+set_tests_properties(protocol_cpp_fuzz_corpus_replay PROPERTIES TIMEOUT 60)

@@ -148,8 +148,9 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
     size_t len = size - 1 > kMaxPayload ? kMaxPayload : size - 1;
     uint8_t* p = new uint8_t[len ? len : 1];
     memcpy(p, data + 1, len);
-    bool length_ok = payload_length_ok(dir, type == 0x40 ? kHeartbeat : type, p, static_cast<uint8_t>(len));
-    decode_struct(dir, type == 0x40 ? kHeartbeat : type, p, static_cast<uint8_t>(len), length_ok);
+    const uint8_t t = type == 0x40 ? static_cast<uint8_t>(kHeartbeat) : type;
+    bool length_ok = payload_length_ok(dir, t, p, static_cast<uint8_t>(len));
+    decode_struct(dir, t, p, static_cast<uint8_t>(len), length_ok);
     delete[] p;
   }
   return 0;
