@@ -1,0 +1,44 @@
+"""Pieces of the cycle measurements (tests/benchmarks/firmware_cycles.py) on the AVR test program, and the
+whole measurement on the real firmware once it is there."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+from emass.sim_backend.emu.board import EmulatedBoard
+
+_SPEC = importlib.util.spec_from_file_location(
+    "firmware_cycles", Path(__file__).resolve().parents[1] / "benchmarks" / "firmware_cycles.py"
+)
+assert _SPEC and _SPEC.loader
+fc = importlib.util.module_from_spec(_SPEC)
+sys.modules["firmware_cycles"] = fc
+_SPEC.loader.exec_module(fc)
+
+
+def test_frames_are_split_at_delimiters_with_their_first_byte_cycle() -> None:
+    stream = [(0, 5), (3, 10), (1, 11), (0, 12), (0, 13), (7, 20), (0, 21), (9, 30)]
+    assert fc._frames_with_first_cycle(stream) == [(10, b"\x03\x01\x00"), (20, b"\x07\x00")]
+
+
+def test_the_loop_marker_is_found_and_counts_loop_passes(echo_elf: Path) -> None:
+    # the test program calls wdt_disable() (a wdr) once in main before its loop; 'W' enables the watchdog
+    marks = fc._wdr_addresses_in_main(echo_elf)
+    assert marks
+    with EmulatedBoard(echo_elf) as board:
+        for addr in marks:
+            board.watch(addr)
+        board.run_until(2_000_000)
+        stats = board.stats()
+    assert [s.address for s in stats] == marks
+
+
+@pytest.mark.slow
+def test_full_measurement_on_the_firmware(firmware: tuple[Path, Path]) -> None:
+    figures = fc.measure(*firmware)
+    for key in ("loop_cycles_max", "loop_cycles_mean", "decode_cycles_per_byte"):
+        assert figures[key] is not None and figures[key] > 0
+    assert figures["loop_cycles_mean"] <= figures["loop_cycles_max"]
