@@ -41,3 +41,7 @@ target_link_libraries(emass_fuzz_replay PRIVATE emass_protocol)
 add_test(NAME protocol_cpp_fuzz_corpus_replay
          COMMAND emass_fuzz_replay ${CMAKE_SOURCE_DIR}/protocol/vectors/corpus)
 set_tests_properties(protocol_cpp_fuzz_corpus_replay PROPERTIES TIMEOUT 60)
+
+# stdin/stdout front end of the decoder for the Python-vs-C++ differential test (test_cpp_python_differential.py).
+add_executable(emass_decode_stream decode_stream_main.cpp)
+target_link_libraries(emass_decode_stream PRIVATE emass_protocol)
