@@ -123,6 +123,12 @@ def _run(args: argparse.Namespace) -> int:
 
     try:
         config = build_trigger_config(args)
+        # generate/import the 1.7 MB dialect module *before* the session arms the device: importing it holds
+        # the GIL for a few hundred ms, which would starve the session's heartbeats (device WATCHDOG fault)
+        from emass.bench.mavlink_dialect import load_dialect
+        from pymavlink import mavutil  # noqa: F401
+
+        load_dialect()
     except EmassError as exc:
         raise _cli_error(str(exc)) from exc
 

@@ -662,7 +662,7 @@ class MavlinkTrigger:
         self._send_ack(msg, result, note=text)
         self._decided(f"{kind} from {sender[0]}/{sender[1]}", result, text)
         if text and result != MAV_RESULT_ACCEPTED:
-            self._send_statustext(MAV_SEVERITY_WARNING, text)
+            self._send_statustext(MAV_SEVERITY_WARNING, f"EMASS: {text}")
 
     def _execute_failure(self, params: tuple[float, float, float, float],
                          trigger: TriggerInfo) -> tuple[int, str]:

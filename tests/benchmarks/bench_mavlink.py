@@ -106,12 +106,13 @@ def summary(values_ms: list[float]) -> dict[str, float]:
 
 
 def run_benchmark(cycles: int, workdir: Path) -> dict[str, Any]:
-    from emass.bench.mavlink_dialect import DIALECT_NAME
+    from emass.bench.mavlink_dialect import DIALECT_NAME, load_dialect
     from emass.bench.mavlink_session import SessionFaultTarget
     from emass.bench.mavlink_trigger import MAV_RESULT_ACCEPTED, MavlinkTrigger, TriggerConfig
     from emass.bench.session import Session, SessionConfig
     from pymavlink import mavutil
 
+    load_dialect()  # before the session arms: the import holds the GIL (see emass.bench.mavlink_cli)
     py = sys.executable
     sim = subprocess.Popen([py, "-m", "emass.bench.cli", "sim", "serve", "--tcp", "0", "--ideal-sensing"],
                            stdout=subprocess.PIPE, text=True)

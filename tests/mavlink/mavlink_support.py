@@ -191,19 +191,19 @@ class MavproxyPeer:
 
     def close(self) -> None:
         if self.proc.poll() is None:
+            # MAVProxy's "exit" (and SIGTERM) wait for its module threads for seconds; it keeps no state
+            # here (--no-state), so a short grace period and then SIGKILL
+            self.proc.terminate()
             try:
-                self.cmd("exit")
+                self.proc.wait(timeout=0.3)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        if self.proc.stdin is not None:
+            try:
+                self.proc.stdin.close()
             except OSError:
                 pass
-            try:
-                self.proc.wait(timeout=3)
-            except subprocess.TimeoutExpired:
-                self.proc.terminate()
-                try:
-                    self.proc.wait(timeout=3)
-                except subprocess.TimeoutExpired:
-                    self.proc.kill()
-                    self.proc.wait()
 
 
 def mavsdk_inject(port: int, motor: int, failure_type: str = "OFF",

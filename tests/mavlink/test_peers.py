@@ -59,7 +59,9 @@ def test_mavsdk_reads_the_gate_and_is_denied_when_disabled() -> None:
     endpoint, port = _mavsdk_endpoint(target, heartbeat_autopilot=MAV_AUTOPILOT_PX4, failure_enabled=False)
     try:
         verdict = mavsdk_inject(port, motor=1)
-        assert verdict["result"] == "DENIED", verdict
+        # MAVSDK reads SYS_FAILURE_EN and sends the command concurrently: if our PARAM_VALUE (0) arrives
+        # first it gives up with DISABLED without sending, otherwise our COMMAND_ACK says DENIED
+        assert verdict["result"] in ("DENIED", "DISABLED"), verdict
         assert target.started == []
         reads = target.records_of("rx", "PARAM_REQUEST_READ")
         assert reads, "MAVSDK did not read SYS_FAILURE_EN"

@@ -1,0 +1,155 @@
+"""End to end: ``emass mavlink`` (the real bench session) with the simulated coil driver and real peers.
+
+MAVProxy's ``long INJECT_FAILURE 101 1 N`` and MAVSDK-Python's failure injection each start the mapped
+scenario *on the simulated device*: the test reads the run log afterwards and finds the RUN_SCENARIO frame
+sent to the device, the device's SCENARIO_STATUS for that scenario, and the MAVLink traffic (the command, our
+COMMAND_ACK) logged next to it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from emass.bench.log import LogReader, RecordKind
+from emass.protocol.frames import Decoder
+from emass.protocol.messages import TO_DEVICE, TO_HOST, MsgType
+from mavlink_support import MavproxyPeer, free_udp_port, mavsdk_inject
+
+EMASS = os.path.join(os.path.dirname(sys.executable), "emass")
+SIM_PORT = "sim://?clock=wall&ideal_sensing=1"
+
+
+class EmassMavlink:
+    """``emass mavlink ... --json`` as a subprocess; its JSON lines collected by a reader thread."""
+
+    def __init__(self, args: list[str], data_dir: Path) -> None:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen([EMASS, "mavlink", *args, "--json",
+                                      "--data-dir", str(data_dir)],
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        self.events: list[dict] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            if line.startswith("{"):
+                self.events.append(json.loads(line))
+
+    def wait_event(self, name: str, timeout_s: float = 20.0) -> dict:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            for e in self.events:
+                if e.get("event") == name:
+                    return e
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.02)
+        err = self.proc.stderr.read() if self.proc.poll() is not None and self.proc.stderr else ""
+        raise AssertionError(f"emass mavlink: no {name!r} event; events {self.events}; stderr:\n{err}")
+
+    def stop(self) -> dict:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+        self.proc.wait(timeout=15)
+        self._reader.join(timeout=5)
+        assert self.proc.returncode == 0, self.proc.stderr.read() if self.proc.stderr else ""
+        return self.wait_event("summary", timeout_s=1)
+
+
+def scenarios_on_the_link(log_path: str) -> tuple[list[int], list[int], list[bytes], list[dict]]:
+    """(RUN_SCENARIO ids sent, SCENARIO_STATUS ids received, MAVLink frames logged, events) from a run log."""
+    sent, reported, mavlink, events = [], [], [], []
+    to_dev, to_host = Decoder(TO_DEVICE), Decoder(TO_HOST)
+    for rec in LogReader(log_path).records():
+        if rec.kind == RecordKind.TX_FRAME:
+            for f in to_dev.feed(rec.data):
+                if f.type == MsgType.RUN_SCENARIO:
+                    sent.append(int(f.message.scenario))
+        elif rec.kind == RecordKind.RX_FRAME:
+            for f in to_host.feed(rec.data):
+                if f.type == MsgType.SCENARIO_STATUS:
+                    reported.append(int(f.message.scenario))
+        elif rec.kind in (RecordKind.EXT_RX, RecordKind.EXT_TX):
+            assert rec.data[0] == 1  # channel 1 = MAVLink
+            mavlink.append(bytes(rec.data[1:]))
+        elif rec.kind == RecordKind.EVENT:
+            events.append(rec.event())
+    return sent, reported, mavlink, events
+
+
+def _msgid(frame: bytes) -> int:
+    return frame[7] | frame[8] << 8 | frame[9] << 16 if frame[0] == 0xFD else frame[5]
+
+
+def test_mavproxy_triggers_the_scenario_on_the_simulated_device(tmp_path: Path) -> None:
+    port = free_udp_port()
+    app = EmassMavlink(["--mav", f"udpin:127.0.0.1:{port}", "--port", SIM_PORT, "--enable-injection"],
+                       tmp_path / "runs")
+    peer = None
+    try:
+        ready = app.wait_event("ready")
+        assert ready["motor_map"] == "1=I,2=III,3=IV,4=II" and ready["injection_enabled"]
+        peer = MavproxyPeer(port, str(tmp_path))
+        peer.cmd("long INJECT_FAILURE 101 1 3")  # autopilot motor 3 (front left) -> paper motor IV
+        peer.wait_line("Got COMMAND_ACK: INJECT_FAILURE: ACCEPTED", timeout_s=15)
+        decision = app.wait_event("decision")
+        assert decision["result"] == "ACCEPTED" and "scenario IV started" in decision["text"]
+        peer.wait_line("AP: EMASS: motor IV RUNNING", timeout_s=10)
+    finally:
+        if peer is not None:
+            peer.close()
+        summary = app.stop()
+    assert summary["scenarios_started"] == 1 and summary["acks"].get("ACCEPTED") == 1
+    sent, reported, mavlink, events = scenarios_on_the_link(summary["log"])
+    assert sent == [4], sent
+    assert 4 in reported  # the device ran scenario IV
+    ids = [_msgid(f) for f in mavlink]
+    assert 76 in ids and 77 in ids and 0 in ids  # COMMAND_LONG received, COMMAND_ACK and HEARTBEAT sent
+    acks = [e for e in events if e.get("event") == "mavlink_ack"]
+    assert any("scenario IV started" in e["decision"] for e in acks)
+    starts = [e for e in events if e.get("event") == "run_start"]
+    assert starts and starts[0]["trigger"]["source"] == "COMMAND_LONG"
+    assert starts[0]["trigger"]["autopilot_motor"] == 3
+
+
+@pytest.mark.parametrize("motor,paper", [(2, 3)])
+def test_mavsdk_triggers_the_scenario_on_the_simulated_device(tmp_path: Path, motor: int, paper: int) -> None:
+    port = free_udp_port()
+    # no autopilot on this bench: `emass mavlink` takes component 1 so that MAVSDK finds it (test_peers.py)
+    app = EmassMavlink(["--mav", f"udpout:127.0.0.1:{port}", "--port", SIM_PORT, "--enable-injection",
+                        "--compid", "1", "--autopilot", "generic"], tmp_path / "runs")
+    try:
+        app.wait_event("ready")
+        verdict = mavsdk_inject(port, motor=motor)
+        assert verdict["result"] == "SUCCESS", verdict
+    finally:
+        summary = app.stop()
+    sent, reported, _, _ = scenarios_on_the_link(summary["log"])
+    assert sent == [paper] and paper in reported
+
+
+def test_bad_options_give_clear_errors(tmp_path: Path) -> None:
+    from emass.bench.cli import main
+
+    for args, needle in (
+        (["--motor-map", "1=V"], "motor map item"),
+        (["--watch", "esc-info,nonsense"], "unknown MAVLink watcher"),
+        (["--compid", "0"], "component id 0"),
+        (["--signing-key-file", str(tmp_path / "missing.key")], "--signing-key-file"),
+    ):
+        proc = subprocess.run([EMASS, "mavlink",
+                               "--mav", "udpin:127.0.0.1:9",
+                               "--port", SIM_PORT, "--data-dir", str(tmp_path), *args],
+                              capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2, (args, proc.stdout, proc.stderr)
+        assert needle in proc.stderr, (args, proc.stderr)
+    assert main is not None
