@@ -78,7 +78,8 @@ def parse_emu_url(url: str, **overrides: Any) -> dict[str, Any]:
     return opts
 
 
-def _make_plant(config_path: str | None, seed: int) -> Any:
+def make_plant(config_path: str | None, seed: int) -> Any:
+    """The physics Plant (ARCHITECTURE.md) from a mechanism TOML (None: the default) and a noise seed."""
     try:
         from emass.sim_backend.physics.config import load_config
         from emass.sim_backend.physics.plant import Plant
@@ -97,7 +98,7 @@ class EmuTransport(BaseTransport):
         super().__init__(url)
         self._uart = opts["uart"]
         pinmap = PinMap.load(opts["pinmap"])
-        plant = _make_plant(opts["config"], opts["seed"]) if opts["physics"] else None
+        plant = make_plant(opts["config"], opts["seed"]) if opts["physics"] else None
         self.board = EmulatedBoard(
             opts["elf"],
             uart0="pipe",

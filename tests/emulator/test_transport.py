@@ -106,3 +106,32 @@ def test_open_transport_finds_the_emu_scheme(echo_elf: Path, echo_pinmap: Path) 
     with open_transport(_url(echo_elf, echo_pinmap)) as link:
         assert isinstance(link, EmuTransport)
         assert link.read(timeout=1.0).startswith(b"B")
+
+
+def test_serve_on_a_pty_for_any_serial_program(echo_elf: Path, echo_pinmap: Path) -> None:
+    import subprocess
+    import sys
+
+    import serial
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "emass.sim_backend.emu", "serve", "--elf", str(echo_elf), "--pinmap",
+         str(echo_pinmap), "--no-physics", "--pty", "--duration", "20"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert proc.stdout is not None
+        path = proc.stdout.readline().strip()
+        assert path.startswith("/dev/pts/"), proc.stderr.read() if proc.stderr else path
+        with serial.Serial(path, 115200, timeout=0.2) as port:
+            port.write(b"serve")
+            got = b""
+            deadline = time.monotonic() + 10
+            while not got.endswith(b"serve") and time.monotonic() < deadline:
+                got += port.read(64)
+            assert got.endswith(b"serve")
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+    assert proc.returncode == 0
+    assert proc.stderr is not None and "stopped at" in proc.stderr.read()
