@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-MIN_SPAN_FOR_DRIFT_S = 2.0
+MIN_SPAN_FOR_DRIFT_S = 10.0
 MAX_DRIFT_PPM = 10_000.0
 _WRAP = 1 << 32
 _HALF = 1 << 31

@@ -214,9 +214,10 @@ class LogWriter:
                 self._dirty = True
                 self._cond.notify()
 
-    def event(self, name: str, host_mono_ns: int, device_us: int | None = None, **fields: Any) -> None:
-        """Write an EVENT record ``{"event": name, **fields}``."""
-        payload = json.dumps({"event": name, **fields}, default=_json_default, separators=(",", ":"))
+    def event(self, event_name: str, host_mono_ns: int, device_us: int | None = None, /,
+              **fields: Any) -> None:
+        """Write an EVENT record ``{"event": event_name, **fields}``."""
+        payload = json.dumps({"event": event_name, **fields}, default=_json_default, separators=(",", ":"))
         self.write(RecordKind.EVENT, host_mono_ns, time.time_ns(), device_us, payload.encode("utf-8"))
 
     def tell(self) -> int:

@@ -82,6 +82,7 @@ from emass.protocol.messages import (
     DeviceHeartbeat,
     DeviceState,
     Disarm,
+    ErrorCode,
     Estop,
     Fault,
     FaultCode,
@@ -327,6 +328,7 @@ class Session:
         self._inflight: dict[tuple[int, int], _Pending] = {}
         self._cond = threading.Condition()
         self._waiters = 0
+        self._unmet: list[Callable[[], bool]] = []
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -537,6 +539,7 @@ class Session:
         """SET_PARAM (range-checked first); returns the value the device reports."""
         spec = param_spec(name)
         spec.check(value)
+        self.params.pop(spec.name, None)  # wait for the PARAM_VALUE this command produces
         self.command(SetParam(param=spec.param, value=float(value)))
         self._wait(lambda: spec.name in self.params, 2.0, f"PARAM_VALUE {spec.name}")
         self._event("param_set", name=spec.name, value=float(value), applied=self.params.get(spec.name))
@@ -547,10 +550,15 @@ class Session:
             names = ", ".join(getattr(c, "name", str(c)) for c in fault_codes(self.device_faults))
             raise DeviceFault(
                 f"the device has latched faults ({names}); clear them with "
-                f"`emass coil --clear-faults` or a session.clear_faults() after fixing the cause",
+                f"--clear-faults (emass) or session.clear_faults() after fixing the cause",
                 code=None,
             )
-        self.command(Arm())
+        reply = self.command(Arm(), check=False)
+        if isinstance(reply, Nack):
+            if reply.error == ErrorCode.FAULT_ACTIVE:
+                raise DeviceFault("the device refused ARM: a latched fault is active; clear it with "
+                                  "--clear-faults (session.clear_faults()) after fixing the cause")
+            raise _rejected(Arm(), reply)
         self._wait(
             lambda: self.device_state in (DeviceState.ARMED, DeviceState.RUNNING),
             2.0,
@@ -865,6 +873,7 @@ class Session:
             rrd_path=str(self.rrd_path) if self.rrd_path else None,
         )
         run = _Run(run_id, number, kind, scenario, law, now_s, offset)
+        self._last_fault = None
         self._run = run
         self.interlocks.scenario_running = kind in ("scenario", "neutral", "custom")
         if self._view is not None:
@@ -974,8 +983,12 @@ class Session:
     ) -> None:
         deadline = self.clock.monotonic() + timeout_s
         real_deadline = time.monotonic() + max(60.0, timeout_s * 10)  # a frozen clock must not hang us
+        def unmet() -> bool:
+            return not pred() and self.clock.monotonic() < deadline
+
         with self._cond:
             self._waiters += 1
+            self._unmet.append(unmet)
         self._wake.set()
         try:
             with self._cond:
@@ -1000,6 +1013,7 @@ class Session:
         finally:
             with self._cond:
                 self._waiters -= 1
+                self._unmet.remove(unmet)
 
     def _submit(self, msg: Message, priority: bool) -> _Pending:
         with self._cond:
@@ -1050,7 +1064,13 @@ class Session:
             return s
 
     def _idle(self) -> bool:
-        return not self._free_run and self._waiters == 0 and not self._outbox and not self._inflight
+        if self._free_run or self._outbox or self._inflight:
+            return False
+        # lockstep: simulated time advances only while some caller waits for something not yet true, so
+        # the same sequence of calls gives the same simulated run (no time slips in between calls)
+        with self._cond:
+            waits = list(self._unmet)
+        return not any(_safe_pred(w) for w in waits)
 
     def _step(self) -> None:
         if self.link_state == LinkState.DOWN:
@@ -1253,6 +1273,8 @@ class Session:
                 elif st.state == ScenarioState.ABORTED:
                     self._finish_run("abort", f"the device aborted the scenario ({_name(st.result)})", st)
                 else:
+                    if st.result in (ScenarioResult.FAULT, ScenarioResult.MAGNET_LOST):
+                        self.device_state = DeviceState.FAULT  # the FAULT frame may follow the status
                     why = _name(st.result)
                     if st.result == ScenarioResult.FAULT and self._last_fault:
                         why += f": device fault {self._last_fault}"
@@ -1264,8 +1286,8 @@ class Session:
         self._event("fault", code=code, detail=int(f.detail))
         for cb in self._event_cbs:
             _safe_cb(cb, "fault", {"code": code, "detail": int(f.detail)})
-        self._last_fault = f"{code} (detail {int(f.detail)})"
         if int(f.code) in LATCHING_FAULTS:
+            self._last_fault = f"{code} (detail {int(f.detail)})"
             self.device_faults |= 1 << (int(f.code) - 1)
             self.device_state = DeviceState.FAULT  # latched: do not wait for the next heartbeat to know it
             if self._run is not None:
@@ -1451,24 +1473,24 @@ class Session:
         self._notify_status()
 
     # ------------------------------------------------------------------------------------------ helpers
-    def _event(self, name: str, **fields: Any) -> None:
+    def _event(self, event_name: str, /, **fields: Any) -> None:
         if self.log is None:
             return
         now = self.clock.monotonic()
-        self.log.event(name, int(now * 1e9), self._device_us_estimate(now), **fields)
-        if name in ("run_start", "run_stop", "link_lost", "link_restored", "interlock_trip"):
+        self.log.event(event_name, int(now * 1e9), self._device_us_estimate(now), **fields)
+        if event_name in ("run_start", "run_stop", "link_lost", "link_restored", "interlock_trip"):
             if self._view is not None:
                 self._view.submit(
                     "event",
                     now,
                     {
-                        "event": name,
+                        "event": event_name,
                         **{k: v for k, v in fields.items() if k in ("reason", "status", "run_id")},
                     },
                 )
-        if name in ("run_start", "run_stop"):
+        if event_name in ("run_start", "run_stop"):
             for cb in self._event_cbs:
-                _safe_cb(cb, name, fields)
+                _safe_cb(cb, event_name, fields)
 
     def _mapping_dict(self) -> dict[str, Any] | None:
         m = self.clock_est.mapping()
@@ -1487,6 +1509,13 @@ def _safe_cb(cb: Callable[..., None], *args: Any) -> None:
         cb(*args)
     except Exception:  # noqa: BLE001 - a listener's bug must not stop acquisition
         pass
+
+
+def _safe_pred(fn: Callable[[], bool]) -> bool:
+    try:
+        return bool(fn())
+    except Exception:  # noqa: BLE001 - a broken predicate keeps time moving rather than freezing the run
+        return True
 
 
 def _name(v: Any) -> str:

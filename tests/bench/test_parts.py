@@ -181,7 +181,7 @@ def test_example_plan_parses() -> None:
     scen = [s for s in plan.steps if isinstance(s, ScenarioStep)]
     motors = [s.scenario for s in scen if s.scenario != Scenario.NEUTRAL]
     assert motors == [Scenario.MOTOR_I, Scenario.MOTOR_II, Scenario.MOTOR_III, Scenario.MOTOR_IV]
-    assert all(s.law == ControlLaw.EQ13 for s in scen)
+    assert all(s.law == ControlLaw.IMPROVED for s in scen)
     assert any(isinstance(s, WaitStep) for s in plan.steps)
     assert plan.run_count == len(scen)
 
