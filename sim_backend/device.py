@@ -92,6 +92,9 @@ PLANT_BATCH_S = 0.01
 """Longest deferral of the plant while it rests with every coil off (see SimDevice._advance_plant)."""
 TX_BUFFER_BYTES = 512
 """Transmit ring of the simulated firmware (the real one has a comparable ring per UART)."""
+FINAL_STATUS_REPEATS = 2
+"""Extra copies of a scenario's final SCENARIO_STATUS (at STATUS_RATE_HZ): the end is sent only on a
+state change, and a host on a lossy link must not miss it."""
 DUPLICATE_MEMORY = 8
 """Commands remembered for duplicate suppression (SPEC §4)."""
 POLARITY = (1, -1)
@@ -133,6 +136,8 @@ class DeviceOptions:
     """Force IDEAL_SENSING on for every scenario (the ``ideal_sensing`` option; RUN_SCENARIO bit0 too)."""
     mechanism_path: str | None = None
     """A physics TOML file; None = the physics default."""
+    record_tx: bool = False
+    """Keep (seq, type, stream counter) of every frame put on the link in ``counters.tx_log`` (tests)."""
 
     def __post_init__(self) -> None:
         if not 1e-5 <= self.loop_dt_s <= 0.01:
@@ -159,6 +164,8 @@ class DeviceCounters:
     nacks: int = 0
     executions: dict[tuple[int, int], int] = field(default_factory=dict)
     """(seq, type) -> how many times it was executed (SPEC §4: never more than once within 8 commands)."""
+    tx_log: list[tuple[int, int, int | None]] = field(default_factory=list)
+    """With ``DeviceOptions.record_tx``: (seq, type, stream counter or None) of each frame sent."""
 
 
 @dataclass(slots=True)
@@ -183,6 +190,8 @@ class _Run:
     result: ScenarioResult = ScenarioResult.NONE
     next_status_s: float = 0.0
     settled_at_s: float | None = None
+    final_repeats: int = 0
+    """The final status is sent twice more at STATUS_RATE_HZ, so that a lossy link rarely loses the end."""
 
 
 class SimDevice:
@@ -282,7 +291,7 @@ class SimDevice:
             return
         if not force and dt < PLANT_BATCH_S and not any(self._coil_a):
             v = self.plant.velocities_deg_s
-            if v[0] == 0.0 and v[1] == 0.0:
+            if v[0] == 0.0 and v[1] == 0.0 and not self.plant.coil_currents_a.any():
                 return
         self._plant_t_s = t_s
         for edge in self.plant.advance(dt):
@@ -468,6 +477,11 @@ class SimDevice:
                                        faults=self.faults, rx_frames=st.frames & 0xFFFF,
                                        rx_errors=st.resyncs & 0xFFFF,
                                        tx_dropped=self.counters.tx_dropped & 0xFFFF))
+        run = self._run
+        if (run is not None and run.state != ScenarioState.RUNNING
+                and run.final_repeats < FINAL_STATUS_REPEATS and t_s >= run.next_status_s):
+            run.final_repeats += 1
+            self._send_status()
         rate = p[Param.TILT_RATE_HZ]
         if self.options.imu and rate > 0 and t_s >= self._next_tilt_s:
             self._next_tilt_s = max(self._next_tilt_s + 1.0 / rate, t_s)
@@ -519,12 +533,15 @@ class SimDevice:
         self._send(msg)
 
     def _send(self, msg: Message) -> None:
-        wire = encode_message(msg, self._seq)
+        seq = self._seq
+        wire = encode_message(msg, seq)
         self._seq = (self._seq + 1) & 0xFFFF
         if self.link.to_host.backlog_bytes(self.t_s) + len(wire) > TX_BUFFER_BYTES:
             self.counters.tx_dropped += 1
             return
         self.counters.frames_sent += 1
+        if self.options.record_tx:
+            self.counters.tx_log.append((seq, int(msg.TYPE), getattr(msg, "counter", None)))
         self.link.to_host.send(wire, self.t_s)
 
     # ================================================================== commands

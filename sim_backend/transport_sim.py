@@ -19,6 +19,7 @@ option              default     meaning
 ``ideal_sensing``   0           every scenario uses the true magnet positions
 ``config``          (default)   a physics TOML file
 ``loop_dt``         0.001       device control-loop period (s)
+``record_tx``       0           keep a log of every frame the device sends (tests)
 ==================  ==========  ====================================================================
 
 The lockstep engine (:class:`SimEngine`) is shared with ``emass sim serve``.
@@ -136,10 +137,10 @@ def parse_sim_url(url: str, **overrides: Any) -> SimOptions:
                           seed=seed)
     dev = DeviceOptions(imu=flag("imu", True), bidirectional=flag("bidirectional", True), seed=seed,
                         loop_dt_s=num("loop_dt", float, 0.001), ideal_sensing=flag("ideal_sensing", False),
-                        mechanism_path=raw.pop("config", None) or None)
+                        mechanism_path=raw.pop("config", None) or None, record_tx=flag("record_tx", False))
     if raw:
         known = "clock, realtime, seed, loss, flip, baud, latency, disconnect, down, imu, bidirectional, " \
-                "ideal_sensing, config, loop_dt"
+                "ideal_sensing, config, loop_dt, record_tx"
         raise ConfigError(f"unknown sim:// option {sorted(raw)[0]!r} (known: {known})")
     return SimOptions(clock=clock, device=dev, impairments=imp)
 

@@ -1,0 +1,133 @@
+"""The four malfunction scenarios through the protocol against the simulated driver, compared with a direct
+physics run of the same law (issue 4, "Done when").
+
+Stated tolerances:
+
+* ideal sensing (RUN_SCENARIO flag bit0, the controller sees the true positions): the device's settle
+  time (``elapsed`` of the SETTLED status minus SETTLE_TIME_S, the instant the magnets entered the band for
+  good) is within 0.05 s of the physics run's settle time, and the final true angles within 0.3 deg;
+* gate sensing (the device's own estimate): settled, the true final angles within 1.0 deg of Table 2 and the
+  settle time within 0.2 s of the physics run.
+
+The difference with ideal sensing comes from the device's 1 ms control loop (the physics kernel evaluates
+the law every 0.1 ms step); with the gates from the estimate's error of a fraction of a degree.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import pytest
+from emass.protocol.messages import (
+    SCENARIOS,
+    Arm,
+    ControlLaw,
+    Fault,
+    FaultCode,
+    Hello,
+    Param,
+    RunFlags,
+    RunScenario,
+    ScenarioResult,
+    ScenarioState,
+    ScenarioStatus,
+    SetEstimate,
+    SetParam,
+)
+from emass.protocol.transport import open_transport
+from emass.sim_backend.estimator import signed_diff_deg
+from emass.sim_backend.hostlink import HostLink
+from emass.sim_backend.physics import config as pconfig
+from emass.sim_backend.physics.dynamics import LawSpec, Model
+
+
+@functools.cache
+def physics_run(scenario: int) -> tuple[float, tuple[float, float]]:
+    """Settle time and final angles of the improved law in the physics model alone (from park)."""
+    cfg = pconfig.load_config(None)
+    spec = pconfig.SCENARIOS[scenario]
+    res = Model(cfg).simulate(LawSpec("improved", spec.coils, spec.targets_deg), 3.0)
+    settle = res.settle_s()
+    assert settle is not None
+    return settle, res.final_deg
+
+
+def run_scenario(scenario: int, flags: int = 0,
+                 url: str = "sim://?clock=virtual") -> tuple[ScenarioStatus, object]:
+    tr = open_transport(url)
+    link = HostLink(tr)
+    link.command(Hello())
+    link.command(Arm())
+    mark = link.mark()
+    ack = link.command(RunScenario.predefined(scenario, law=ControlLaw.IMPROVED, flags=flags))
+    assert ack.TYPE.name == "ACK"
+    end = link.wait_for(lambda m: isinstance(m, ScenarioStatus) and m.state != ScenarioState.RUNNING, 6.0,
+                        since=mark)
+    assert end is not None
+    return end, tr  # type: ignore[return-value]
+
+
+@pytest.mark.parametrize("scenario", [1, 2, 3, 4])
+def test_ideal_sensing_matches_the_physics_run(scenario: int) -> None:
+    end, tr = run_scenario(scenario, flags=RunFlags.IDEAL_SENSING)
+    assert end.state == ScenarioState.SETTLED and end.result == ScenarioResult.OK
+    settle_s, final = physics_run(scenario)
+    device_settle_s = end.elapsed_us / 1e6 - 0.3  # SETTLE_TIME_S default
+    assert abs(device_settle_s - settle_s) <= 0.05, (device_settle_s, settle_s)
+    true = tr.device.plant.angles_deg  # type: ignore[attr-defined]
+    for i in range(2):
+        assert abs(signed_diff_deg(true[i], final[i])) <= 0.3
+
+
+@pytest.mark.parametrize("scenario", [1, 2, 3, 4])
+def test_gate_sensing_reaches_table2_targets(scenario: int) -> None:
+    end, tr = run_scenario(scenario)
+    assert end.state == ScenarioState.SETTLED and end.result == ScenarioResult.OK
+    spec = SCENARIOS[scenario]
+    true = tr.device.plant.angles_deg  # type: ignore[attr-defined]
+    assert abs(signed_diff_deg(true[0], spec.target1_deg)) <= 1.0
+    assert abs(signed_diff_deg(true[1], spec.target2_deg)) <= 1.0
+    settle_s, _ = physics_run(scenario)
+    assert abs((end.elapsed_us / 1e6 - 0.3) - settle_s) <= 0.2
+    est = tr.device.estimator  # type: ignore[attr-defined]
+    assert est.stats.edges > 0 and est.stats.inconsistent == 0
+
+
+def test_results_are_seeded_and_machine_independent() -> None:
+    a, _ = run_scenario(2, url="sim://?clock=virtual&seed=5")
+    b, _ = run_scenario(2, url="sim://?clock=virtual&seed=5")
+    assert a == b
+
+
+def test_wrong_estimate_is_detected_as_magnet_lost() -> None:
+    tr = open_transport("sim://?clock=virtual")
+    link = HostLink(tr)
+    # tell the device magnet 1 is one coil short of where it is (78.75 instead of 90 deg): the coils it
+    # drives still move the magnet, whose gate edges then contradict the estimate
+    link.command(SetEstimate(angle1_cdeg=7875, angle2_cdeg=27000))
+    link.command(Arm())
+    mark = link.mark()
+    link.command(RunScenario.predefined(1, law=ControlLaw.IMPROVED))
+    end = link.wait_for(lambda m: isinstance(m, ScenarioStatus) and m.state != ScenarioState.RUNNING, 3.0,
+                        since=mark)
+    assert end is not None and end.state == ScenarioState.FAILED
+    assert end.result == ScenarioResult.MAGNET_LOST
+    faults = link.messages(Fault, since=mark)
+    assert faults and faults[0].code == FaultCode.MAGNET_LOST
+    assert not any(tr.device.coil_currents_a)  # type: ignore[attr-defined]
+    assert not any(tr.device.plant.coil_currents_a)  # type: ignore[attr-defined]
+
+
+def test_duty_limit_faults_and_de_energises() -> None:
+    tr = open_transport("sim://?clock=virtual")
+    link = HostLink(tr)
+    link.command(SetParam(param=Param.DUTY_WINDOW_S, value=1.0))
+    link.command(SetParam(param=Param.COIL_DUTY_LIMIT, value=0.02))
+    link.command(Arm())
+    mark = link.mark()
+    link.command(RunScenario.predefined(2, law=ControlLaw.EQ13))
+    fault = link.wait_for(lambda m: isinstance(m, Fault) and m.code != FaultCode.RESET, 2.0, since=mark)
+    assert fault is not None and fault.code == FaultCode.OVER_TEMPERATURE
+    assert not any(tr.device.plant.coil_currents_a)  # type: ignore[attr-defined]
+    end = link.messages(ScenarioStatus, since=mark)[-1]
+    assert end.state == ScenarioState.FAILED and end.result == ScenarioResult.FAULT
