@@ -1,0 +1,278 @@
+"""Compare a logged run with its re-simulation: gate events aligned by device time and gate sequence, metrics.
+
+Alignment. Both sides are on the device clock (the re-simulation replays the device's own COIL_STATE
+times), so no clock fitting is needed. Gate events are matched per (gate, direction) in time order, one to
+one, by a monotone greedy walk: a measured and a predicted edge of the same gate and direction pair up when
+they are within ``match_window_s`` of each other; otherwise the earlier one is left unmatched (a *missing*
+edge when it was measured only, an *extra* one when only predicted). Because the walk is monotone per gate,
+one missed passage does not shift every later pairing, which matching by occurrence number would do.
+
+Metrics (``compare_run`` -> :class:`RunComparison`, ``as_dict`` for metrics.json):
+
+* gate event time error (predicted - measured) statistics, overall and per gate; gates seen vs predicted;
+* final angles (device estimate at the run's end, and the replay's true angles) and their difference;
+* settle times as SPEC §3.3 defines the device's result (both magnets within SETTLE_TOL_DEG of their
+  targets for SETTLE_TIME_S), measured = the device's report, predicted = the replay;
+* the CoG trajectory (eqs. 1-2) from the device's gate-based estimates vs the replay, RMS and max in mm;
+* the tilt: measured vs predicted, with the constant IMU bias / tare estimated as the mean difference.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .resim import SimTrace, cog_xy
+from .runlog import RunLog
+
+DEVICE_LOOP_S = 0.001
+"""The coil driver's control-loop period (simulated driver and firmware): the resolution of its decisions."""
+DEFAULT_MATCH_WINDOW_S = 0.02
+"""A predicted edge more than this from every measured one of its gate and direction is unmatched."""
+
+
+@dataclass
+class EdgeMatch:
+    """Pairing of measured and predicted gate edges (indices into the run's and the trace's arrays)."""
+
+    measured: np.ndarray
+    predicted: np.ndarray
+    missing: np.ndarray
+    """Measured edges with no predicted partner."""
+    extra: np.ndarray
+    """Predicted edges with no measured partner."""
+
+    def errors_s(self, run: RunLog, trace: SimTrace) -> np.ndarray:
+        return trace.edge_t_s[self.predicted] - run.gate_t_s[self.measured]
+
+
+def match_edges(
+    meas_t: np.ndarray,
+    meas_gate: np.ndarray,
+    meas_blocked: np.ndarray,
+    pred_t: np.ndarray,
+    pred_gate: np.ndarray,
+    pred_blocked: np.ndarray,
+    window_s: float = DEFAULT_MATCH_WINDOW_S,
+) -> EdgeMatch:
+    """Pair edges per (gate, direction), monotone in time, within ``window_s`` (module docstring)."""
+    mi: list[int] = []
+    pi: list[int] = []
+    missing: list[int] = []
+    extra: list[int] = []
+    mkey = meas_gate.astype(np.int64) * 2 + meas_blocked.astype(np.int64)
+    pkey = pred_gate.astype(np.int64) * 2 + pred_blocked.astype(np.int64)
+    m_order = np.lexsort((meas_t, mkey))
+    p_order = np.lexsort((pred_t, pkey))
+    mk, pk = mkey[m_order], pkey[p_order]
+    keys = np.union1d(mk, pk)
+    m_lo = np.searchsorted(mk, keys, "left")
+    m_hi = np.searchsorted(mk, keys, "right")
+    p_lo = np.searchsorted(pk, keys, "left")
+    p_hi = np.searchsorted(pk, keys, "right")
+    for a0, a1, b0, b1 in zip(m_lo, m_hi, p_lo, p_hi, strict=True):
+        ms = m_order[a0:a1]
+        ps = p_order[b0:b1]
+        i = j = 0
+        while i < len(ms) and j < len(ps):
+            d = pred_t[ps[j]] - meas_t[ms[i]]
+            if abs(d) <= window_s:
+                mi.append(int(ms[i]))
+                pi.append(int(ps[j]))
+                i += 1
+                j += 1
+            elif d < 0:
+                extra.append(int(ps[j]))
+                j += 1
+            else:
+                missing.append(int(ms[i]))
+                i += 1
+        missing.extend(int(x) for x in ms[i:])
+        extra.extend(int(x) for x in ps[j:])
+    return EdgeMatch(
+        np.array(mi, int), np.array(pi, int), np.array(sorted(missing), int), np.array(sorted(extra), int)
+    )
+
+
+def _stats_ms(err_s: np.ndarray) -> dict[str, float | int | None]:
+    if len(err_s) == 0:
+        return {
+            "n": 0,
+            "mean_ms": None,
+            "std_ms": None,
+            "rms_ms": None,
+            "p95_abs_ms": None,
+            "max_abs_ms": None,
+        }
+    e = err_s * 1e3
+    return {
+        "n": int(len(e)),
+        "mean_ms": float(e.mean()),
+        "std_ms": float(e.std()),
+        "rms_ms": float(np.sqrt(np.mean(e * e))),
+        "p95_abs_ms": float(np.percentile(np.abs(e), 95)),
+        "max_abs_ms": float(np.abs(e).max()),
+    }
+
+
+def settle_time_s(
+    t_s: np.ndarray,
+    angles_deg: np.ndarray,
+    targets_deg: tuple[float, float],
+    tol_deg: float,
+    hold_s: float,
+    run_start_s: float,
+) -> float | None:
+    """SPEC §3.3 settle: first instant both magnets have been within ``tol_deg`` for ``hold_s``, from the
+    run start (None if never). ``angles_deg`` (N, 2) sampled at ``t_s``."""
+    d = (angles_deg - np.asarray(targets_deg)[None, :] + 180.0) % 360.0 - 180.0
+    inside = np.all(np.abs(d) <= tol_deg, axis=1) & (t_s >= run_start_s)
+    if not inside.any():
+        return None
+    # start of each inside stretch, and whether it lasts hold_s
+    starts = np.nonzero(inside & ~np.concatenate([[False], inside[:-1]]))[0]
+    ends = np.nonzero(inside & ~np.concatenate([inside[1:], [False]]))[0]
+    for s, e in zip(starts, ends, strict=True):
+        # the device decides at its loop ticks: a stretch that ends with the record (the run stops the moment
+        # it is settled) counts when it is within one loop period of the hold time
+        if t_s[e] - t_s[s] >= hold_s - DEVICE_LOOP_S - 1e-9:
+            return float(t_s[s] + hold_s - run_start_s)
+    return None
+
+
+def _wrap(a: np.ndarray | float) -> np.ndarray | float:
+    return (np.asarray(a) + 180.0) % 360.0 - 180.0
+
+
+@dataclass
+class RunComparison:
+    """Everything compared for one run (see the module docstring); ``as_dict`` is its metrics.json entry."""
+
+    run: RunLog
+    trace: SimTrace
+    match: EdgeMatch
+    gate_stats: dict[str, Any]
+    per_gate: list[dict[str, Any]]
+    final: dict[str, Any]
+    settle: dict[str, Any]
+    cog: dict[str, Any]
+    tilt: dict[str, Any]
+    notes: list[str] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "run": self.run.summary(),
+            "gates": {
+                **self.gate_stats,
+                "measured": int(len(self.run.gate_t_s)),
+                "predicted": int(
+                    np.sum(
+                        (self.trace.edge_t_s >= self.run.run_start_s - 1e-9)
+                        & (self.trace.edge_t_s <= self.run.run_end_s + 1e-9)
+                    )
+                ),
+                "matched": int(len(self.match.measured)),
+                "missing": int(len(self.match.missing)),
+                "extra": int(len(self.match.extra)),
+                "per_gate": self.per_gate,
+            },
+            "final_angles": self.final,
+            "settle": self.settle,
+            "cog": self.cog,
+            "tilt": self.tilt,
+            "notes": self.notes + self.run.notes,
+        }
+
+
+def run_window_edges(run: RunLog, trace: SimTrace) -> np.ndarray:
+    """Indices of the predicted edges inside the run's window (the run's measured edges are in it)."""
+    return np.nonzero((trace.edge_t_s >= run.run_start_s - 1e-9) & (trace.edge_t_s <= run.run_end_s + 1e-9))[
+        0
+    ]
+
+
+def compare_run(run: RunLog, trace: SimTrace, window_s: float = DEFAULT_MATCH_WINDOW_S) -> RunComparison:
+    """Metrics of ``run`` against its replay ``trace`` (the module docstring lists them)."""
+    sel = run_window_edges(run, trace)
+    m = match_edges(
+        run.gate_t_s,
+        run.gate_index,
+        run.gate_blocked,
+        trace.edge_t_s[sel],
+        trace.edge_gate[sel],
+        trace.edge_blocked[sel],
+        window_s,
+    )
+    m = EdgeMatch(m.measured, sel[m.predicted], m.missing, sel[m.extra])
+    err = m.errors_s(run, trace)
+    gate_stats = {"time_error": _stats_ms(err), "match_window_ms": window_s * 1e3}
+    per_gate = []
+    for g in range(32):
+        meas_n = int(np.sum(run.gate_index == g))
+        pred_n = int(np.sum(trace.edge_gate[sel] == g))
+        if meas_n == 0 and pred_n == 0:
+            continue
+        eg = err[run.gate_index[m.measured] == g]
+        per_gate.append({"gate": g, "measured": meas_n, "predicted": pred_n, **_stats_ms(eg)})
+    # final angles: the device's last estimate vs the replay's true angles at the same instant
+    t_end = run.run_end_s
+    sim_final = trace.angles_at(np.array([t_end]))[0]
+    stop = run.stop or {}
+    dev_final = stop.get("final_angles_deg")
+    if dev_final is None and len(run.magnet_deg):
+        dev_final = run.magnet_deg[-1].tolist()
+    final: dict[str, Any] = {
+        "simulated_deg": [float(x) for x in sim_final],
+        "measured_deg": [float(x) for x in dev_final] if dev_final else None,
+    }
+    if dev_final:
+        final["difference_deg"] = [float(_wrap(s - d)) for s, d in zip(sim_final, dev_final, strict=True)]
+    # settle (SPEC §3.3), with the device's parameters of this run
+    targets = run.targets_deg
+    tol = float(run.params.get("SETTLE_TOL_DEG", 0.573))
+    hold = float(run.params.get("SETTLE_TIME_S", 0.3))
+    settle: dict[str, Any] = {"measured_s": stop.get("settle_time_s"), "tolerance_deg": tol, "hold_s": hold}
+    if targets is not None:
+        sim_settle = settle_time_s(trace.t_s, trace.angle_deg % 360.0, targets, tol, hold, run.run_start_s)
+        settle["simulated_s"] = sim_settle
+        if settle["measured_s"] is not None and sim_settle is not None:
+            settle["difference_s"] = sim_settle - float(settle["measured_s"])
+    else:
+        settle["simulated_s"] = None
+    # CoG trajectory: the device's gate-based estimates vs the replay (eqs. 1-2, M of Table 1)
+    cog: dict[str, Any] = {"samples": int(len(run.magnet_t_s))}
+    if len(run.magnet_t_s):
+        total = 2 * trace.magnet_mass_kg + 2.5
+        est = cog_xy(run.magnet_deg, trace.magnet_mass_kg, trace.radius_m, total)
+        sim = trace.cog_at(run.magnet_t_s, total)
+        d = np.linalg.norm(est - sim, axis=1) * 1e3
+        cog.update(
+            rms_mm=float(np.sqrt(np.mean(d * d))),
+            max_mm=float(d.max()),
+            final_measured_m=[float(x) for x in est[-1]],
+            final_simulated_m=[float(x) for x in sim[-1]],
+        )
+    # tilt: measured vs predicted, the constant offset (IMU bias minus tare) estimated
+    tilt: dict[str, Any] = {"samples": int(len(run.tilt_t_s))}
+    if len(run.tilt_t_s):
+        pred = trace.tilt_at(run.tilt_t_s)
+        bias = np.mean(run.tilt_deg - pred, axis=0)
+        res = run.tilt_deg - pred - bias
+        tilt.update(
+            bias_deg=[float(x) for x in bias],
+            rms_deg=[float(x) for x in np.sqrt(np.mean(res**2, axis=0))],
+            max_abs_deg=[float(x) for x in np.abs(res).max(axis=0)],
+            measured_range_deg=[float(x) for x in np.ptp(run.tilt_deg, axis=0)],
+        )
+    notes = []
+    if len(m.missing) or len(m.extra):
+        notes.append(
+            f"{len(m.missing)} measured gate edge(s) not predicted, {len(m.extra)} predicted edge(s) "
+            "not measured"
+        )
+    if not math.isfinite(run.duration_s) or run.duration_s <= 0:
+        notes.append("the run has no duration on the device clock")
+    return RunComparison(run, trace, m, gate_stats, per_gate, final, settle, cog, tilt, notes)

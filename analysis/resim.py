@@ -1,0 +1,391 @@
+"""Re-simulate a logged run: drive the physics with the coil currents the device reported, read its sensors.
+
+The coil driver closes its loop on gate estimates; we do not re-run that loop. A ``COIL_STATE`` is sent on
+every change of the coil currents (SPEC §3.2), so the log holds the plant's *input* exactly, and the
+mechanism can be replayed open loop: from the segment start (magnets at rest at the logged initial angles)
+the physics kernel (:mod:`emass.sim_backend.physics`: eq. 3 with stick-slip friction, eqs. 4-7, the coil
+force F = i f(z) of eq. 10 scaled by ``force_scale``) integrates each interval between two COIL_STATEs with
+those currents held. What differs between log and replay is then the model alone, which is what
+comparison and identification need.
+
+The sensors are computed from the replayed path as the plant defines them (``physics/sensors.py``):
+
+* gates: 0-based gate g at g * 11.25 + 5.625 deg is blocked while a magnet body (30 mm = 8.594 deg) covers
+  it; an edge is where a face crosses a beam, interpolated linearly between integrator steps, reported
+  ``gate_latency_s`` later; edge pairs closer than the device's GATE_DEBOUNCE_US are dropped as the
+  device's debounce does. Vectorised over the whole path (a face crossing is a change of
+  ``floor((face - 5.625) / 11.25)``), so an hour of log is replayed in seconds.
+* tilt: the hanging prototype as the damped pendulum of ``sensors.TiltPendulum`` driven by the CoG offset
+  of eqs. 1-2 (with the hanging mass), linearised about its equilibrium tan(theta) = c / l and discretised
+  exactly (zero-order hold over 1 ms), which is one linear filter over the whole run (scipy.signal.lfilter).
+  At the few degrees the mechanism can tilt the prototype the linearisation is below 0.001 deg.
+
+:class:`ModelParams` are the parameters identification works on; everything else comes from the
+:class:`~emass.sim_backend.physics.config.MechanismConfig`.
+"""
+
+from __future__ import annotations
+
+import ctypes as C
+import math
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
+
+import numpy as np
+from emass.sim_backend.physics import kernel as K
+from emass.sim_backend.physics.config import MechanismConfig, load_config
+from emass.sim_backend.physics.dynamics import LawSpec, Model
+from scipy import linalg, signal
+
+from .errors import ConfigError, RunDataError
+from .runlog import RunLog
+
+TILT_STEP_S = 0.001
+"""Grid of the tilt filter (the IMU is sampled at 100 Hz; the pendulum's period is ~0.8 s)."""
+REST_PROBE_STEPS = 20
+"""Steps integrated before an all-coils-off interval at rest is skipped (the magnets stay stuck)."""
+
+
+@dataclass(frozen=True, slots=True)
+class ModelParams:
+    """The identifiable parameters (SI units), named as ``emass fit --params`` takes them."""
+
+    mu: float = 0.05
+    """Coulomb friction coefficient of eq. 3 (mechanics.friction_coefficient)."""
+    b: float = 0.15
+    """Viscous damping of eq. 3, N s/m (mechanics.damping_n_s_per_m)."""
+    force_scale: float = 1.0
+    """Multiplies the coil force profile f(z) of eq. 10 (mechanics.force_scale)."""
+    gate_latency_s: float = 0.0002
+    """Optical gate + input filter delay (sensors.gate_latency_s)."""
+    mu_static_ratio: float = 1.0
+    """Static / kinetic friction (mechanics.static_friction_ratio)."""
+    pivot_to_cog_m: float = 0.15
+    """Pendulum length of the hanging prototype (sensors.pivot_to_cog_m)."""
+    tilt_damping_ratio: float = 0.05
+    """Damping ratio of the pendulum (sensors.tilt_damping_ratio)."""
+
+    CONFIG_KEYS = {
+        "mu": "mechanics.friction_coefficient",
+        "b": "mechanics.damping_n_s_per_m",
+        "force_scale": "mechanics.force_scale",
+        "gate_latency_s": "sensors.gate_latency_s",
+        "mu_static_ratio": "mechanics.static_friction_ratio",
+        "pivot_to_cog_m": "sensors.pivot_to_cog_m",
+        "tilt_damping_ratio": "sensors.tilt_damping_ratio",
+    }
+
+    @classmethod
+    def names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
+
+    @classmethod
+    def from_config(cls, cfg: MechanismConfig) -> ModelParams:
+        m, s = cfg.mechanics, cfg.sensors
+        return cls(
+            mu=m.friction_coefficient,
+            b=m.damping_n_s_per_m,
+            force_scale=m.force_scale,
+            gate_latency_s=s.gate_latency_s,
+            mu_static_ratio=m.static_friction_ratio,
+            pivot_to_cog_m=s.pivot_to_cog_m,
+            tilt_damping_ratio=s.tilt_damping_ratio,
+        )
+
+    def to_config(self, cfg: MechanismConfig) -> MechanismConfig:
+        """``cfg`` with these parameters (validated by the physics config: out of range is a ConfigError)."""
+        return cfg.replace(**{self.CONFIG_KEYS[k]: v for k, v in asdict(self).items()})
+
+    def with_values(self, **values: float) -> ModelParams:
+        unknown = sorted(set(values) - set(self.names()))
+        if unknown:
+            raise ConfigError(f"unknown model parameter {unknown[0]!r} (known: {', '.join(self.names())})")
+        return replace(self, **{k: float(v) for k, v in values.items()})
+
+
+@dataclass
+class SimTrace:
+    """The replayed path and its sensor readings, on the device clock (seconds)."""
+
+    t_s: np.ndarray
+    angle_deg: np.ndarray
+    """(N, 2) unwrapped magnet angles (deg) at the integrator steps."""
+    velocity_deg_s: np.ndarray
+    edge_t_s: np.ndarray
+    """Reported gate edge times (true crossing + latency), debounced, sorted."""
+    edge_gate: np.ndarray
+    edge_blocked: np.ndarray
+    edge_magnet: np.ndarray
+    tilt_t_s: np.ndarray
+    tilt_deg: np.ndarray
+    """(M, 2) true roll, pitch (deg) on the tilt grid (no IMU bias, no noise)."""
+    hanging_mass_kg: float
+    magnet_mass_kg: float
+    radius_m: float
+
+    def angles_at(self, t_s: np.ndarray) -> np.ndarray:
+        """(n, 2) angles (deg, wrapped to [0, 360)) at the given device times."""
+        t = np.asarray(t_s, float)
+        out = np.stack([np.interp(t, self.t_s, self.angle_deg[:, j]) for j in range(2)], axis=-1)
+        return out % 360.0
+
+    def tilt_at(self, t_s: np.ndarray) -> np.ndarray:
+        t = np.asarray(t_s, float)
+        return np.stack([np.interp(t, self.tilt_t_s, self.tilt_deg[:, j]) for j in range(2)], axis=-1)
+
+    def cog_at(self, t_s: np.ndarray, total_mass_kg: float) -> np.ndarray:
+        """(n, 2) CoG (x_c, y_c) in metres, eqs. 1-2 (without the small eq. 7 radius increase)."""
+        return cog_xy(self.angles_at(t_s), self.magnet_mass_kg, self.radius_m, total_mass_kg)
+
+
+def cog_xy(
+    angles_deg: np.ndarray, magnet_mass_kg: float, radius_m: float, total_mass_kg: float
+) -> np.ndarray:
+    """CoG (x_c, y_c) of eqs. 1-2 for angles (..., 2): x = sum(m r sin a) / M_total, y likewise with cos."""
+    a = np.radians(np.asarray(angles_deg, float))
+    k = magnet_mass_kg * radius_m / total_mass_kg
+    return np.stack([k * np.sin(a).sum(axis=-1), k * np.cos(a).sum(axis=-1)], axis=-1)
+
+
+class Resimulator:
+    """Open-loop replay of logged coil currents through the physics kernel (see the module docstring)."""
+
+    def __init__(self, config: MechanismConfig | None = None) -> None:
+        self.config = config or load_config()
+        self.model = Model(self.config)
+        self.base = ModelParams.from_config(self.config)
+        g = self.config.geometry
+        self._pitch = g.coil_pitch_deg
+        self._half = 0.5 * g.magnet_arc_deg
+        self._r = g.radius_m
+        self._n = g.n_coils
+
+    # ---------------------------------------------------------------- integration
+
+    def _run_struct(self, params: ModelParams) -> K.Run:
+        run = self.model.run_struct(LawSpec("external"), duration_s=self.config.simulation.dt_s, n_magnets=2)
+        run.mu = params.mu
+        run.b = params.b
+        run.force_scale = params.force_scale
+        run.mu_static_ratio = params.mu_static_ratio
+        run.record_every = 1
+        return run
+
+    def integrate(
+        self,
+        coil_t_s: np.ndarray,
+        coil_a: np.ndarray,
+        t0_s: float,
+        t_end_s: float,
+        initial_deg: tuple[float, float],
+        params: ModelParams,
+    ) -> tuple[np.ndarray, ...]:
+        """(t, s, v) at every integrator step from ``t0_s`` to ``t_end_s``; s, v (N, 2) in m and m/s."""
+        if t_end_s <= t0_s:
+            raise RunDataError(f"nothing to re-simulate: end {t_end_s:.6f} s is not after start {t0_s:.6f} s")
+        if coil_a.ndim != 2 or coil_a.shape[1] < self._n or len(coil_a) != len(coil_t_s):
+            raise RunDataError(f"coil currents must be (K, {self._n}) with K times, got {coil_a.shape}")
+        lib = self.model.lib
+        tables = C.byref(self.model.handle.struct)
+        run = self._run_struct(params)
+        st = self.model.initial_state(initial_deg)
+        st.t = t0_s
+        h_max = self.config.simulation.dt_s
+        width = K.REC_FIXED + self._n
+        # interval boundaries: t0, every coil change inside (t0, t_end), t_end; currents before the first
+        # logged COIL_STATE are zero (coils are off until the device reports otherwise)
+        idx = np.searchsorted(coil_t_s, t0_s, side="right") - 1
+        cur = coil_a[idx, : self._n] if idx >= 0 else np.zeros(self._n)
+        inner = (coil_t_s > t0_s) & (coil_t_s < t_end_s)
+        times = np.concatenate([[t0_s], coil_t_s[inner], [t_end_s]])
+        currents = np.vstack([cur[None, :], coil_a[inner, : self._n]]) if inner.any() else cur[None, :]
+        ts: list[np.ndarray] = [np.array([t0_s])]
+        ss: list[np.ndarray] = [np.array([[st.s[0], st.s[1]]])]
+        vs: list[np.ndarray] = [np.zeros((1, 2))]
+        for k in range(len(times) - 1):
+            span = times[k + 1] - times[k]
+            if span <= 0:
+                continue
+            c = currents[k]
+            for i in range(self._n):
+                run.ext_current[i] = float(c[i])
+            n = max(1, int(math.ceil(span / h_max - 1e-9)))
+            h = span / n
+            run.dt = h
+            resting = not c.any() and st.v[0] == 0.0 and st.v[1] == 0.0
+            if resting and n > 2 * REST_PROBE_STEPS:
+                # all coils off and both magnets stuck: integrate a few steps; if nothing moves, the magnets
+                # stay stuck (the repulsion is within static friction) and the rest of the interval is skipped
+                s_before = (st.s[0], st.s[1])
+                rec = self._steps(lib, tables, run, st, REST_PROBE_STEPS, width)
+                ts.append(rec[:, 0])
+                ss.append(rec[:, 1:3])
+                vs.append(rec[:, 3:5])
+                if st.v[0] == 0.0 and st.v[1] == 0.0 and (st.s[0], st.s[1]) == s_before:
+                    st.t = times[k + 1]
+                    ts.append(np.array([times[k + 1]]))
+                    ss.append(np.array([[st.s[0], st.s[1]]]))
+                    vs.append(np.zeros((1, 2)))
+                    continue
+                n -= REST_PROBE_STEPS
+            rec = self._steps(lib, tables, run, st, n, width)
+            ts.append(rec[:, 0])
+            ss.append(rec[:, 1:3])
+            vs.append(rec[:, 3:5])
+        return np.concatenate(ts), np.vstack(ss), np.vstack(vs)
+
+    @staticmethod
+    def _steps(lib: Any, tables: Any, run: K.Run, st: K.State, n: int, width: int) -> np.ndarray:
+        run.n_steps = n
+        rec = np.zeros((n, width))
+        rows = lib.em_simulate(
+            tables, C.byref(run), C.byref(st), rec.ctypes.data_as(C.POINTER(C.c_double)), n
+        )
+        return rec[:rows, :5]
+
+    # ---------------------------------------------------------------- sensors
+
+    def gate_edges(self, t: np.ndarray, angle_deg: np.ndarray) -> tuple[np.ndarray, ...]:
+        """True edges (t, gate, blocked, magnet) along a path of unwrapped angles (N, 2), time order."""
+        pitch, half = self._pitch, self._half
+        g0 = 0.5 * pitch
+        cand_k: list[np.ndarray] = []
+        cand_level: list[np.ndarray] = []
+        cand_face: list[np.ndarray] = []
+        cand_mag: list[np.ndarray] = []
+        for j in range(2):
+            for sign in (1.0, -1.0):
+                face = angle_deg[:, j] + sign * half
+                q = np.floor((face - g0) / pitch)
+                k = np.nonzero(q[1:] != q[:-1])[0]
+                if len(k) == 0:
+                    continue
+                level = np.maximum(q[k], q[k + 1])  # the beam crossed between samples k and k+1
+                cand_k.append(k)
+                cand_level.append(level)
+                cand_face.append(np.full(len(k), sign))
+                cand_mag.append(np.full(len(k), j))
+        if not cand_k:
+            empty = np.zeros(0)
+            return empty, empty.astype(int), empty.astype(bool), empty.astype(int)
+        k = np.concatenate(cand_k)
+        level = np.concatenate(cand_level)
+        face_sign = np.concatenate(cand_face)
+        mag = np.concatenate(cand_mag)
+        beam = g0 + level * pitch
+        gate = (level.astype(np.int64) % self._n).astype(int)
+
+        def covered(rows: np.ndarray) -> np.ndarray:
+            d = (angle_deg[rows, :] - beam[:, None] + 180.0) % 360.0 - 180.0
+            return np.any(np.abs(d) < half, axis=1)
+
+        before, after = covered(k), covered(k + 1)
+        changed = before != after
+        k, beam, gate, mag, face_sign, after = (
+            k[changed],
+            beam[changed],
+            gate[changed],
+            mag[changed],
+            face_sign[changed],
+            after[changed],
+        )
+        f0 = angle_deg[k, mag] + face_sign * half
+        f1 = angle_deg[k + 1, mag] + face_sign * half
+        w = np.where(f1 != f0, (beam - f0) / np.where(f1 != f0, f1 - f0, 1.0), 1.0)
+        te = t[k] + np.clip(w, 0.0, 1.0) * (t[k + 1] - t[k])
+        # two faces crossing the same beam in one step report one change (as the plant does)
+        order = np.lexsort((gate, te))
+        te, gate, after, mag = te[order], gate[order], after[order], mag[order]
+        if len(te) > 1:
+            dup = np.zeros(len(te), bool)
+            dup[1:] = (np.diff(k[order]) == 0) & (np.diff(gate) == 0)
+            te, gate, after, mag = te[~dup], gate[~dup], after[~dup], mag[~dup]
+        return te, gate, after, mag
+
+    @staticmethod
+    def debounce(
+        t: np.ndarray, gate: np.ndarray, blocked: np.ndarray, mag: np.ndarray, hold_s: float
+    ) -> np.ndarray:
+        """Mask of the edges the device reports: an edge followed on the same gate within ``hold_s`` is a
+        glitch, and it and the edge that ends it are dropped (device: level stable for GATE_DEBOUNCE_US)."""
+        keep = np.ones(len(t), bool)
+        if hold_s <= 0 or len(t) < 2:
+            return keep
+        order = np.lexsort((t, gate))
+        tg, gg = t[order], gate[order]
+        short = (np.diff(gg) == 0) & (np.diff(tg) < hold_s)
+        i = 0
+        while i < len(short):
+            if short[i] and keep[order[i]]:
+                keep[order[i]] = keep[order[i + 1]] = False
+                i += 2
+                continue
+            i += 1
+        return keep
+
+    def tilt(
+        self, t: np.ndarray, angle_deg: np.ndarray, t0_s: float, t_end_s: float, params: ModelParams
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """True roll, pitch (deg) of the hanging prototype on a TILT_STEP_S grid (module docstring)."""
+        cfg = self.config
+        grid = np.arange(t0_s, t_end_s + TILT_STEP_S, TILT_STEP_S)
+        ang = np.stack([np.interp(grid, t, angle_deg[:, j]) for j in range(2)], axis=-1)
+        cog = cog_xy(ang, cfg.masses.magnet_mass_kg, self._r, cfg.sensors.hanging_mass_kg)
+        # roll <- y_c, pitch <- x_c (sensors.py: roll dips the +y side, pitch the +x side)
+        offsets = np.stack([cog[:, 1], cog[:, 0]], axis=-1)
+        length = params.pivot_to_cog_m
+        u = np.arctan2(offsets, length)  # equilibrium angle of the nonlinear pendulum, tan(theta) = c / l
+        w0 = math.sqrt(cfg.mechanics.gravity_m_s2 / length)
+        zeta = params.tilt_damping_ratio
+        a = np.array([[0.0, 1.0], [-w0 * w0, -2.0 * zeta * w0]])
+        bvec = np.array([[0.0], [w0 * w0]])
+        ad = linalg.expm(a * TILT_STEP_S)
+        bd = np.linalg.solve(a, (ad - np.eye(2)) @ bvec)
+        num, den = signal.ss2tf(ad, bd, np.array([[1.0, 0.0]]), np.zeros((1, 1)))
+        num = num[0]
+        zi0 = signal.lfilter_zi(num, den)
+        out = np.empty_like(u)
+        for axis in range(2):
+            # start at rest in the equilibrium of the first offset (the plant starts its pendulum there)
+            out[:, axis], _ = signal.lfilter(num, den, u[:, axis], zi=zi0 * u[0, axis])
+        return grid, np.degrees(out)
+
+    # ---------------------------------------------------------------- the whole replay
+
+    def simulate(
+        self,
+        run: RunLog,
+        params: ModelParams | None = None,
+        *,
+        with_tilt: bool = True,
+        t_end_s: float | None = None,
+    ) -> SimTrace:
+        """Replay ``run`` from its segment start to its end (or ``t_end_s``) with ``params``."""
+        p = params or self.base
+        t0 = run.segment_start_s
+        t1 = run.run_end_s if t_end_s is None else t_end_s
+        t, s, v = self.integrate(run.coil_t_s, run.coil_a, t0, t1, run.initial_deg, p)
+        ang = np.degrees(s / self._r)
+        te, gate, blocked, mag = self.gate_edges(t, ang)
+        te = te + p.gate_latency_s
+        hold = float(run.params.get("GATE_DEBOUNCE_US", 0.0)) * 1e-6
+        keep = self.debounce(te, gate, blocked, mag, hold)
+        if with_tilt:
+            tg, tilt = self.tilt(t, ang, t0, t1, p)
+        else:
+            tg, tilt = np.array([t0, t1]), np.zeros((2, 2))
+        cfg = self.config
+        return SimTrace(
+            t_s=t,
+            angle_deg=ang,
+            velocity_deg_s=np.degrees(v / self._r),
+            edge_t_s=te[keep],
+            edge_gate=gate[keep],
+            edge_blocked=blocked[keep],
+            edge_magnet=mag[keep],
+            tilt_t_s=tg,
+            tilt_deg=tilt,
+            hanging_mass_kg=cfg.sensors.hanging_mass_kg,
+            magnet_mass_kg=cfg.masses.magnet_mass_kg,
+            radius_m=self._r,
+        )

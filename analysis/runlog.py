@@ -1,0 +1,254 @@
+"""A run as the analysis needs it: logged coil commands, gate events, tilt and estimates on the device clock.
+
+The bench log (``bench/docs/LOG_FORMAT.md``) is the source of truth; :func:`load_runs` decodes it with the
+bench's own readers (:func:`emass.bench.tables.read_tables`) and cuts out, for each run:
+
+* the device-time window of the run (from the first RUNNING ``SCENARIO_STATUS``: ``device time - elapsed``,
+  which is when the device executed RUN_SCENARIO, to the last record of the run);
+* every ``COIL_STATE`` of the link segment the run is in, from the segment start (a ``handshake`` event:
+  the device clock's unwrapping restarts there) to the run's end: re-simulation starts at the segment start
+  with the magnets at rest, so that the state at the run's start follows from everything the coils did
+  before (earlier runs of a plan included);
+* the run's ``GATE_EVENT``, ``TILT_SAMPLE`` and ``MAGNET_STATE`` records.
+
+All times here are device times in seconds (``device_us / 1e6``), the clock the coil driver stamps its
+frames with: alignment with the simulation is by device time, never by host time.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from emass.bench.tables import read_tables
+
+from .errors import RunDataError
+
+N_COILS = 32
+_TABLES = ("gate_events", "tilt", "coil_states", "magnet_states", "scenario_status", "events", "faults")
+NO_DEVICE_TIME = -(2**63)
+
+
+@dataclass
+class RunLog:
+    """One run cut out of a log, on the device clock (seconds)."""
+
+    path: Path
+    run_id: str
+    start: dict[str, Any]
+    stop: dict[str, Any] | None
+    params: dict[str, float]
+    segment_start_s: float
+    """Device time of the first record of the link segment (the re-simulation starts here, at rest)."""
+    run_start_s: float
+    run_end_s: float
+    initial_deg: tuple[float, float]
+    """Magnet angles the device believed at the segment start (first MAGNET_STATE; park positions)."""
+    coil_t_s: np.ndarray
+    coil_a: np.ndarray
+    """(K, 32) coil currents (A) from ``coil_t_s[k]`` on; the segment's COIL_STATE records up to run end."""
+    gate_t_s: np.ndarray
+    gate_index: np.ndarray
+    gate_blocked: np.ndarray
+    tilt_t_s: np.ndarray
+    tilt_deg: np.ndarray
+    """(N, 2) roll, pitch (deg) as the device reported them (IMU reading minus any tare)."""
+    magnet_t_s: np.ndarray
+    magnet_deg: np.ndarray
+    """(N, 2) the device's gate-based estimates of the magnet angles (deg)."""
+    magnet_flags: np.ndarray
+    coil_state_gaps: int = 0
+    """COIL_STATE frames lost on the link in the segment (counter gaps): the replay may miss a change."""
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def label(self) -> str:
+        number = self.start.get("number") or (self.stop or {}).get("number")
+        return f"run {number} ({self.run_id[:8]})" if number else f"run {self.run_id[:8]}"
+
+    @property
+    def scenario(self) -> dict[str, Any]:
+        return self.start.get("scenario") or {}
+
+    @property
+    def targets_deg(self) -> tuple[float, float] | None:
+        sc = self.scenario
+        t = sc.get("targets_deg")
+        if isinstance(t, list | tuple) and len(t) == 2:
+            return float(t[0]), float(t[1])
+        return None
+
+    @property
+    def duration_s(self) -> float:
+        return self.run_end_s - self.run_start_s
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "run_id": self.run_id,
+            "log": str(self.path),
+            "scenario": self.scenario.get("name") or self.scenario.get("scenario"),
+            "law": self.scenario.get("law"),
+            "status": (self.stop or {}).get("status"),
+            "result": (self.stop or {}).get("result"),
+            "run_start_device_s": self.run_start_s,
+            "duration_s": self.duration_s,
+            "gate_events": int(len(self.gate_t_s)),
+            "coil_states": int(len(self.coil_t_s)),
+            "tilt_samples": int(len(self.tilt_t_s)),
+            "coil_state_gaps": self.coil_state_gaps,
+        }
+
+
+def _dev_s(df: pd.DataFrame) -> np.ndarray:
+    if df.empty:
+        return np.zeros(0)
+    return df["device_us"].to_numpy(dtype=np.int64) / 1e6
+
+
+def _real(df: pd.DataFrame) -> pd.DataFrame:
+    """Rows with a device time from the frame itself (not estimated by the clock mapping)."""
+    if df.empty:
+        return df
+    keep = (~df["device_time_estimated"].astype(bool)) & (df["device_us"] != NO_DEVICE_TIME)
+    return df[keep]
+
+
+def _counter_gaps(counters: np.ndarray) -> int:
+    if len(counters) < 2:
+        return 0
+    d = np.diff(counters.astype(np.int64)) % 65536
+    return int(np.sum(np.where(d > 1, d - 1, 0)))
+
+
+def load_runs(path: str | Path, run_ids: list[str] | None = None) -> list[RunLog]:
+    """Every run of the log at ``path`` (or those whose id starts with one of ``run_ids``), in log order."""
+    p = Path(path)
+    if not p.exists():
+        raise RunDataError(f"log file {p} does not exist")
+    t = read_tables(p, tables=_TABLES)
+    ev = t["events"]
+    if ev.empty:
+        raise RunDataError(f"{p}: no session events (not an E-MASS run log, or an empty one)")
+    handshakes = ev.loc[ev["event"] == "handshake", "host_s"].to_numpy()
+    starts = ev[ev["event"] == "run_start"]
+    stops = {json.loads(f).get("run_id"): json.loads(f) for f in ev.loc[ev["event"] == "run_stop", "fields"]}
+    out: list[RunLog] = []
+    for _, row in starts.iterrows():
+        start = json.loads(row["fields"])
+        rid = start.get("run_id", "")
+        if run_ids and not any(rid.startswith(r) for r in run_ids):
+            continue
+        out.append(_cut_run(p, t, start, stops.get(rid), float(row["host_s"]), handshakes))
+    if run_ids:
+        missing = [r for r in run_ids if not any(x.run_id.startswith(r) for x in out)]
+        if missing:
+            raise RunDataError(f"{p}: no run with id {missing[0]!r} in this log")
+    if not out:
+        raise RunDataError(f"{p}: the log holds no run (no run_start event)")
+    return out
+
+
+def _cut_run(
+    path: Path,
+    t: dict[str, pd.DataFrame],
+    start: dict[str, Any],
+    stop: dict[str, Any] | None,
+    start_host_s: float,
+    handshakes: np.ndarray,
+) -> RunLog:
+    rid = start.get("run_id", "")
+    before = handshakes[handshakes <= start_host_s]
+    seg_host0 = float(before[-1]) if len(before) else -math.inf
+    after = handshakes[handshakes > start_host_s]
+    seg_host1 = float(after[0]) if len(after) else math.inf
+
+    def seg(df: pd.DataFrame) -> pd.DataFrame:
+        df = _real(df)
+        if df.empty:
+            return df
+        return df[(df["host_s"] >= seg_host0) & (df["host_s"] < seg_host1)]
+
+    def of_run(df: pd.DataFrame) -> pd.DataFrame:
+        df = _real(df)
+        if df.empty:
+            return df
+        return df[df["run_id"] == rid]
+
+    status = of_run(t["scenario_status"])
+    running = status[status["state"] == "RUNNING"] if not status.empty else status
+    label = f"{path.name} run {rid[:8]}"
+    if running.empty:
+        raise RunDataError(
+            f"{label}: no RUNNING SCENARIO_STATUS, cannot tell when the run started on the "
+            "device (a monitor or coil-jog run has nothing to re-simulate)"
+        )
+    r0 = running.iloc[0]
+    run_start_s = float(r0["device_us"]) / 1e6 - float(r0["elapsed_s"])
+    run_times = [
+        _dev_s(of_run(t[k]))
+        for k in ("gate_events", "tilt", "coil_states", "magnet_states", "scenario_status")
+    ]
+    run_end_s = max(float(x.max()) for x in run_times if len(x))
+    coils = seg(t["coil_states"])
+    coil_t = _dev_s(coils)
+    keep = coil_t <= run_end_s + 1e-9
+    coils = coils[keep]
+    coil_t = coil_t[keep]
+    cur_cols = [f"current_a_{i:02d}" for i in range(N_COILS)]
+    coil_a = coils[cur_cols].to_numpy(float) if len(coils) else np.zeros((0, N_COILS))
+    mags_seg = seg(t["magnet_states"])
+    seg_times = [_dev_s(seg(t[k])) for k in ("tilt", "magnet_states", "coil_states", "gate_events")]
+    seg_times = [x for x in seg_times if len(x)]
+    segment_start_s = min(float(x.min()) for x in seg_times) if seg_times else run_start_s
+    notes: list[str] = []
+    # the magnets are at rest until a coil is first energised: the device's estimate from then is the
+    # initial state; with no estimate before that (a run started right after power-on) the estimator's
+    # own start, the park positions, is what the device believed
+    on = np.any(coil_a != 0.0, axis=1) if len(coil_a) else np.zeros(0, bool)
+    first_on_s = float(coil_t[np.argmax(on)]) if on.any() else math.inf
+    rest = mags_seg[_dev_s(mags_seg) < first_on_s] if not mags_seg.empty else mags_seg
+    if not rest.empty:
+        m0 = rest.iloc[-1]
+        initial = (float(m0["angle1_deg"]), float(m0["angle2_deg"]))
+    else:
+        p = start.get("params") or {}
+        initial = (float(p.get("PARK_DEG_1", 90.0)), float(p.get("PARK_DEG_2", 270.0)))
+        notes.append("no MAGNET_STATE before the first energised coil: initial angles = PARK_DEG_1/2")
+    if len(coil_t) and coil_t[0] < segment_start_s:
+        segment_start_s = float(coil_t[0])
+    gates = of_run(t["gate_events"])
+    tilt = of_run(t["tilt"])
+    mags = of_run(t["magnet_states"])
+    gaps = _counter_gaps(coils["counter"].to_numpy()) if len(coils) else 0
+    if gaps:
+        notes.append(
+            f"{gaps} COIL_STATE frame(s) lost in the segment: the replayed currents may miss a change"
+        )
+    return RunLog(
+        path=path,
+        run_id=rid,
+        start=start,
+        stop=stop,
+        params=dict(start.get("params") or {}),
+        segment_start_s=segment_start_s,
+        run_start_s=run_start_s,
+        run_end_s=run_end_s,
+        initial_deg=initial,
+        coil_t_s=coil_t,
+        coil_a=coil_a,
+        gate_t_s=_dev_s(gates),
+        gate_index=gates["gate"].to_numpy(int) if len(gates) else np.zeros(0, int),
+        gate_blocked=gates["blocked"].to_numpy(bool) if len(gates) else np.zeros(0, bool),
+        tilt_t_s=_dev_s(tilt),
+        tilt_deg=tilt[["roll_deg", "pitch_deg"]].to_numpy(float) if len(tilt) else np.zeros((0, 2)),
+        magnet_t_s=_dev_s(mags),
+        magnet_deg=mags[["angle1_deg", "angle2_deg"]].to_numpy(float) if len(mags) else np.zeros((0, 2)),
+        magnet_flags=mags["flags"].to_numpy(int) if len(mags) else np.zeros(0, int),
+        coil_state_gaps=gaps,
+        notes=notes,
+    )
