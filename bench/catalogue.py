@@ -247,17 +247,18 @@ class Catalogue:
     def get_run(self, ident: str | int) -> RunRow:
         """A run by its number, its UUID, or a unique UUID prefix (at least 4 characters)."""
         s = str(ident).strip()
+        if not s.isdigit() and len(s) < 4:
+            raise CatalogueError(
+                f"run id {s!r} is too short: give the run number or at least 4 characters of its UUID"
+            )
         with self._lock:
+            rows = []
             if s.isdigit() and len(s) < 8:
                 rows = self._db.execute("SELECT * FROM runs WHERE number = ?", (int(s),)).fetchall()
-            elif len(s) >= 4:
+            if not rows and len(s) >= 4:  # a UUID prefix (which may be all digits)
                 rows = self._db.execute(
                     "SELECT * FROM runs WHERE run_id LIKE ? ORDER BY number", (s.lower() + "%",)
                 ).fetchall()
-            else:
-                raise CatalogueError(
-                    f"run id {s!r} is too short: give the run number or at least 4 characters of its UUID"
-                )
         if not rows:
             raise CatalogueError(f"no run {s!r} in {self.path} (see `emass runs list`)")
         if len(rows) > 1:
