@@ -500,13 +500,14 @@ static void setup_uart(int n) {
 	u->listen_fd = -1;
 	u->pty_slave_fd = -1;
 	u->ucsrb_addr = ucsrb_addrs[n];
-	if (u->mode == UART_NONE) return;
 	uint32_t flags = 0;
 	char name = (char)('0' + n);
 	avr_ioctl(avr, AVR_IOCTL_UART_GET_FLAGS(name), &flags);
-	/* POLL_SLEEP usleep()s on idle status reads (200x slower polled firmware), STDIO prints lines */
+	/* on every UART, connected or not: POLL_SLEEP usleep()s on idle status reads (200x slower polled
+	 * firmware, and wall-clock dependent), STDIO prints lines */
 	flags &= ~(uint32_t)(AVR_UART_FLAG_POLL_SLEEP | AVR_UART_FLAG_STDIO);
 	avr_ioctl(avr, AVR_IOCTL_UART_SET_FLAGS(name), &flags);
+	if (u->mode == UART_NONE) return;
 	avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ(name), UART_IRQ_OUTPUT), uart_out_hook, u);
 	avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ(name), UART_IRQ_OUT_XON), uart_xon_hook, u);
 	avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ(name), UART_IRQ_OUT_XOFF), uart_xoff_hook, u);
@@ -786,6 +787,10 @@ int main(int argc, char **argv) {
 	}
 	if (!elf) usage();
 	signal(SIGPIPE, SIG_IGN);
+	/* the control channel keeps the original stdout; simavr's own messages (it printf()s some, e.g. when
+	 * loading) go to stderr so they can never interleave with the protocol */
+	ctl_out_fd = dup(1);
+	if (ctl_out_fd < 0 || dup2(2, 1) < 0) die("cannot set up the control channel: %s", strerror(errno));
 
 	elf_firmware_t fw;
 	memset(&fw, 0, sizeof(fw));
@@ -847,7 +852,6 @@ int main(int argc, char **argv) {
 		ctl_out_fd = c;
 	} else if (!strcmp(control, "stdio")) {
 		ctl_in = stdin;
-		ctl_out_fd = 1;
 	} else {
 		die("bad --control '%s' (want stdio or unix:PATH)", control);
 	}
