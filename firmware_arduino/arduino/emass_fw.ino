@@ -1,0 +1,65 @@
+// E-MASS coil driver for the Arduino Mega 2560: the main sketch.
+//
+// All logic lives in the portable core (../core, Device); this file wires it to the board: bytes from the two
+// serial links, gate samples from the 50 kHz sampling ISR, accelerometer samples from the TWI state machine,
+// the time, and the hardware watchdog, which only this loop pets.
+#include <avr/wdt.h>
+
+#include "board_mega.h"
+#include "fw_device.h"
+#include "twi_imu.h"
+
+#ifndef EMASS_BUILD_HASH
+#define EMASS_BUILD_HASH "0000000000000000"
+#endif
+
+static MegaHal g_hal;
+static emass::fw::Device g_device(g_hal);
+static TwiImu g_imu;
+
+// Loop timing in Timer 5 ticks (0.5 us), readable by a debugger or the simavr emulator by symbol name.
+extern "C" {
+volatile uint16_t emass_loop_ticks_max = 0;
+volatile uint32_t emass_loop_count = 0;
+}
+
+static const uint8_t kMaxBytesPerLoop = 32;  // per link; 115200 baud brings ~3 bytes per 250 us
+static const uint8_t kMaxGateSamplesPerLoop = 8;
+
+void setup() {
+  // The coils were switched off in .init3 (board_mega.cpp) before the C runtime started.
+  board_begin();
+  emass::fw::DeviceConfig cfg;
+  cfg.capabilities = emass::kCapHwWatchdog | emass::kCapSerial1;
+  cfg.board = emass::kBoardMega2560;
+  emass::fw::parse_build_hash(EMASS_BUILD_HASH, cfg.build_hash);
+  cfg.reset_cause = board_reset_cause();
+  cfg.gate_levels = board_gate_levels();
+  uint32_t now = board_now_us();
+  g_device.begin(cfg, now);
+  g_imu.begin(now);
+}
+
+static void feed_link(uint8_t link, HardwareSerial& port, uint32_t now) {
+  for (uint8_t n = 0; n < kMaxBytesPerLoop && port.available() > 0; ++n) {
+    // at most one frame per link and iteration: a command's work stays inside this iteration's budget
+    if (g_device.on_byte(link, static_cast<uint8_t>(port.read()), now)) break;
+  }
+}
+
+void loop() {
+  uint16_t t0 = board_ticks();
+  wdt_reset();
+  uint32_t now = board_now_us();
+  feed_link(emass::fw::kLinkUsb, Serial, now);
+  feed_link(emass::fw::kLinkBluetooth, Serial1, now);
+  uint32_t blocked, t;
+  for (uint8_t n = 0; n < kMaxGateSamplesPerLoop && board_gate_pop(&blocked, &t, now); ++n) {
+    g_device.on_gate_sample(blocked, t);
+  }
+  g_imu.poll(now, g_device);
+  g_device.poll(board_now_us());
+  uint16_t dt = static_cast<uint16_t>(board_ticks() - t0);
+  if (dt > emass_loop_ticks_max) emass_loop_ticks_max = dt;
+  ++emass_loop_count;
+}

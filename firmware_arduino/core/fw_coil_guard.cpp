@@ -1,0 +1,68 @@
+#include "fw_coil_guard.h"
+
+namespace emass {
+namespace fw {
+
+void CoilGuard::reset(uint32_t now_us) {
+  energised_ = 0;
+  last_tick_us_ = now_us;
+  for (uint8_t i = 0; i < kCoils; ++i) {
+    on_since_us_[i] = now_us;
+    max_on_us_[i] = 0;
+    heat_us_[i] = 0;
+  }
+}
+
+uint32_t CoilGuard::capacity_us(const Params& p) {
+  // D * (1 - D) * W with D in Q16
+  uint64_t d = p.duty_limit_q16;
+  return static_cast<uint32_t>((static_cast<uint64_t>(p.duty_window_us) * d * (65536u - d)) >> 32);
+}
+
+void CoilGuard::set_energised(uint32_t energised, uint32_t now_us, const uint32_t* max_on_us) {
+  uint32_t newly = energised & ~energised_;
+  uint32_t bit = 1;
+  for (uint8_t i = 0; i < kCoils; ++i, bit <<= 1) {
+    if (newly & bit) {
+      on_since_us_[i] = now_us;
+      max_on_us_[i] = max_on_us ? max_on_us[i] : 0;
+    }
+  }
+  energised_ = energised;
+}
+
+bool CoilGuard::duty_available(uint8_t coil, const Params& p) const {
+  if (p.duty_limit_q16 >= 65536u) return true;
+  return heat_us_[coil % kCoils] < capacity_us(p);
+}
+
+uint8_t CoilGuard::tick(uint32_t now_us, const Params& p, uint8_t* coil) {
+  int32_t dt = dt_us(now_us, last_tick_us_);
+  if (dt <= 0) return 0;
+  last_tick_us_ = now_us;
+  bool limited = p.duty_limit_q16 < 65536u;
+  uint32_t drain = static_cast<uint32_t>((static_cast<uint64_t>(dt) * p.duty_limit_q16) >> 16);
+  uint32_t fill = static_cast<uint32_t>(dt) - drain;
+  uint32_t cap = limited ? capacity_us(p) : 0;
+  uint8_t fault = 0;
+  uint32_t bit = 1;
+  for (uint8_t i = 0; i < kCoils; ++i, bit <<= 1) {
+    if (energised_ & bit) {
+      heat_us_[i] += fill;
+      uint32_t max_on = max_on_us_[i] ? max_on_us_[i] : p.coil_max_on_us;
+      if (!fault && static_cast<uint32_t>(dt_us(now_us, on_since_us_[i])) >= max_on) {
+        fault = kFaultCoilOnTime;
+        *coil = i;
+      } else if (!fault && limited && heat_us_[i] > cap) {
+        fault = kFaultOverTemperature;
+        *coil = i;
+      }
+    } else {
+      heat_us_[i] = heat_us_[i] > drain ? heat_us_[i] - drain : 0;
+    }
+  }
+  return fault;
+}
+
+}  // namespace fw
+}  // namespace emass

@@ -1,0 +1,847 @@
+#include "fw_device.h"
+
+#include <string.h>
+
+#include "emass_bytes.h"
+
+namespace emass {
+namespace fw {
+
+namespace {
+
+// Table 2 targets (centidegrees) and Section 3.4 coil sets (0-based first -> last, inclusive) per scenario
+// 1..4 (malfunction of motor I..IV): {target1, target2}, {m1 first, m1 last, m2 first, m2 last}.
+const uint16_t kTableTargets[4][2] = {{15750, 20250}, {24750, 29250}, {2250, 33750}, {6750, 11250}};
+const uint8_t kTableCoils[4][4] = {{9, 14, 23, 18}, {9, 22, 25, 26}, {7, 2, 25, 30}, {7, 6, 23, 10}};
+
+const uint8_t kNackBurst = 10;            // NACKs within kNackWindowUs: FAULT BAD_COMMAND (informational)
+const uint32_t kNackWindowUs = 1000000;
+
+bool latches(uint8_t code) {
+  return code == kFaultWatchdog || code == kFaultOverTemperature || code == kFaultSupply ||
+         code == kFaultMagnetLost || code == kFaultTiltLimit || code == kFaultCoilOnTime;
+}
+
+uint8_t hex_value(char c) {
+  if (c >= '0' && c <= '9') return static_cast<uint8_t>(c - '0');
+  if (c >= 'a' && c <= 'f') return static_cast<uint8_t>(c - 'a' + 10);
+  if (c >= 'A' && c <= 'F') return static_cast<uint8_t>(c - 'A' + 10);
+  return 0xFF;
+}
+
+int8_t sign_of(int32_t v) { return v < 0 ? -1 : 1; }
+
+}  // namespace
+
+void parse_build_hash(const char* hex, uint8_t out[8]) {
+  memset(out, 0, 8);
+  for (uint8_t i = 0; i < 16 && hex && hex[i]; ++i) {
+    uint8_t v = hex_value(hex[i]);
+    if (v == 0xFF) break;
+    out[i / 2] = static_cast<uint8_t>(out[i / 2] | (i % 2 ? v : v << 4));
+  }
+}
+
+Device::Device(Hal& hal) : hal_(hal), rx_{FrameDecoder(kToDevice), FrameDecoder(kToDevice)} {
+  DeviceConfig c;
+  memset(&c, 0, sizeof c);
+  reset_state(c, 0);
+}
+
+void Device::begin(const DeviceConfig& config, uint32_t now) {
+  reset_state(config, now);
+  Fault f;
+  f.device_time_us = now;
+  f.code = kFaultReset;
+  f.detail = config.reset_cause;
+  send_msg(f);
+}
+
+void Device::reset_state(const DeviceConfig& config, uint32_t now) {
+  // Coils first: nothing below may run with a coil on.
+  energised_ = negative_ = 0;
+  hal_.write_coils(0, 0);
+  memset(current_ma_, 0, sizeof current_ma_);
+  memset(max_on_us_, 0, sizeof max_on_us_);
+  params_.reset();
+  rx_[0].reset();
+  rx_[1].reset();
+  est_.reset(params_.park_e4[0], params_.park_e4[1], now);
+  gates_.reset(config.gate_levels, now);
+  guard_.reset(now);
+  state_ = kDeviceIdle;
+  faults_ = 0;
+  caps_ = config.capabilities;
+  board_ = config.board;
+  memcpy(build_hash_, config.build_hash, 8);
+  link_ = kLinkUsb;
+  last_rx_us_ = now;
+  memset(replies_, 0, sizeof replies_);  // type 0 never matches a command
+  reply_next_ = 0;
+  post_ = kPostNone;
+  post_params_ = 0;
+  tx_seq_ = 0;
+  tx_dropped_ = 0;
+  nack_burst_ = 0;
+  nack_window_us_ = now;
+  coils_dirty_ = true;
+  running_ = false;
+  sc_id_ = sc_law_ = 0;
+  sc_state_ = kScenarioIdle;
+  sc_result_ = kResultNone;
+  memset(plan_, 0, sizeof plan_);
+  sc_start_us_ = sc_end_us_ = now;
+  in_tol_ = false;
+  in_tol_since_us_ = now;
+  status_dirty_ = false;
+  last_tick_us_ = now;
+  last_hb_us_ = last_status_us_ = last_coil_us_ = last_magnet_us_ = last_tilt_us_ = now;
+  gate_counter_ = tilt_counter_ = coil_counter_ = magnet_counter_ = 0;
+  tilt_new_ = false;
+  stream_rr_ = 0;
+}
+
+void Device::set_imu_present(bool present) {
+  if (present) {
+    caps_ = static_cast<uint16_t>(caps_ | kCapImu);
+  } else {
+    caps_ = static_cast<uint16_t>(caps_ & ~kCapImu);
+  }
+}
+
+void Device::on_imu_failed(uint32_t now) {
+  set_imu_present(false);
+  raise_fault(kFaultImu, 0, now);
+}
+
+// ---------------------------------------------------------------- input
+
+bool Device::on_byte(uint8_t link, uint8_t byte, uint32_t now) {
+  if (link >= kLinks) return false;
+  FrameDecoder& rx = rx_[link];
+  if (rx.push(byte)) {
+    handle_frame(link, rx, now);
+    return true;
+  }
+  const Rejection& r = rx.last_rejection();
+  if ((r.reason == kRejectUnknownType || r.reason == kRejectBadLength) && r.type >= 0x01 && r.type <= 0x3F &&
+      r.type != kHeartbeat) {
+    // CRC-valid, so its type and seq can be trusted: tell the host why it was refused (SPEC 2.1, 4)
+    link_ = link;
+    send_reply(r.seq, r.type, r.reason == kRejectUnknownType ? kErrUnknownType : kErrBadLength);
+    note_nack(now);
+    return true;
+  }
+  return r.reason != kRejectNone;
+}
+
+void Device::handle_frame(uint8_t link, const FrameDecoder& rx, uint32_t now) {
+  last_rx_us_ = now;  // any valid host frame feeds the watchdog (SPEC section 4)
+  link_ = link;
+  uint8_t type = rx.type();
+  if (type == kHeartbeat || type < 0x01 || type > 0x3F) return;
+  uint16_t seq = rx.seq();
+  for (uint8_t i = 0; i < 8; ++i) {
+    if (replies_[i].type == type && replies_[i].seq == seq) {
+      // a retransmission: not executed again, the remembered reply is sent again (SPEC section 4)
+      send_reply(seq, type, replies_[i].error);
+      if (type == kHello && replies_[i].error == 0) post_ = kPostHelloReply;
+      return;
+    }
+  }
+  post_ = kPostNone;
+  uint8_t err = execute(type, rx.payload(), rx.payload_len(), now);
+  replies_[reply_next_].seq = seq;
+  replies_[reply_next_].type = type;
+  replies_[reply_next_].error = err;
+  reply_next_ = static_cast<uint8_t>((reply_next_ + 1) % 8);
+  if (err) post_ = kPostNone;
+  send_reply(seq, type, err);
+  if (err) note_nack(now);
+}
+
+void Device::send_reply(uint16_t seq, uint8_t type, uint8_t error) {
+  if (error == 0) {
+    Ack a;
+    a.acked_seq = seq;
+    a.acked_type = type;
+    send_msg(a);
+  } else {
+    Nack n;
+    n.acked_seq = seq;
+    n.acked_type = type;
+    n.error = error;
+    send_msg(n);
+  }
+}
+
+void Device::note_nack(uint32_t now) {
+  if (dt_us(now, nack_window_us_) > static_cast<int32_t>(kNackWindowUs)) {
+    nack_window_us_ = now;
+    nack_burst_ = 0;
+  }
+  if (++nack_burst_ == kNackBurst) raise_fault(kFaultBadCommand, 0, now);
+}
+
+uint8_t Device::execute(uint8_t type, const uint8_t* p, uint8_t len, uint32_t now) {
+  switch (type) {
+    case kHello:
+      post_ = kPostHelloReply;
+      return 0;
+    case kArm:
+      return cmd_arm(now);
+    case kDisarm:
+      all_coils_off(now);
+      if (running_) end_scenario(kScenarioAborted, kResultAborted, now);
+      state_ = faults_ ? static_cast<uint8_t>(kDeviceFault) : static_cast<uint8_t>(kDeviceIdle);
+      return 0;
+    case kEstop:
+      all_coils_off(now);
+      if (running_) end_scenario(kScenarioAborted, kResultAborted, now);
+      state_ = kDeviceEstop;
+      return 0;
+    case kSetParam:
+      return cmd_set_param(p, len);
+    case kGetParam:
+      return cmd_get_param(p, len);
+    case kSetCoil:
+      return cmd_set_coil(p, len, now);
+    case kRunScenario:
+      return cmd_run_scenario(p, len, now);
+    case kStopScenario:
+      if (running_) {
+        all_coils_off(now);
+        end_scenario(kScenarioAborted, kResultAborted, now);
+      }
+      return 0;
+    case kTareTilt:
+      if (!(caps_ & kCapImu) || !tilt_.ready()) return kErrNoImu;
+      tilt_.tare();
+      return 0;
+    case kStepMagnet:
+      return cmd_step_magnet(p, len, now);
+    case kSetEstimate:
+      return cmd_set_estimate(p, len, now);
+    case kClearFaults:
+      all_coils_off(now);
+      if (running_) end_scenario(kScenarioAborted, kResultAborted, now);
+      faults_ = 0;
+      if (state_ != kDeviceEstop) state_ = kDeviceIdle;
+      return 0;
+    default:
+      return kErrUnknownType;
+  }
+}
+
+uint8_t Device::cmd_arm(uint32_t now) {
+  if (state_ == kDeviceEstop) return kErrBadState;
+  if (faults_ || state_ == kDeviceFault) return kErrFaultActive;
+  if (state_ == kDeviceIdle) {
+    state_ = kDeviceArmed;
+    last_rx_us_ = now;
+  }
+  return 0;
+}
+
+uint8_t Device::cmd_set_param(const uint8_t* p, uint8_t len) {
+  SetParam m;
+  if (!m.decode(p, len)) return kErrBadLength;
+  if (running_) return kErrBadState;
+  uint8_t err = params_.set(m.param, m.value);
+  if (err) return err;
+  post_ = kPostParam;
+  post_params_ = 1ul << m.param;
+  return 0;
+}
+
+uint8_t Device::cmd_get_param(const uint8_t* p, uint8_t len) {
+  GetParam m;
+  if (!m.decode(p, len)) return kErrBadLength;
+  if (m.param == kParamAll) {
+    post_params_ = 0;
+    for (uint8_t id = 1; id <= kParamCount; ++id) post_params_ |= 1ul << id;
+  } else {
+    if (!Params::known(m.param)) return kErrBadParam;
+    post_params_ = 1ul << m.param;
+  }
+  post_ = kPostParam;
+  return 0;
+}
+
+uint8_t Device::cmd_set_coil(const uint8_t* p, uint8_t len, uint32_t now) {
+  SetCoil m;
+  if (!m.decode(p, len)) return kErrBadLength;
+  if (m.coil >= kCoils) return kErrOutOfRange;
+  if (m.current_ma < 0 && !(caps_ & kCapBidirectional)) return kErrOutOfRange;
+  int32_t mag = m.current_ma < 0 ? -static_cast<int32_t>(m.current_ma) : m.current_ma;
+  if (mag > params_.i_max_ma) return kErrOutOfRange;
+  if (static_cast<uint32_t>(m.max_on_ms) * 1000u > params_.coil_max_on_us) return kErrOutOfRange;
+  if (state_ == kDeviceIdle) return kErrNotArmed;
+  if (state_ == kDeviceFault) return kErrFaultActive;
+  if (state_ != kDeviceArmed) return kErrBadState;  // RUNNING (the scenario owns the coils) or ESTOP
+  uint32_t bit = coil_bit(m.coil);
+  uint32_t mask = energised_;
+  uint32_t neg = negative_;
+  if (mag == 0) {
+    mask &= ~bit;
+    neg &= ~bit;
+  } else {
+    if (!(mask & bit) && popcount32(mask) >= params_.max_coils_on) return kErrLimit;
+    if (!guard_.duty_available(m.coil, params_)) return kErrLimit;
+    if (energised_ & bit) {
+      // a new set-point restarts the coil's own on-time limit
+      guard_.set_energised(energised_ & ~bit, now, max_on_us_);
+      energised_ &= ~bit;
+    }
+    mask |= bit;
+    neg = m.current_ma < 0 ? (neg | bit) : (neg & ~bit);
+  }
+  max_on_us_[m.coil] = static_cast<uint32_t>(m.max_on_ms) * 1000u;
+  current_ma_[m.coil] = static_cast<int16_t>(mag);
+  set_outputs(mask, neg, now);
+  return 0;
+}
+
+uint8_t Device::cmd_run_scenario(const uint8_t* p, uint8_t len, uint32_t now) {
+  RunScenario m;
+  if (!m.decode(p, len)) return kErrBadLength;
+  uint8_t law = m.law == kLawDefault ? params_.control_law : m.law;
+  if (!law_supported(law)) return kErrBadLaw;
+  if (m.scenario > kScenarioNeutral) return kErrOutOfRange;
+  int32_t target[2];
+  const uint8_t* c1 = 0;
+  const uint8_t* c2 = 0;
+  uint8_t n1 = 0, n2 = 0;
+  if (m.scenario == kScenarioCustom) {
+    if (m.target1_cdeg >= 36000 || m.target2_cdeg >= 36000) return kErrOutOfRange;
+    for (uint8_t i = 0; i < m.n1 + m.n2; ++i) {
+      if (m.coils[i] >= kCoils) return kErrOutOfRange;
+    }
+    target[0] = from_cdeg(m.target1_cdeg);
+    target[1] = from_cdeg(m.target2_cdeg);
+    c1 = m.coils1();
+    c2 = m.coils2();
+    n1 = m.n1;
+    n2 = m.n2;
+  } else if (m.scenario == kScenarioNeutral) {
+    target[0] = params_.park_e4[0];
+    target[1] = params_.park_e4[1];
+  } else {
+    target[0] = from_cdeg(kTableTargets[m.scenario - 1][0]);
+    target[1] = from_cdeg(kTableTargets[m.scenario - 1][1]);
+  }
+  if (state_ != kDeviceArmed || running_) return kErrBadState;
+  if (!est_.usable(0) || !est_.usable(1)) return kErrBadState;  // SET_ESTIMATE first
+  bool active[2] = {true, true};
+  uint8_t err = start_scenario(m.scenario, law, target, c1, n1, c2, n2, active, now);
+  if (err) return err;
+  if (m.scenario >= kScenarioMotor1 && m.scenario <= kScenarioMotor4) {
+    // the paper's coil sets replace the filled-in ones (plus the braking coil past the target)
+    const uint8_t* s = kTableCoils[m.scenario - 1];
+    for (uint8_t mg = 0; mg < kMagnets; ++mg) {
+      MagnetPlan& pl = plan_[mg];
+      uint8_t first = s[2 * mg], last = s[2 * mg + 1];
+      pl.dir = last >= first ? 1 : -1;
+      pl.n = 0;
+      for (uint8_t c = first;; c = static_cast<uint8_t>(c + pl.dir)) {
+        pl.coils[pl.n++] = c;
+        if (c == last) break;
+      }
+      pl.n_steps = pl.n;
+      pl.coils[pl.n++] = static_cast<uint8_t>((last + kCoils + pl.dir) % kCoils);
+    }
+  }
+  return 0;
+}
+
+uint8_t Device::cmd_step_magnet(const uint8_t* p, uint8_t len, uint32_t now) {
+  StepMagnet m;
+  if (!m.decode(p, len)) return kErrBadLength;
+  if (m.magnet > 1) return kErrOutOfRange;
+  if (m.steps < -31 || m.steps > 31) return kErrOutOfRange;
+  if (state_ != kDeviceArmed || running_) return kErrBadState;
+  if (!est_.usable(m.magnet)) return kErrBadState;
+  if (m.steps == 0) return 0;
+  int32_t target[2];
+  bool active[2] = {false, false};
+  active[m.magnet] = true;
+  for (uint8_t i = 0; i < kMagnets; ++i) target[i] = coil_angle(slot_of(est_.magnet(i).angle_e4));
+  target[m.magnet] = wrap(target[m.magnet] + static_cast<int32_t>(m.steps) * kPitch);
+  uint8_t seq[32];
+  uint8_t n = 0;
+  uint8_t c = slot_of(est_.magnet(m.magnet).angle_e4);
+  int8_t dir = m.steps > 0 ? 1 : -1;
+  for (int8_t k = 0; k < (m.steps > 0 ? m.steps : -m.steps); ++k) {
+    c = static_cast<uint8_t>((c + kCoils + dir) % kCoils);
+    seq[n++] = c;
+  }
+  const uint8_t* c1 = m.magnet == 0 ? seq : 0;
+  const uint8_t* c2 = m.magnet == 1 ? seq : 0;
+  return start_scenario(kScenarioCustom, kLawStepping, target, c1, m.magnet == 0 ? n : 0, c2,
+                        m.magnet == 1 ? n : 0, active, now);
+}
+
+uint8_t Device::cmd_set_estimate(const uint8_t* p, uint8_t len, uint32_t now) {
+  SetEstimate m;
+  if (!m.decode(p, len)) return kErrBadLength;
+  if (m.angle1_cdeg >= 36000 || m.angle2_cdeg >= 36000) return kErrOutOfRange;
+  if (running_) return kErrBadState;
+  est_.reset(from_cdeg(m.angle1_cdeg), from_cdeg(m.angle2_cdeg), now);
+  return 0;
+}
+
+// ---------------------------------------------------------------- scenarios
+
+void Device::plan_magnet(uint8_t mg, int32_t target_e4, const uint8_t* coils, uint8_t n, bool active,
+                         uint32_t now) {
+  MagnetPlan& pl = plan_[mg];
+  memset(&pl, 0, sizeof pl);
+  pl.active = active;
+  // magnet 1 is attracted by a positive current; magnet 2 only on an H-bridge (with a negative current)
+  pl.attract = kPolarity[mg] > 0 || (caps_ & kCapBidirectional);
+  int32_t from = est_.magnet(mg).angle_e4;
+  int32_t other = est_.magnet(static_cast<uint8_t>(1 - mg)).angle_e4;
+  pl.start_e4 = from;
+  pl.target_e4 = wrap(target_e4);
+  if (n >= 2) {
+    pl.dir = sign_of(diff(coil_angle(coils[1]), coil_angle(coils[0])));
+  } else {
+    // the way round that does not run into the other magnet
+    int32_t ahead = wrap(pl.target_e4 - from);
+    int32_t to_other = wrap(other - from);
+    pl.dir = (to_other > 0 && to_other < ahead) ? -1 : 1;
+    if (n == 1 && coils) pl.dir = sign_of(diff(coil_angle(coils[0]), from));
+  }
+  if (n == 0 || !coils) {
+    fill_sequence(pl, from);
+  } else {
+    for (uint8_t j = 0; j < n && j < kMaxSequence; ++j) pl.coils[j] = coils[j];
+    pl.n = n < kMaxSequence ? n : kMaxSequence;
+    pl.n_steps = pl.n;
+  }
+  pl.step_index = 0;
+  pl.step_started_us = now;
+  pl.done = false;
+}
+
+uint8_t Device::start_scenario(uint8_t scenario, uint8_t law, const int32_t target_e4[2], const uint8_t* coils1,
+                               uint8_t n1, const uint8_t* coils2, uint8_t n2, const bool active[2],
+                               uint32_t now) {
+  est_.predict(now);
+  all_coils_off(now);  // manual coils never carry over into a scenario
+  plan_magnet(0, target_e4[0], coils1, n1, active[0], now);
+  plan_magnet(1, target_e4[1], coils2, n2, active[1], now);
+  running_ = true;
+  sc_id_ = scenario;
+  sc_law_ = law;
+  sc_state_ = kScenarioRunning;
+  sc_result_ = kResultNone;
+  sc_start_us_ = now;
+  in_tol_ = false;
+  state_ = kDeviceRunning;
+  last_tick_us_ = now - kTickUs;  // first control tick at the next poll
+  post_ = kPostScenarioStatus;
+  last_status_us_ = now;
+  return 0;
+}
+
+void Device::end_scenario(uint8_t state, uint8_t result, uint32_t now) {
+  running_ = false;
+  sc_state_ = state;
+  sc_result_ = result;
+  sc_end_us_ = now;
+  if (state_ == kDeviceRunning) state_ = kDeviceArmed;
+  status_dirty_ = true;
+}
+
+uint8_t Device::progress_pct() const {
+  int32_t sum = 0;
+  uint8_t k = 0;
+  for (uint8_t i = 0; i < kMagnets; ++i) {
+    const MagnetPlan& pl = plan_[i];
+    if (!pl.active) continue;
+    int32_t total = path_of(pl, pl.target_e4);
+    int32_t done = path_of(pl, est_.magnet(i).angle_e4);
+    int32_t pct = total <= 0 ? 100 : clamp32(static_cast<int32_t>((static_cast<int64_t>(done) * 100) / total), 0, 100);
+    sum += pct;
+    ++k;
+  }
+  if (sc_state_ == kScenarioSettled) return 100;
+  return static_cast<uint8_t>(k ? sum / k : 0);
+}
+
+void Device::control_tick(uint32_t now) {
+  est_.predict(now);
+  uint32_t want[kMagnets] = {0, 0};
+  bool settled = true;
+  for (uint8_t i = 0; i < kMagnets; ++i) {
+    MagnetPlan& pl = plan_[i];
+    if (!pl.active) continue;
+    int32_t phi = est_.magnet(i).angle_e4;
+    switch (sc_law_) {
+      case kLawEq11:
+        want[i] = law_eq11(pl, phi);
+        break;
+      case kLawEq12:
+        want[i] = law_eq12(pl, phi, params_.dead_band_e4);
+        break;
+      case kLawStepping:
+        want[i] = law_stepping(pl, now, params_.step_dwell_us);
+        if (!pl.done) settled = false;
+        break;
+      case kLawImproved:
+        want[i] = law_improved(pl, phi, est_.magnet(i).velocity_mdeg_s, kImprovedDefault);
+        break;
+      default:
+        want[i] = law_eq13(pl, phi, params_.dead_band_e4);
+        break;
+    }
+    if (abs32(diff(phi, pl.target_e4)) > params_.settle_tol_e4) settled = false;
+  }
+  if (settled) {
+    if (!in_tol_) {
+      in_tol_ = true;
+      in_tol_since_us_ = now;
+    }
+    if (dt_us(now, in_tol_since_us_) >= static_cast<int32_t>(params_.settle_time_us)) {
+      all_coils_off(now);
+      end_scenario(kScenarioSettled, kResultOk, now);
+      if (params_.hold_ma > 0) {
+        uint32_t hold = 0;
+        for (uint8_t i = 0; i < kMagnets; ++i) {
+          if (plan_[i].active) hold |= hold_mask(plan_[i].attract, slot_of(plan_[i].target_e4));
+        }
+        uint32_t neg = (caps_ & kCapBidirectional) ? hold & hold_mask(true, slot_of(plan_[1].target_e4)) : 0;
+        hold = limit_coils(hold);
+        for (uint8_t i = 0; i < kCoils; ++i) current_ma_[i] = (hold & coil_bit(i)) ? params_.hold_ma : 0;
+        set_outputs(hold, plan_[1].active ? neg : 0, now);
+      }
+      return;
+    }
+  } else {
+    in_tol_ = false;
+  }
+  if (dt_us(now, sc_start_us_) >= static_cast<int32_t>(params_.scenario_timeout_us)) {
+    all_coils_off(now);
+    end_scenario(kScenarioFailed, kResultTimeout, now);
+    return;
+  }
+  // On an H-bridge, magnet 2's coils carry a negative current (it is attracted by one); a coil both magnets
+  // ask for keeps magnet 1's sign (their requests cannot both be met).
+  uint32_t neg = (caps_ & kCapBidirectional) ? want[1] & ~want[0] : 0;
+  uint32_t mask = limit_coils(want[0] | want[1]);
+  for (uint8_t i = 0; i < kCoils; ++i) {
+    int16_t v = (mask & coil_bit(i)) ? params_.i_max_ma : 0;
+    if (current_ma_[i] != v) coils_dirty_ = true;
+    current_ma_[i] = v;
+  }
+  set_outputs(mask, neg & mask, now);
+}
+
+// ---------------------------------------------------------------- coils and safety
+
+uint32_t Device::limit_coils(uint32_t mask) const {
+  // Supply limit: keep the coils nearest to a magnet (the ones that exert force), drop the farthest.
+  while (popcount32(mask) > params_.max_coils_on) {
+    int8_t worst = -1;
+    int32_t worst_dist = -1;
+    for (uint8_t i = 0; i < kCoils; ++i) {
+      if (!(mask & coil_bit(i))) continue;
+      int32_t d0 = abs32(diff(coil_angle(i), est_.magnet(0).angle_e4));
+      int32_t d1 = abs32(diff(coil_angle(i), est_.magnet(1).angle_e4));
+      int32_t d = d0 < d1 ? d0 : d1;
+      if (d > worst_dist) {
+        worst_dist = d;
+        worst = static_cast<int8_t>(i);
+      }
+    }
+    mask &= ~coil_bit(static_cast<uint8_t>(worst));
+  }
+  return mask;
+}
+
+void Device::set_outputs(uint32_t mask, uint32_t negative, uint32_t now) {
+  if (state_ != kDeviceArmed && state_ != kDeviceRunning) mask = 0;  // never on unless armed
+  if (popcount32(mask) > params_.max_coils_on) {
+    // cannot happen through the callers (they limit first): refuse rather than exceed the supply
+    raise_fault(kFaultSupply, popcount32(mask), now);
+    return;
+  }
+  negative &= mask;
+  if (mask != energised_ || negative != negative_) {
+    hal_.write_coils(mask, negative);
+    est_.set_drive(mask, (caps_ & kCapBidirectional) ? 0x03 : 0x01);
+    guard_.set_energised(mask, now, max_on_us_);
+    energised_ = mask;
+    negative_ = negative;
+    coils_dirty_ = true;
+  }
+  for (uint8_t i = 0; i < kCoils; ++i) {
+    if (!(mask & coil_bit(i))) current_ma_[i] = 0;
+  }
+}
+
+void Device::all_coils_off(uint32_t now) {
+  hal_.write_coils(0, 0);  // unconditionally, even if we believe they are off
+  est_.set_drive(0, (caps_ & kCapBidirectional) ? 0x03 : 0x01);
+  if (energised_) coils_dirty_ = true;
+  energised_ = negative_ = 0;
+  memset(current_ma_, 0, sizeof current_ma_);
+  memset(max_on_us_, 0, sizeof max_on_us_);
+  guard_.set_energised(0, now, 0);
+}
+
+void Device::raise_fault(uint8_t code, uint8_t detail, uint32_t now) {
+  // Every fault de-energises every coil before its FAULT frame (SPEC 3.6), latching or not.
+  all_coils_off(now);
+  if (running_) end_scenario(kScenarioFailed, code == kFaultMagnetLost ? kResultMagnetLost : kResultFault, now);
+  if (latches(code)) {
+    faults_ = static_cast<uint16_t>(faults_ | fault_bit(code));
+    if (state_ != kDeviceEstop) state_ = kDeviceFault;
+  }
+  Fault f;
+  f.device_time_us = now;
+  f.code = code;
+  f.detail = detail;
+  send_msg(f);
+}
+
+void Device::safety_tick(uint32_t now) {
+  uint8_t coil = 0;
+  uint8_t code = guard_.tick(now, params_, &coil);
+  if (code) raise_fault(code, coil, now);
+}
+
+// ---------------------------------------------------------------- the loop
+
+void Device::poll(uint32_t now) {
+  // Cheap checks on every call.
+  if ((state_ == kDeviceArmed || state_ == kDeviceRunning) &&
+      dt_us(now, last_rx_us_) > static_cast<int32_t>(params_.watchdog_us)) {
+    raise_fault(kFaultWatchdog, 0, now);
+    return;
+  }
+  // 1. the 1 ms tick: safety limits, estimator, control law
+  if (dt_us(now, last_tick_us_) >= static_cast<int32_t>(kTickUs)) {
+    last_tick_us_ = now;
+    safety_tick(now);
+    if (running_) {
+      control_tick(now);
+    } else {
+      est_.predict(now);
+    }
+    return;
+  }
+  // 2. one debounced gate edge
+  GateEdge e;
+  if (gates_.poll(now, params_.gate_debounce_us, &e, 1)) {
+    int8_t lost = est_.on_edge(e.gate, e.blocked != 0, e.time_us);
+    GateEvent g;
+    g.counter = gate_counter_++;
+    g.device_time_us = e.time_us;
+    g.gate = e.gate;
+    g.blocked = e.blocked;
+    send_msg(g);
+    if (lost >= 0 && (state_ == kDeviceArmed || state_ == kDeviceRunning)) {
+      raise_fault(kFaultMagnetLost, static_cast<uint8_t>(lost), now);
+    }
+    return;
+  }
+  // 3. the data a command produced, after its ACK
+  if (post_ == kPostHelloReply) {
+    if (send_hello_reply(now)) post_ = kPostNone;
+    return;
+  }
+  if (post_ == kPostScenarioStatus) {
+    if (send_status(now)) post_ = kPostNone;
+    return;
+  }
+  if (post_ == kPostParam || post_params_) {
+    for (uint8_t id = 1; id <= kParamCount; ++id) {
+      if (post_params_ & (1ul << id)) {
+        if (send_param(id)) post_params_ &= ~(1ul << id);  // else: retry when the transmit buffer drained
+        break;
+      }
+    }
+    if (!post_params_) post_ = kPostNone;
+    return;
+  }
+  // 4. one step of the tilt computation
+  if (tilt_.work()) {
+    tilt_new_ = true;
+    int32_t r = tilt_.roll_cdeg(), pt = tilt_.pitch_cdeg();
+    if ((state_ == kDeviceArmed || state_ == kDeviceRunning) &&
+        (abs32(r) > params_.tilt_limit_cdeg || abs32(pt) > params_.tilt_limit_cdeg)) {
+      raise_fault(kFaultTiltLimit, 0, now);
+    }
+    return;
+  }
+  // 5. one periodic stream frame
+  stream_job(now);
+}
+
+bool Device::stream_job(uint32_t now) {
+  if (status_dirty_) {
+    status_dirty_ = false;
+    last_status_us_ = now;
+    return send_status(now);
+  }
+  if (coils_dirty_) {
+    coils_dirty_ = false;
+    last_coil_us_ = now;
+    return send_coil_state(now);
+  }
+  // the periodic streams take turns so that none starves the others
+  for (uint8_t k = 0; k < 5; ++k) {
+    uint8_t s = static_cast<uint8_t>((stream_rr_ + k) % 5);
+    bool due = false;
+    switch (s) {
+      case 0:
+        due = dt_us(now, last_hb_us_) >= static_cast<int32_t>(kHeartbeatUs);
+        if (due) {
+          last_hb_us_ = now;
+          send_heartbeat(now);
+        }
+        break;
+      case 1:
+        due = running_ && dt_us(now, last_status_us_) >= static_cast<int32_t>(params_.status_period_us);
+        if (due) {
+          last_status_us_ = now;
+          send_status(now);
+        }
+        break;
+      case 2:
+        due = params_.coil_state_period_us &&
+              dt_us(now, last_coil_us_) >= static_cast<int32_t>(params_.coil_state_period_us);
+        if (due) {
+          last_coil_us_ = now;
+          send_coil_state(now);
+        }
+        break;
+      case 3:
+        due = params_.magnet_period_us &&
+              dt_us(now, last_magnet_us_) >= static_cast<int32_t>(params_.magnet_period_us);
+        if (due) {
+          last_magnet_us_ = now;
+          send_magnet_state(now);
+        }
+        break;
+      case 4:
+        due = tilt_new_ && (caps_ & kCapImu) && params_.tilt_period_us &&
+              dt_us(now, last_tilt_us_) >= static_cast<int32_t>(params_.tilt_period_us);
+        if (due) {
+          last_tilt_us_ = now;
+          tilt_new_ = false;
+          TiltSample t;
+          t.counter = tilt_counter_++;
+          t.device_time_us = tilt_.time_us();
+          t.roll_cdeg = tilt_.roll_cdeg();
+          t.pitch_cdeg = tilt_.pitch_cdeg();
+          send_msg(t);
+        }
+        break;
+    }
+    if (due) {
+      stream_rr_ = static_cast<uint8_t>((s + 1) % 5);
+      return true;
+    }
+  }
+  return false;
+}
+
+// ---------------------------------------------------------------- output
+
+bool Device::send(uint8_t type, const uint8_t* payload, uint8_t len) {
+  uint8_t wire[kMaxWire];
+  size_t n = encode_frame(type, tx_seq_, payload, len, wire, sizeof wire);
+  ++tx_seq_;  // also for a dropped frame: the host sees the gap in seq
+  if (n == 0) return false;
+  if (hal_.tx_free(link_) < n) {
+    ++tx_dropped_;
+    return false;
+  }
+  hal_.tx_write(link_, wire, static_cast<uint8_t>(n));
+  return true;
+}
+
+bool Device::send_heartbeat(uint32_t now) {
+  DeviceHeartbeat h;
+  h.device_time_us = now;
+  h.state = state_;
+  h.faults = faults_;
+  const DecoderStats& a = rx_[0].stats();
+  const DecoderStats& b = rx_[1].stats();
+  h.rx_frames = static_cast<uint16_t>(a.frames + b.frames);
+  h.rx_errors = static_cast<uint16_t>(a.resyncs() + b.resyncs());
+  h.tx_dropped = tx_dropped_;
+  return send_msg(h);
+}
+
+bool Device::send_status(uint32_t now) {
+  ScenarioStatus s;
+  s.device_time_us = now;
+  s.scenario = sc_id_;
+  s.law = sc_law_;
+  s.state = sc_state_;
+  s.result = sc_result_;
+  s.progress_pct = progress_pct();
+  s.elapsed_us = static_cast<uint32_t>((running_ ? now : sc_end_us_) - sc_start_us_);
+  s.angle1_cdeg = to_cdeg(est_.magnet(0).angle_e4);
+  s.angle2_cdeg = to_cdeg(est_.magnet(1).angle_e4);
+  return send_msg(s);
+}
+
+bool Device::send_coil_state(uint32_t now) {
+  CoilState c;
+  c.counter = coil_counter_++;
+  c.device_time_us = now;
+  c.energised = energised_;
+  uint8_t k = 0;
+  for (uint8_t i = 0; i < kCoils; ++i) {
+    if (energised_ & coil_bit(i)) {
+      c.current_ma[k++] = (negative_ & coil_bit(i)) ? static_cast<int16_t>(-current_ma_[i]) : current_ma_[i];
+    }
+  }
+  return send_msg(c);
+}
+
+bool Device::send_magnet_state(uint32_t now) {
+  MagnetState m;
+  m.counter = magnet_counter_++;
+  m.device_time_us = now;
+  m.angle1_cdeg = to_cdeg(est_.magnet(0).angle_e4);
+  m.velocity1_ddeg_s = static_cast<int16_t>(clamp32(est_.magnet(0).velocity_mdeg_s / 100, -32768, 32767));
+  m.angle2_cdeg = to_cdeg(est_.magnet(1).angle_e4);
+  m.velocity2_ddeg_s = static_cast<int16_t>(clamp32(est_.magnet(1).velocity_mdeg_s / 100, -32768, 32767));
+  m.flags = est_.flags();
+  return send_msg(m);
+}
+
+bool Device::send_hello_reply(uint32_t now) {
+  HelloReply h;
+  h.protocol = kProtocolVersion;
+  h.protocol_minor = kProtocolMinor;
+  h.fw_major = kFwMajor;
+  h.fw_minor = kFwMinor;
+  h.fw_patch = kFwPatch;
+  memcpy(h.build_hash, build_hash_, 8);
+  h.board = board_;
+  h.coil_count = kCoils;
+  h.gate_count = kGates;
+  h.capabilities = caps_;
+  h.device_time_us = now;
+  h.max_payload = kMaxPayload;
+  return send_msg(h);
+}
+
+bool Device::send_param(uint8_t id) {
+  ParamValue v;
+  v.param = id;
+  v.value = params_.get(id);
+  // wait for room instead of dropping: a GET_PARAM answer must be complete
+  if (hal_.tx_free(link_) < wire_len(ParamValue::kLen)) return false;
+  return send_msg(v);
+}
+
+}  // namespace fw
+}  // namespace emass

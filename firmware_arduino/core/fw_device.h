@@ -1,0 +1,197 @@
+// The coil driver: protocol command handling, device state, scenarios, safety and the device streams.
+//
+// Everything here is portable (no heap, no STL, <stdint.h>): the Arduino layer feeds it bytes, gate samples,
+// accelerometer samples and the time, and calls poll() from its main loop. The work of one poll() is bounded
+// (at most one "job": the 1 ms control tick, one gate edge, one reply, one tilt step or one stream frame), so
+// the main loop's worst case stays far below the 4,000-cycle budget whatever arrives.
+//
+// Safety rules implemented here (docs/DESIGN.md "Safety"):
+//  * every path that ends control (DISARM, ESTOP, STOP_SCENARIO, CLEAR_FAULTS, any fault) switches every coil
+//    off first, then reports;
+//  * a coil is on only while ARMED/RUNNING, and only within its on-time, duty and the coils-at-once limit;
+//  * no host frame for WATCHDOG_TIMEOUT_S while armed: FAULT WATCHDOG, coils off, latched;
+//  * invalid commands are NACKed with a reason and change nothing.
+#ifndef EMASS_FW_DEVICE_H
+#define EMASS_FW_DEVICE_H
+
+#include <stdint.h>
+
+#include "emass_frame.h"
+#include "emass_messages.h"
+#include "fw_coil_guard.h"
+#include "fw_estimator.h"
+#include "fw_gates.h"
+#include "fw_geometry.h"
+#include "fw_hal.h"
+#include "fw_laws.h"
+#include "fw_params.h"
+#include "fw_tilt.h"
+
+namespace emass {
+namespace fw {
+
+const uint8_t kFwMajor = 0;
+const uint8_t kFwMinor = 1;
+const uint8_t kFwPatch = 0;
+
+struct DeviceConfig {
+  uint16_t capabilities;   // Capability bits (IMU is set/cleared by set_imu_present)
+  uint8_t board;           // Board id for HELLO_REPLY
+  uint8_t build_hash[8];   // first 8 bytes of the firmware's git commit
+  uint8_t reset_cause;     // FAULT RESET detail (ResetCause bits)
+  uint32_t gate_levels;    // gate levels at start (bit g = gate g blocked)
+};
+
+// Parses up to 16 hex digits into 8 bytes (the git hash given with -DEMASS_BUILD_HASH); missing digits are 0.
+void parse_build_hash(const char* hex, uint8_t out[8]);
+
+class Device {
+ public:
+  static const uint32_t kTickUs = 1000;        // control and safety tick
+  static const uint32_t kHeartbeatUs = 200000; // device HEARTBEAT at 5 Hz (SPEC section 4)
+
+  explicit Device(Hal& hal);
+
+  // Coils off, parameters at their defaults, estimates at the park angles, FAULT RESET sent on the USB link.
+  void begin(const DeviceConfig& config, uint32_t now_us);
+
+  // One received byte from `link`. Returns true when it completed a frame (valid or NACKed): the caller
+  // stops feeding bytes for this loop iteration so that at most one command is executed per iteration.
+  bool on_byte(uint8_t link, uint8_t byte, uint32_t now_us);
+
+  // A raw sample of all gates (bit g = gate g blocked) taken at time_us; only changes need to be fed.
+  void on_gate_sample(uint32_t blocked, uint32_t time_us) { gates_.sample(blocked, time_us); }
+
+  // Accelerometer sample (MPU-6050 raw counts) and IMU availability.
+  void on_accel(int16_t ax, int16_t ay, int16_t az, uint32_t time_us) { tilt_.feed(ax, ay, az, time_us); }
+  void set_imu_present(bool present);
+  // The IMU stopped answering: FAULT IMU (informational), capability cleared.
+  void on_imu_failed(uint32_t now_us);
+
+  // Runs at most one job; call as often as possible.
+  void poll(uint32_t now_us);
+
+  // ---- state, for the Arduino layer and the tests
+  uint8_t state() const { return state_; }
+  uint16_t faults() const { return faults_; }
+  uint32_t energised() const { return energised_; }
+  int16_t current_ma(uint8_t coil) const { return current_ma_[coil % kCoils]; }
+  const Params& params() const { return params_; }
+  const Estimator& estimator() const { return est_; }
+  const CoilGuard& guard() const { return guard_; }
+  uint16_t capabilities() const { return caps_; }
+  uint16_t tx_dropped() const { return tx_dropped_; }
+  uint8_t scenario_state() const { return sc_state_; }
+  uint8_t scenario_result() const { return sc_result_; }
+  const MagnetPlan& plan(uint8_t magnet) const { return plan_[magnet % kMagnets]; }
+
+ private:
+  enum Post { kPostNone = 0, kPostHelloReply, kPostParam, kPostScenarioStatus };
+  struct Reply {
+    uint16_t seq;
+    uint8_t type;
+    uint8_t error;  // 0 = ACK
+  };
+
+  void reset_state(const DeviceConfig& config, uint32_t now);
+
+  // commands
+  void handle_frame(uint8_t link, const FrameDecoder& rx, uint32_t now);
+  uint8_t execute(uint8_t type, const uint8_t* p, uint8_t len, uint32_t now);
+  uint8_t cmd_arm(uint32_t now);
+  uint8_t cmd_set_param(const uint8_t* p, uint8_t len);
+  uint8_t cmd_get_param(const uint8_t* p, uint8_t len);
+  uint8_t cmd_set_coil(const uint8_t* p, uint8_t len, uint32_t now);
+  uint8_t cmd_run_scenario(const uint8_t* p, uint8_t len, uint32_t now);
+  uint8_t cmd_step_magnet(const uint8_t* p, uint8_t len, uint32_t now);
+  uint8_t cmd_set_estimate(const uint8_t* p, uint8_t len, uint32_t now);
+  void send_reply(uint16_t seq, uint8_t type, uint8_t error);
+  void note_nack(uint32_t now);
+
+  // scenarios
+  uint8_t start_scenario(uint8_t scenario, uint8_t law, const int32_t target_e4[2], const uint8_t* coils1,
+                         uint8_t n1, const uint8_t* coils2, uint8_t n2, const bool active[2], uint32_t now);
+  void plan_magnet(uint8_t m, int32_t target_e4, const uint8_t* coils, uint8_t n, bool active, uint32_t now);
+  void control_tick(uint32_t now);
+  void end_scenario(uint8_t state, uint8_t result, uint32_t now);
+  uint8_t progress_pct() const;
+
+  // coils and safety
+  // Drives the outputs (current_ma_ holds the set-points); refuses anything while not armed.
+  void set_outputs(uint32_t mask, uint32_t negative, uint32_t now);
+  void all_coils_off(uint32_t now);
+  uint32_t limit_coils(uint32_t mask) const;
+  void raise_fault(uint8_t code, uint8_t detail, uint32_t now);
+  void safety_tick(uint32_t now);
+
+  // output
+  bool send(uint8_t type, const uint8_t* payload, uint8_t len);
+  template <class M>
+  bool send_msg(const M& msg) {
+    uint8_t payload[kMaxPayload];
+    uint8_t n = msg.encode(payload, kMaxPayload);
+    return send(M::kType, payload, n);
+  }
+  bool send_heartbeat(uint32_t now);
+  bool send_status(uint32_t now);
+  bool send_coil_state(uint32_t now);
+  bool send_magnet_state(uint32_t now);
+  bool send_hello_reply(uint32_t now);
+  bool send_param(uint8_t id);
+  bool stream_job(uint32_t now);
+
+  Hal& hal_;
+  Params params_;
+  FrameDecoder rx_[kLinks];
+  Estimator est_;
+  GateDebouncer gates_;
+  CoilGuard guard_;
+  Tilt tilt_;
+
+  uint8_t state_;
+  uint16_t faults_;
+  uint16_t caps_;
+  uint8_t board_;
+  uint8_t build_hash_[8];
+  uint8_t link_;  // link of the last valid host frame: replies and streams go there
+  uint32_t last_rx_us_;
+
+  Reply replies_[8];
+  uint8_t reply_next_;
+  uint8_t post_;
+  uint32_t post_params_;  // bit id: PARAM_VALUE still to send
+
+  uint16_t tx_seq_;
+  uint16_t tx_dropped_;
+  uint8_t nack_burst_;
+  uint32_t nack_window_us_;
+
+  // coils
+  uint32_t energised_;
+  uint32_t negative_;
+  int16_t current_ma_[kCoils];
+  uint32_t max_on_us_[kCoils];
+  bool coils_dirty_;
+
+  // scenario
+  bool running_;
+  uint8_t sc_id_, sc_law_, sc_state_, sc_result_;
+  MagnetPlan plan_[kMagnets];
+  uint32_t sc_start_us_;
+  uint32_t sc_end_us_;
+  bool in_tol_;
+  uint32_t in_tol_since_us_;
+  bool status_dirty_;
+
+  // timers and stream counters
+  uint32_t last_tick_us_;
+  uint32_t last_hb_us_, last_status_us_, last_coil_us_, last_magnet_us_, last_tilt_us_;
+  uint16_t gate_counter_, tilt_counter_, coil_counter_, magnet_counter_;
+  bool tilt_new_;
+  uint8_t stream_rr_;
+};
+
+}  // namespace fw
+}  // namespace emass
+
+#endif  // EMASS_FW_DEVICE_H

@@ -1,0 +1,154 @@
+#include "fw_laws.h"
+
+namespace emass {
+namespace fw {
+
+namespace {
+
+const int32_t kQuarterTurn = kTurn / 4;
+
+uint8_t target_coil(const MagnetPlan& plan) {
+  // the last coil of the sequence that is not past the target; the target slot if the sequence is empty
+  uint8_t best = slot_of(plan.target_e4);
+  int32_t pd = path_of(plan, plan.target_e4);
+  for (uint8_t j = 0; j < plan.n; ++j) {
+    if (path_of(plan, coil_angle(plan.coils[j])) <= pd + kHalfPitch) best = plan.coils[j];
+  }
+  return best;
+}
+
+uint8_t neighbour(uint8_t coil, int8_t step) { return static_cast<uint8_t>((coil + kCoils + step) % kCoils); }
+
+}  // namespace
+
+int32_t path_of(const MagnetPlan& plan, int32_t a_e4) {
+  int32_t p = wrap(plan.dir * (a_e4 - plan.start_e4) + kQuarterTurn) - kQuarterTurn;
+  return p;
+}
+
+void fill_sequence(MagnetPlan& plan, int32_t from_e4) {
+  plan.n = 0;
+  uint8_t c = slot_of(from_e4);
+  uint8_t last = slot_of(plan.target_e4);
+  if (c != last) c = neighbour(c, plan.dir);
+  for (uint8_t k = 0; k < kCoils && plan.n < kMaxSequence - 1; ++k) {
+    plan.coils[plan.n++] = c;
+    if (c == last) break;
+    c = neighbour(c, plan.dir);
+  }
+  plan.n_steps = plan.n;
+  plan.coils[plan.n++] = neighbour(last, plan.dir);
+}
+
+uint32_t law_eq11(const MagnetPlan& plan, int32_t phi_m_e4) {
+  // eq. (11): i_c = i_max while phi_m < phi_c, else 0 (the coil is the target coil)
+  uint8_t c = target_coil(plan);
+  int32_t pm = path_of(plan, phi_m_e4);
+  int32_t pc = path_of(plan, coil_angle(c));
+  if (plan.attract) return pm < pc ? coil_bit(c) : 0;
+  // pushed magnet: the coil behind the target pushes it forward until it reaches the target
+  uint8_t behind = neighbour(c, static_cast<int8_t>(-plan.dir));
+  return pm < pc ? coil_bit(behind) : 0;
+}
+
+uint32_t law_eq12(const MagnetPlan& plan, int32_t phi_m_e4, int32_t dead_band_e4) {
+  // eq. (12): i_c = i_max unless |phi_m - phi_c| <= dphi (the coil is the target coil)
+  uint8_t c = target_coil(plan);
+  int32_t pm = path_of(plan, phi_m_e4);
+  int32_t pc = path_of(plan, coil_angle(c));
+  bool on = pm < pc - dead_band_e4 || pm > pc + dead_band_e4;
+  if (!on) return 0;
+  return hold_mask(plan.attract, c);
+}
+
+uint32_t law_eq13(const MagnetPlan& plan, int32_t phi_m_e4, int32_t dead_band_e4) {
+  // eq. (13): i_c = i_max if (phi_m < phi_c and phi_m < phi_d - dphi) or (phi_m > phi_c and phi_m > phi_d + dphi)
+  int32_t pm = path_of(plan, phi_m_e4);
+  int32_t pd = path_of(plan, plan.target_e4);
+  bool before_target = pm < pd - dead_band_e4;
+  bool past_target = pm > pd + dead_band_e4;
+  if (!before_target && !past_target) return 0;
+  uint32_t mask = 0;
+  // A pushed magnet is moved by the coils behind it and braked by the ones ahead of it: the two before the
+  // sequence's first coil (its start slot and the one behind) and the two after its last take part too.
+  // An attracted one is pulled by the coils ahead and braked by the one past the target, both in the sequence.
+  uint8_t extra[4];
+  uint8_t n_extra = 0;
+  if (!plan.attract && plan.n) {
+    extra[0] = neighbour(plan.coils[0], static_cast<int8_t>(-plan.dir));
+    extra[1] = neighbour(plan.coils[0], static_cast<int8_t>(-2 * plan.dir));
+    extra[2] = neighbour(plan.coils[plan.n - 1], plan.dir);
+    extra[3] = neighbour(plan.coils[plan.n - 1], static_cast<int8_t>(2 * plan.dir));
+    n_extra = 4;
+  }
+  for (uint8_t j = 0; j < plan.n + n_extra; ++j) {
+    uint8_t coil = j < plan.n ? plan.coils[j] : extra[j - plan.n];
+    int32_t pc = path_of(plan, coil_angle(coil));
+    if (abs32(pm - pc) > kPitch) continue;  // out of reach
+    bool on;
+    if (plan.attract) {
+      on = (pm < pc && before_target) || (pm > pc && past_target);
+    } else {
+      // a pushed magnet moves away from the coil centre: forward from a coil behind it, back from one ahead
+      on = (pm > pc && before_target) || (pm < pc && past_target);
+    }
+    if (on) mask |= coil_bit(coil);
+  }
+  return mask;
+}
+
+uint32_t law_stepping(MagnetPlan& plan, uint32_t now_us, uint32_t dwell_us) {
+  if (plan.n_steps == 0) return 0;
+  uint8_t last = static_cast<uint8_t>(plan.n_steps - 1);
+  while (!plan.done && dt_us(now_us, plan.step_started_us) >= static_cast<int32_t>(dwell_us)) {
+    if (plan.step_index >= last) {
+      plan.done = true;
+      break;
+    }
+    ++plan.step_index;
+    plan.step_started_us += dwell_us;
+  }
+  return hold_mask(plan.attract, plan.coils[plan.step_index]);
+}
+
+const ImprovedTuning kImprovedDefault = {515662, 8594, 2865, 11459, 14324};
+
+namespace {
+// floor(a / b) for b > 0 and any a
+int32_t floor_div(int32_t a, int32_t b) { return a >= 0 ? a / b : -((-a + b - 1) / b); }
+}  // namespace
+
+uint32_t law_improved(MagnetPlan& plan, int32_t phi_m_e4, int32_t v_mdeg_s, const ImprovedTuning& k) {
+  int32_t e = diff(plan.target_e4, phi_m_e4);  // step 1: shortest way to the target
+  int32_t ae = abs32(e);
+  // step 2: hold near the target
+  if (plan.holding) {
+    if (ae > k.hold_exit_e4) plan.holding = false;
+  } else if (ae < k.hold_enter_e4 && abs32(v_mdeg_s) < k.hold_enter_mdeg_s) {
+    plan.holding = true;
+  }
+  if (plan.holding) return hold_mask(plan.attract, slot_of(plan.target_e4));
+  // step 3: drive or brake (v^2 against 2 a_b |e| in 64-bit integers: no square root, no division)
+  int8_t u = e >= 0 ? 1 : -1;
+  int64_t v = v_mdeg_s;
+  bool away = (v_mdeg_s > 0 && u < 0) || (v_mdeg_s < 0 && u > 0);
+  int8_t sigma = (away || v * v < k.brake_k * ae) ? u : static_cast<int8_t>(-u);
+  // step 4: a pulled magnet needs the coils ahead in direction sigma, a pushed one the coils behind it
+  int8_t side = plan.attract ? sigma : static_cast<int8_t>(-sigma);
+  int32_t base;
+  if (side > 0) {
+    base = floor_div(phi_m_e4 + k.switch_ahead_e4, kPitch) + 1;
+  } else {
+    base = -floor_div(-(phi_m_e4 - k.switch_ahead_e4), kPitch) - 1;  // ceil(x - w) - 1
+  }
+  uint8_t c0 = static_cast<uint8_t>(((base % kCoils) + kCoils) % kCoils);
+  return coil_bit(c0) | coil_bit(neighbour(c0, side));
+}
+
+uint32_t hold_mask(bool attract, uint8_t coil) {
+  if (attract) return coil_bit(coil);
+  return coil_bit(neighbour(coil, -1)) | coil_bit(neighbour(coil, +1));
+}
+
+}  // namespace fw
+}  // namespace emass
