@@ -1,0 +1,127 @@
+"""PNG plots of the reproduction report, laid out like the paper's Figs. 5-6 and 9-30 (matplotlib, Agg)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .config import SCENARIOS, MechanismConfig  # noqa: E402
+from .dynamics import Model, RunResult  # noqa: E402
+from .plant import cog_xy_m  # noqa: E402
+
+DPI = 90
+MAX_POINTS = 1500  # per line: the records hold up to 20000 rows, more than a figure can show
+
+
+def _thin(record: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    step = max(1, len(record["t_s"]) // MAX_POINTS)
+    return {k: v[::step] for k, v in record.items()}
+
+
+def _save(fig: plt.Figure, out: Path, name: str, written: list[str]) -> None:
+    fig.savefig(out / name, dpi=DPI)
+    plt.close(fig)
+    written.append(name)
+
+
+def force_profile(out: Path, model: Model, written: list[str]) -> None:
+    t = model.tables
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4), layout="constrained")
+    z = np.linspace(-0.1, 0.1, 801)
+    ax[0].plot(z * 1000, t.f(z))
+    ax[0].set(xlabel="magnet offset from coil centre z (mm)", ylabel="f(z) (N/A)",
+              title="Coil force per ampere on a +1 magnet (eq. 10)")
+    ax[0].grid(True)
+    d = np.linspace(model.cfg.geometry.magnet_length_m, 0.2, 400)
+    ax[1].semilogy(d * 1000, t.repulsion(d))
+    ax[1].set(xlabel="centre distance d (mm)", ylabel="F_r (N)", title="Magnet repulsion (like poles facing)")
+    ax[1].grid(True, which="both")
+    _save(fig, out, "force_profile.png", written)
+
+
+def single(out: Path, res: RunResult, name: str, title: str, coils: tuple[int, ...],
+           written: list[str]) -> None:
+    """Figs. 9-14: currents, magnetic, friction, damping and total force, acceleration, velocity, position."""
+    r = _thin(res.record)
+    t = r["t_s"]
+    fig, ax = plt.subplots(2, 4, figsize=(15, 6.5), layout="constrained")
+    ax = ax.ravel()
+    for c in coils:
+        ax[0].plot(t, r["currents_a"][:, c], label=f"coil {c + 1}")
+    ax[0].legend(fontsize=7)
+    panels = [("coil current (A)", None), ("magnetic force (N)", "f_coil1_n"),
+              ("Coulomb friction force (N)", "f_friction1_n"), ("damping force (N)", "f_damping1_n"),
+              ("total force (N)", None), ("acceleration (m/s^2)", "a1_m_s2"), ("velocity (m/s)", "v1_m_s"),
+              ("position z (m)", "s1_m")]
+    for k, (label, key) in enumerate(panels):
+        if key:
+            ax[k].plot(t, r[key])
+        ax[k].set(title=label, xlabel="t (s)")
+        ax[k].grid(True)
+    ax[4].plot(t, r["f_coil1_n"] + r["f_friction1_n"] + r["f_damping1_n"])
+    fig.suptitle(title)
+    _save(fig, out, name, written)
+
+
+def malfunction(out: Path, cfg: MechanismConfig, res: RunResult, number: int, law: str,
+                written: list[str]) -> None:
+    """Figs. 16-30: per-magnet coil currents and forces, accelerations, velocities, angles, CoG."""
+    sc = SCENARIOS[number]
+    r = _thin(res.record)
+    t = r["t_s"]
+    fig, ax = plt.subplots(5, 2, figsize=(12, 15), layout="constrained")
+    for j in range(2):
+        for c in sc.coils[j]:
+            ax[0, j].plot(t, np.abs(r["currents_a"][:, c]), label=f"{c + 1}")
+        ax[0, j].set(title=f"magnet {j + 1}: coil currents (A), coils {sc.paper_coils[j][0]}.."
+                     f"{sc.paper_coils[j][-1]}", xlabel="t (s)")
+        ax[0, j].legend(fontsize=6, ncol=4)
+        ax[1, j].plot(t, r[f"f_coil{j + 1}_n"], label="coils")
+        ax[1, j].plot(t, r[f"f_repulsion{j + 1}_n"], label="repulsion")
+        ax[1, j].set(title=f"magnet {j + 1}: forces (N)", xlabel="t (s)")
+        ax[1, j].legend(fontsize=7)
+        ax[2, j].plot(t, r[f"a{j + 1}_m_s2"])
+        ax[2, j].set(title=f"magnet {j + 1}: acceleration (m/s^2)", xlabel="t (s)")
+        ax[3, 0].plot(t, r[f"v{j + 1}_m_s"], label=f"magnet {j + 1}")
+        ax[3, 1].plot(t, r[f"angle{j + 1}_deg"], label=f"magnet {j + 1}")
+        ax[3, 1].axhline(sc.targets_deg[j], color="grey", ls=":", lw=0.8)
+    ax[3, 0].set(title="velocities (m/s)", xlabel="t (s)")
+    ax[3, 1].set(title="angular positions (deg)", xlabel="t (s)")
+    ax[3, 0].legend(fontsize=7)
+    ax[3, 1].legend(fontsize=7)
+    # CoG (Figs. 18b, 22b, 26b, 30b), with the radius increase of eq. 7
+    v = np.stack([r["v1_m_s"], r["v2_m_s"]], axis=-1)
+    x, y = cog_xy_m(cfg, np.stack([r["angle1_deg"], r["angle2_deg"]], axis=-1), v)
+    ax[4, 0].plot(t, x * 1000, label="x_c")
+    ax[4, 0].plot(t, y * 1000, label="y_c")
+    ax[4, 0].set(title="CoG coordinates (mm)", xlabel="t (s)")
+    ax[4, 0].legend(fontsize=7)
+    ax[4, 1].plot(x * 1000, y * 1000)
+    ax[4, 1].plot([x[-1] * 1000], [y[-1] * 1000], "o")
+    ax[4, 1].set(title="CoG path (mm)", xlabel="x_c (mm)", ylabel="y_c (mm)", aspect="equal")
+    for a in ax.ravel():
+        a.grid(True)
+    fig.suptitle(f"Malfunction of motor {sc.failed_motor} ({law})")
+    _save(fig, out, f"malfunction_{number}_{law}.png", written)
+
+
+def write_all(out: Path, model: Model, singles: dict[str, RunResult], paper_runs: dict[int, RunResult],
+              improved_runs: dict[int, RunResult], machine_cfg: MechanismConfig) -> list[str]:
+    written: list[str] = []
+    force_profile(out, model, written)
+    single(out, singles["single_coil_drive"], "single_coil_drive.png",
+           "3.3.1 single-coil drive (eq. 11), coil 2", (1,), written)
+    single(out, singles["single_coil_braking"], "single_coil_braking.png",
+           "3.3.2 single-coil braking (eq. 12), coil 2", (1,), written)
+    single(out, singles["coil_sequence"], "coil_sequence.png",
+           "3.3.3 coil sequence (eq. 13), coils 2-5, target coil 3", (1, 2, 3, 4), written)
+    for n, res in paper_runs.items():
+        malfunction(out, model.cfg, res, n, "eq13", written)
+    for n, res in improved_runs.items():
+        malfunction(out, machine_cfg, res, n, "improved", written)
+    return written
