@@ -27,7 +27,7 @@ from emass.bench.mavlink_trigger import (
     TargetSnapshot,
     TriggerInfo,
 )
-from emass.protocol.messages import ScenarioResult, ScenarioState
+from emass.protocol.messages import ErrorCode, ScenarioResult, ScenarioState
 
 MAVLINK_LOG_CHANNEL = 1  # Session.log_external: channel 1 = MAVLink
 
@@ -51,8 +51,20 @@ class SessionFaultTarget:
             note=f"MAVLink {trigger.source}: autopilot motor {trigger.autopilot_motor} failed")))
 
     def return_to_neutral(self, trigger: TriggerInfo) -> None:
-        self.run_ids.append(self._call(lambda: self.session.neutral(
-            trigger=_trigger_dict(trigger), note=f"MAVLink {trigger.source}: failure cleared")))
+        note = f"MAVLink {trigger.source}: failure cleared"
+
+        def neutral() -> str:
+            try:
+                return self.session.neutral(trigger=_trigger_dict(trigger), note=note)
+            except CommandRejected as exc:
+                if exc.error != int(ErrorCode.BAD_STATE):
+                    raise
+                # the device still runs a scenario whose run the session has already closed (ended by a
+                # host-side event): stop it on the device, then go to neutral once
+                self.session.stop_scenario()
+                return self.session.neutral(trigger=_trigger_dict(trigger), note=note)
+
+        self.run_ids.append(self._call(neutral))
 
     @staticmethod
     def _call(fn: Callable[[], str]) -> str:

@@ -20,7 +20,7 @@ import pytest
 from emass.bench.log import LogReader, RecordKind
 from emass.protocol.frames import Decoder
 from emass.protocol.messages import TO_DEVICE, TO_HOST, MsgType
-from mavlink_support import MavproxyPeer, free_udp_port, mavsdk_inject
+from mavlink_support import MavproxyPeer, Peer, free_udp_port, mavsdk_inject
 
 EMASS = os.path.join(os.path.dirname(sys.executable), "emass")
 SIM_PORT = "sim://?clock=wall&ideal_sensing=1"
@@ -104,13 +104,38 @@ def test_mavproxy_triggers_the_scenario_on_the_simulated_device(tmp_path: Path) 
         decision = app.wait_event("decision")
         assert decision["result"] == "ACCEPTED" and "scenario IV started" in decision["text"]
         peer.wait_line("AP: EMASS: motor IV RUNNING", timeout_s=10)
+        peer.close()
+        peer = None
+        # a retransmit storm from a pymavlink ground station: clear, then 100 copies of OFF motor 1
+        gcs = Peer(f"udpout:127.0.0.1:{port}", system=250, component=190)
+        try:
+            gcs.mav.command_long_send(0, 0, 420, 0, 101, 0, 3, 0, 0, 0, 0)
+            cleared = gcs.wait_for("COMMAND_ACK", lambda m: m.command == 420, 10)
+            gcs.pump(0.3)
+            assert cleared.result == 0, [m.text for m in gcs.received if m.get_type() == "STATUSTEXT"]
+            time.sleep(0.5)  # let neutral start; OFF while it runs is TEMPORARILY_REJECTED, retried below
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline:
+                gcs.mav.command_long_send(0, 0, 420, 0, 101, 1, 1, 0, 0, 0, 0)
+                if gcs.wait_for("COMMAND_ACK", lambda m: m.command == 420, 5).result == 0:
+                    break
+                time.sleep(0.3)
+            for i in range(100):
+                gcs.mav.command_long_send(0, 0, 420, min(i, 255), 101, 1, 1, 0, 0, 0, 0)
+            gcs.pump(1.5)
+            storm_acks = [m.result for m in gcs.acks()]
+            assert len(storm_acks) == 100 and set(storm_acks) == {0}
+        finally:
+            gcs.close()
     finally:
         if peer is not None:
             peer.close()
         summary = app.stop()
-    assert summary["scenarios_started"] == 1 and summary["acks"].get("ACCEPTED") == 1
+    assert summary["duplicates"] >= 99
     sent, reported, mavlink, events = scenarios_on_the_link(summary["log"])
-    assert sent == [4], sent
+    # IV, neutral (sent twice if the device NACKed the first with BAD_STATE), then I: the storm of 100
+    # copies started scenario I exactly once
+    assert sent[0] == 4 and sent[-1] == 1 and sent.count(1) == 1 and set(sent[1:-1]) == {5}, sent
     assert 4 in reported  # the device ran scenario IV
     ids = [_msgid(f) for f in mavlink]
     assert 76 in ids and 77 in ids and 0 in ids  # COMMAND_LONG received, COMMAND_ACK and HEARTBEAT sent
@@ -135,6 +160,39 @@ def test_mavsdk_triggers_the_scenario_on_the_simulated_device(tmp_path: Path, mo
         summary = app.stop()
     sent, reported, _, _ = scenarios_on_the_link(summary["log"])
     assert sent == [paper] and paper in reported
+
+
+def test_signing_through_the_cli(tmp_path: Path) -> None:
+    from emass.bench.mavlink_trigger import signing_key_from_passphrase
+
+    port = free_udp_port()
+    key_file = tmp_path / "rig.key"
+    key_file.write_text("emass-rig-7\n")
+    app = EmassMavlink(["--mav", f"udpin:127.0.0.1:{port}", "--port", SIM_PORT, "--enable-injection",
+                        "--signing-key-file", str(key_file)], tmp_path / "runs")
+    unsigned = signed = None
+    try:
+        assert app.wait_event("ready")["signing"] is True
+        unsigned = Peer(f"udpout:127.0.0.1:{port}", system=201)
+        unsigned.mav.command_long_send(0, 0, 420, 0, 101, 1, 2, 0, 0, 0, 0)
+        unsigned.pump(0.5)
+        assert unsigned.acks() == []
+        signed = Peer(f"udpout:127.0.0.1:{port}", system=203,
+                      signing_key=signing_key_from_passphrase("emass-rig-7"))
+        signed.mav.command_long_send(0, 0, 420, 0, 101, 1, 2, 0, 0, 0, 0)
+        reply = signed.wait_for("COMMAND_ACK", lambda m: m.command == 420, 10)
+        assert reply.result == 0 and reply.target_system == 203 and reply._signed
+    finally:
+        for p in (unsigned, signed):
+            if p is not None:
+                p.close()
+        summary = app.stop()
+    assert summary["rejected_signature"] >= 1
+    sent, _, _, events = scenarios_on_the_link(summary["log"])
+    assert sent == [3]  # only the signed request ran (motor 2 -> III)
+    rejected = [e for e in events if e.get("event") == "mavlink_rejected"]
+    assert any(e["msg_type"] == "COMMAND_LONG" and e["src_system"] == 201 and "unsigned" in e["reason"]
+               for e in rejected)
 
 
 def test_bad_options_give_clear_errors(tmp_path: Path) -> None:
