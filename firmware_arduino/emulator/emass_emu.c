@@ -180,6 +180,13 @@ typedef struct {
 
 static mpu_t mpu;
 
+/* simavr 1.6 reports SLA+W ACK/NACK as 0x28/0x30 (data ACK/NACK) when TWDR was written before TWCR, which
+ * is how every master sends an address; silicon says 0x18/0x20. Firmware that follows the datasheet's
+ * status codes (an ISR switch on TW_STATUS) then takes the wrong branch, so the emulator corrects the status
+ * right after simavr has set it (same avr_run call, before the ISR can read it). */
+#define TWSR_ADDR 0xB9
+static int twi_fix_sla_w;
+
 /* Cycle statistics of watched addresses */
 typedef struct {
 	uint32_t addr; /* byte address */
@@ -269,6 +276,7 @@ static void mpu_twi_hook(struct avr_irq_t *irq, uint32_t value, void *param) {
 		mpu.index = 0;
 	}
 	if (v.u.twi.msg & TWI_COND_START) {
+		if (!(v.u.twi.addr & 1)) twi_fix_sla_w = 1;
 		mpu.selected = 0;
 		mpu.index = 0;
 		if (mpu.fitted && (v.u.twi.addr >> 1) == MPU_ADDRESS) {
@@ -478,6 +486,12 @@ static void run_until(uint64_t target) {
 			out_printf("R %llu\n", (unsigned long long)avr->cycle);
 			for (int k = 0; k < n_watch; k++) watches[k].active = 0;
 			arm_timers();
+		}
+		if (twi_fix_sla_w) {
+			uint8_t st = avr->data[TWSR_ADDR];
+			if ((st & 0xF8) == 0x28) avr->data[TWSR_ADDR] = (uint8_t)((st & 0x07) | 0x18);
+			if ((st & 0xF8) == 0x30) avr->data[TWSR_ADDR] = (uint8_t)((st & 0x07) | 0x20);
+			twi_fix_sla_w = 0;
 		}
 		if (n_watch) check_watches(avr->pc);
 		if (state == cpu_Done || state == cpu_Crashed) {

@@ -73,6 +73,7 @@ def test_imu_answers_who_am_i_and_accelerometer(echo_elf: Path) -> None:
         assert reply[:2] == b"I\x00"  # status ok
         assert reply[2] == 0x68  # WHO_AM_I
         assert int.from_bytes(reply[3:5], "big", signed=True) == -1234
+        assert reply[5] == 0x18  # SLA+W ACK as on silicon (simavr alone says 0x28)
         assert {(a, rw) for a, rw, _reg, _c in res.i2c_starts} == {(0x68, "w"), (0x68, "r")}
 
 
@@ -83,7 +84,7 @@ def test_absent_imu_is_nacked_and_does_not_hang(echo_elf: Path) -> None:
         res = board.run_until(10 * MS)
         reply = bytes(b.byte for b in res.uart_bytes)
         assert reply[0:1] == b"I"
-        assert reply[1] not in (0, 2)  # an address NACK status, not a bus timeout
+        assert reply[1] == 0x20  # SLA+W NACK as on silicon, not a bus timeout
         board.set_imu_fitted(True)
         board.send_uart(0, b"I")
         reply = bytes(b.byte for b in board.run_until(20 * MS).uart_bytes)
