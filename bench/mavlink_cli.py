@@ -78,6 +78,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "MAVProxy's `signing key`, which uses only the first word). Unsigned or wrongly signed "
                    "messages are rejected and logged")
     p.add_argument("--signing-key-file", metavar="FILE", help="read --signing-key from a file")
+    p.add_argument("--follow-autopilot", action="store_true",
+                   help="also react to INJECT_FAILURE addressed to our system's autopilot (component 1) once "
+                   "the autopilot ACKs it ACCEPTED (its motor is then off); we send no ACK for those")
     p.add_argument("--watch", default="", metavar="LIST",
                    help=f"real-fault watchers to enable (default none): {','.join(WATCHER_NAMES)} or all")
     p.add_argument("--rpm-collapse-fraction", type=float, default=0.25,
@@ -114,7 +117,8 @@ def build_trigger_config(args: argparse.Namespace) -> TriggerConfig:
     return TriggerConfig(mav_url=args.mav, system_id=args.sysid, component_id=args.compid,
                          heartbeat_autopilot=_AUTOPILOT_CHOICES[args.autopilot],
                          failure_enabled=args.enable_injection, motor_map=MotorMap.parse(args.motor_map),
-                         signing_key=key, watchers=watchers, telemetry_rate_hz=args.telemetry_rate)
+                         signing_key=key, watchers=watchers, telemetry_rate_hz=args.telemetry_rate,
+                         follow_autopilot=args.follow_autopilot)
 
 
 def _run(args: argparse.Namespace) -> int:

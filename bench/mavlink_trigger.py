@@ -287,6 +287,11 @@ class TriggerConfig:
     heartbeat_rate_hz: float = 1.0
     telemetry_rate_hz: float = 4.0  # NAMED_VALUE_FLOAT/INT (0 = off)
     duplicate_window_s: float = 3.0  # MAVSDK sends 4 copies 0.5 s apart: the window must cover them
+    # On a vehicle the ground station addresses INJECT_FAILURE to the autopilot (component 1), which turns
+    # the motor off and ACKs. With follow_autopilot the bench watches such commands and reacts when our
+    # system's autopilot ACCEPTS one (then its motor is off), without sending an ACK itself. The autopilot
+    # has applied its own gate (PX4: its SYS_FAILURE_EN), so ours is not consulted for these.
+    follow_autopilot: bool = False
 
     def __post_init__(self) -> None:
         if not self.mav_url:
@@ -364,6 +369,9 @@ def parse_inject_failure(param1: float, param2: float, param3: float, param4: fl
     return FailureRequest(unit, failure_type, frozenset({instance}), all_motors=False)
 
 
+Params4 = tuple[float, float, float, float]  # params 1-4 of a command
+
+
 def _param_bits(params: tuple[float, ...]) -> bytes:
     # NaN != NaN, so duplicate detection compares the parameters' bit patterns
     return struct.pack(f"<{len(params)}f", *params)
@@ -430,6 +438,8 @@ class MavlinkTrigger:
             PARAM_FAILURE_ENABLE: (1.0 if config.failure_enabled else 0.0, MAV_PARAM_TYPE_INT32),
         }
         self._watchers: WatcherSet = build_watchers(config.watchers)
+        # follow_autopilot: INJECT_FAILURE addressed to our autopilot, by sender, until the autopilot ACKs it
+        self._autopilot_pending: dict[tuple[int, int], tuple[str, Params4, int]] = {}
         # duplicate detection: per sender, the key of its last trigger, when, with what result, and the
         # generation (count of executed triggers) at that time
         self._last_trigger: dict[tuple[int, int], tuple[bytes, float, int, int]] = {}
@@ -614,6 +624,8 @@ class MavlinkTrigger:
         self._log("rx", msg.get_msgbuf(), kind, src[0], src[1], mono_ns=rx_ns)
         if kind == "COMMAND_LONG" or kind == "COMMAND_INT":
             self._handle_command(msg, kind, rx_ns)
+        elif kind == "COMMAND_ACK" and self.config.follow_autopilot:
+            self._handle_autopilot_ack(msg, rx_ns)
         elif kind == "PARAM_REQUEST_READ":
             self._handle_param_read(msg)
         elif kind == "PARAM_REQUEST_LIST":
@@ -637,6 +649,11 @@ class MavlinkTrigger:
 
     def _handle_command(self, msg: Any, kind: str, rx_ns: int) -> None:
         if not self._addressed_to_us(msg.target_system, msg.target_component):
+            if (self.config.follow_autopilot and msg.command == MAV_CMD_INJECT_FAILURE
+                    and (msg.target_system, msg.target_component) == (self.config.system_id, 1)):
+                # addressed to our vehicle's autopilot: remember it, act when the autopilot accepts it
+                self._autopilot_pending[(msg.get_srcSystem(), msg.get_srcComponent())] = (
+                    kind, (msg.param1, msg.param2, msg.param3, msg.param4), rx_ns)
             return  # another component's command: its addressee acks it
         if msg.command != MAV_CMD_INJECT_FAILURE:
             # a broadcast command of another kind is for whoever implements it: answer only if addressed to us
@@ -647,31 +664,69 @@ class MavlinkTrigger:
         sender = (msg.get_srcSystem(), msg.get_srcComponent())
         params = (msg.param1, msg.param2, msg.param3, msg.param4)
         key = struct.pack("<BH", 0 if kind == "COMMAND_LONG" else 1, msg.command) + _param_bits(params)
+        result, text, duplicate = self._dedupe_execute(sender, key, params, TriggerInfo(
+            source=kind, sender_system=sender[0], sender_component=sender[1], autopilot_motor=None,
+            rx_monotonic_ns=rx_ns, detail=f"params {params}"))
+        if duplicate:
+            self._send_ack(msg, result, note="duplicate copy: not executed again")
+            return
+        self._send_ack(msg, result, note=text)
+        self._decided(f"{kind} from {sender[0]}/{sender[1]}", result, text)
+        if text and result != MAV_RESULT_ACCEPTED:
+            self._send_statustext(MAV_SEVERITY_WARNING, f"EMASS: {text}")
+
+    def _handle_autopilot_ack(self, ack: Any, rx_ns: int) -> None:
+        """``follow_autopilot``: our autopilot ACCEPTED an INJECT_FAILURE (its motor is now off): react to it
+        like to a request addressed to us, without acking (the autopilot did). Each ACKed copy goes through
+        the same duplicate filter, keyed by the original sender."""
+        if (ack.get_srcSystem(), ack.get_srcComponent()) != (self.config.system_id, 1):
+            return
+        if ack.command != MAV_CMD_INJECT_FAILURE or ack.result != MAV_RESULT_ACCEPTED:
+            return
+        sender = (ack.target_system, ack.target_component)
+        pending = self._autopilot_pending.pop(sender, None)
+        if pending is None:
+            return  # the command itself never reached us: we cannot know which motor
+        kind, params, cmd_rx_ns = pending
+        self.stats.commands += 1
+        key = b"AP" + struct.pack("<BH", 0 if kind == "COMMAND_LONG" else 1, MAV_CMD_INJECT_FAILURE) \
+            + _param_bits(params)
+        trigger = TriggerInfo(source=f"autopilot-ack:{kind}", sender_system=sender[0],
+                              sender_component=sender[1], autopilot_motor=None, rx_monotonic_ns=rx_ns,
+                              detail=f"params {params}; command {(rx_ns - cmd_rx_ns) / 1e6:.1f} ms before")
+        result, text, duplicate = self._dedupe_execute(sender, key, params, trigger, bypass_gate=True)
+        note = "duplicate copy: not executed again" if duplicate else text
+        self._log("tx", b"", "AUTOPILOT_FOLLOW", self.config.system_id, self.config.component_id,
+                  f"autopilot accepted INJECT_FAILURE {params} from {sender[0]}/{sender[1]} -> "
+                  f"{MAV_RESULT_NAMES.get(result, result)}: {note}")
+        if not duplicate:
+            self._decided(f"autopilot-accepted {kind} from {sender[0]}/{sender[1]}", result, text)
+            if result != MAV_RESULT_ACCEPTED:
+                self._send_statustext(MAV_SEVERITY_WARNING, f"EMASS: {text}")
+
+    def _dedupe_execute(self, sender: tuple[int, int], key: bytes, params: Params4,
+                        trigger: TriggerInfo, bypass_gate: bool = False) -> tuple[int, str, bool]:
+        """(result, text, was_duplicate): a copy identical to the sender's last trigger within the window,
+        with no trigger executed since, gets the first copy's result; anything else is executed."""
         now = time.monotonic()
         last = self._last_trigger.get(sender)
         if (last is not None and last[0] == key and now - last[1] <= self.config.duplicate_window_s
                 and last[3] == self._generation):
             self.stats.duplicates += 1
             self._last_trigger[sender] = (key, now, last[2], last[3])  # the window slides with the storm
-            self._send_ack(msg, last[2], note="duplicate copy: not executed again")
-            return
-        result, text = self._execute_failure(params, TriggerInfo(
-            source=kind, sender_system=sender[0], sender_component=sender[1], autopilot_motor=None,
-            rx_monotonic_ns=rx_ns, detail=f"params {params}"))
+            return last[2], "", True
+        result, text = self._execute_failure(params, trigger, bypass_gate=bypass_gate)
         self._last_trigger[sender] = (key, now, result, self._generation)
-        self._send_ack(msg, result, note=text)
-        self._decided(f"{kind} from {sender[0]}/{sender[1]}", result, text)
-        if text and result != MAV_RESULT_ACCEPTED:
-            self._send_statustext(MAV_SEVERITY_WARNING, f"EMASS: {text}")
+        return result, text, False
 
     def _execute_failure(self, params: tuple[float, float, float, float],
-                         trigger: TriggerInfo) -> tuple[int, str]:
+                         trigger: TriggerInfo, bypass_gate: bool = False) -> tuple[int, str]:
         """Decide and carry out one (non-duplicate) INJECT_FAILURE; returns (MAV_RESULT, explanation)."""
         try:
             request = parse_inject_failure(*params)
         except InvalidFailureRequest as exc:
             return exc.result, str(exc)
-        if not self.failure_enabled:
+        if not self.failure_enabled and not bypass_gate:
             return MAV_RESULT_DENIED, f"failure injection disabled ({PARAM_FAILURE_ENABLE}=0)"
         if request.failure_type == FAILURE_TYPE_OK:
             return self._clear_failure(request, trigger)

@@ -295,3 +295,25 @@ def test_nan_safe_duplicate_key(endpoint_factory, peer_factory, target) -> None:
     peer.pump(0.5)
     assert len(peer.acks()) == 5 and [m for m, _ in target.started] == [1]
     assert all(math.isfinite(a.result) for a in peer.acks())
+
+
+def test_follow_autopilot_reacts_to_the_autopilots_acceptance(endpoint_factory, peer_factory, target) -> None:
+    endpoint, port = endpoint_factory(follow_autopilot=True)  # SYS_FAILURE_EN stays 0: the autopilot gates
+    gcs = peer_factory(port, system=255, component=190)
+    fc = peer_factory(port, system=1, component=1)  # the vehicle's autopilot, on the same network
+    send_long(gcs, MOTOR, OFF, 2, target=(1, 1))
+    gcs.pump(0.3)
+    assert target.started == [] and gcs.acks() == []  # addressed to the autopilot: not ours to ACK
+    fc.mav.command_ack_send(420, MAV_RESULT_DENIED, 0, 0, 255, 190)  # the autopilot refuses: nothing
+    fc.pump(0.3)
+    assert target.started == []
+    for _ in range(3):  # the GCS retransmits, the autopilot accepts every copy
+        send_long(gcs, MOTOR, OFF, 2, target=(1, 1))
+        time.sleep(0.05)
+        fc.mav.command_ack_send(420, MAV_RESULT_ACCEPTED, 0, 0, 255, 190)
+    gcs.pump(0.5)
+    assert [m for m, _ in target.started] == [3]  # motor 2 -> paper III, once
+    assert target.started[0][1].source == "autopilot-ack:COMMAND_LONG"
+    assert gcs.acks() == [] and endpoint.stats.duplicates == 2
+    follow = [r.note for r in target.records if r.msg_type == "AUTOPILOT_FOLLOW"]
+    assert len(follow) == 3 and "ACCEPTED: scenario III started" in follow[0]
