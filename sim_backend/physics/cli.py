@@ -85,7 +85,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     else:
         settle = "does not settle" if out["settle_s"] is None else f"settles in {out['settle_s']:.3f} s"
         print(f"malfunction {sc.number} (motor {sc.failed_motor}), law {args.law}, "
-              f"{cfg.drive.coupling} coupling: {settle}; final {res.final_deg[0]:.2f} / {res.final_deg[1]:.2f} deg (targets "
+              f"{cfg.drive.coupling} coupling: {settle}; "
+              f"final {res.final_deg[0]:.2f} / {res.final_deg[1]:.2f} deg (targets "
               f"{sc.targets_deg[0]} / {sc.targets_deg[1]}), CoG ({x * 1000:.2f}, {y * 1000:.2f}) mm; "
               f"{res.duration_s:.1f} s simulated in {wall * 1000:.1f} ms")
     return 0

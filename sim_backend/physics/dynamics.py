@@ -36,6 +36,9 @@ class ImprovedParams:
     hold_enter_m: float = 0.001
     hold_enter_v_m_s: float = 0.05
     hold_exit_m: float = 0.004
+    # Holding current: below the coil's largest continuous current (6.2 A with the default thermal figures,
+    # reproduce.thermal_limits) and still ~0.07 N of restoring force at 1 mm, > repulsion + friction.
+    hold_current_a: float = 4.0
 
 
 @dataclass(frozen=True)
@@ -152,6 +155,7 @@ class Model:
         r.hold_enter_m = ip.hold_enter_m
         r.hold_enter_v = ip.hold_enter_v_m_s
         r.hold_exit_m = ip.hold_exit_m
+        r.hold_current_a = min(ip.hold_current_a, cfg.drive.max_current_a)
         for c, i in enumerate(law.external_currents_a[: g.n_coils]):
             r.ext_current[c] = float(i)
         r.dt = cfg.simulation.dt_s

@@ -64,6 +64,7 @@ typedef struct {
     int64_t n_steps;
     double settle_tol_m;
     int32_t record_every;      /* 0 = no record */
+    double hold_current_a;     /* improved: current of the holding coil (thermal limit, not i_max) */
 } em_run;
 
 typedef struct {
@@ -175,9 +176,9 @@ static void law_stepping(const em_run *R, double t, double req[2][EM_MAX_COILS])
  *     sigma = -u  otherwise (brake).
  *   The force of sign sigma comes from the (up to) two nearest coils whose centres lie in direction sigma
  *   at more than switch_ahead_m from the magnet, at i_max (a coil pulls the magnet towards its centre).
- *   Hold: once |e| < hold_enter_m and |v| < hold_enter_v, only the target coil is on (i_max): its restoring
- *   force (~ 2 N at 2 mm) holds the magnet against the other magnet's repulsion and any vibration;
- *   leave hold if |e| > hold_exit_m.
+ *   Hold: once |e| < hold_enter_m and |v| < hold_enter_v, only the target coil is on, at hold_current_a
+ *   (4 A: a coil can carry it continuously); its restoring force (~0.07 N at 1 mm) holds the magnet against
+ *   the other magnet's repulsion (0.026 N at 45 deg) and friction; leave hold if |e| > hold_exit_m.
  * a_b is set below the smallest braking force the commutation gives (with force scale 0.7 and friction 0),
  * which bounds the overshoot for a +-30% error in force scale and friction. */
 static void law_improved(const em_tables *T, const em_run *R, em_state *S, double req[2][EM_MAX_COILS]) {
@@ -193,7 +194,7 @@ static void law_improved(const em_tables *T, const em_run *R, em_state *S, doubl
         if (S->holding[j]) {
             int32_t c = (int32_t)floor(R->target_m[j] / T->pitch_m + 0.5);
             c = mod_coil(c, T->n_coils);
-            req[j][c] = R->i_max;
+            req[j][c] = R->hold_current_a;
             continue;
         }
         double u = e >= 0 ? 1.0 : -1.0;

@@ -14,13 +14,14 @@ magnet 1 and *pushes* magnet 2.
 The improved law (:class:`ImprovedLaw`), for porting to the firmware
 --------------------------------------------------------------------
 Inputs per magnet: estimated arc position s (m) and velocity v (m/s), target s_d; constants: coil pitch P
-(39.27 mm), i_max, a_b (assumed braking deceleration, default 9 m/s^2), w (switch distance, 3 mm),
-hold thresholds (enter |e| < 1 mm and |v| < 0.05 m/s, exit |e| > 4 mm). Every control tick:
+(39.27 mm), i_max, i_hold (4 A), a_b (assumed braking deceleration, default 9 m/s^2), w (switch
+distance, 3 mm), hold thresholds (enter |e| < 1 mm and |v| < 0.05 m/s, exit |e| > 4 mm). Every control tick:
 
 1. e = wrap(s_d - s) (into [-C/2, C/2), C = 32 P), u = sign(e).
 2. Hold: if holding and |e| > exit: leave hold; if not holding and |e| < enter and |v| < v_enter: hold.
-   While holding, only the target coil is on, at i_max (it is a spring of ~ 180 N/m around the target that
-   beats the other magnet's repulsion, 0.03 N at 45 deg, and friction).
+   While holding, only the target coil is on, at the holding current (4 A: below the 6.2 A a coil can carry
+   continuously, and ~0.07 N of restoring force at 1 mm, more than the other magnet's repulsion, 0.026 N at
+   45 deg, plus friction, 0.020 N).
 3. Otherwise choose the force direction sigma: sigma = u if the magnet moves away from the target (v u < 0)
    or is below the braking curve (v^2 < 2 a_b |e|); else sigma = -u (brake).
 4. Energise, at i_max, the two nearest coils whose centres lie in direction sigma at more than w from the

@@ -78,8 +78,8 @@ def malfunction(out: Path, cfg: MechanismConfig, res: RunResult, number: int, la
     for j in range(2):
         for c in sc.coils[j]:
             ax[0, j].plot(t, np.abs(r["currents_a"][:, c]), label=f"{c + 1}")
-        ax[0, j].set(title=f"magnet {j + 1}: coil currents (A), coils {sc.paper_coils[j][0]}.."
-                     f"{sc.paper_coils[j][-1]}", xlabel="t (s)")
+        ax[0, j].set(title=f"magnet {j + 1}: |current| (A) of its Section 3.4 coils "
+                     f"{sc.paper_coils[j][0]}..{sc.paper_coils[j][-1]}", xlabel="t (s)")
         ax[0, j].legend(fontsize=6, ncol=4)
         ax[1, j].plot(t, r[f"f_coil{j + 1}_n"], label="coils")
         ax[1, j].plot(t, r[f"f_repulsion{j + 1}_n"], label="repulsion")
@@ -103,7 +103,9 @@ def malfunction(out: Path, cfg: MechanismConfig, res: RunResult, number: int, la
     ax[4, 0].legend(fontsize=7)
     ax[4, 1].plot(x * 1000, y * 1000)
     ax[4, 1].plot([x[-1] * 1000], [y[-1] * 1000], "o")
-    ax[4, 1].set(title="CoG path (mm)", xlabel="x_c (mm)", ylabel="y_c (mm)", aspect="equal")
+    lim = 1.15 * max(7.0, float(np.max(np.abs(np.concatenate([x, y])))) * 1000)
+    ax[4, 1].set(title="CoG path (mm)", xlabel="x_c (mm)", ylabel="y_c (mm)", aspect="equal",
+                 xlim=(-lim, lim), ylim=(-lim, lim))
     for a in ax.ravel():
         a.grid(True)
     fig.suptitle(f"Malfunction of motor {sc.failed_motor} ({law})")
