@@ -129,12 +129,16 @@ def measure_loop(elf: Path, pinmap: Path, seconds_s: float = 2.0) -> dict[str, A
             host.run_for(0.05)
         stats = link.board.stats()
         hot = _hot_functions(elf, link.board.hot_spots(2000))
+        # cross-check: the firmware's own worst loop body, in Timer 5 ticks of 8 cycles (emass_fw.ino)
+        own = _data_symbol(elf, r"^emass_loop_ticks_max$")
+        own_cycles = int.from_bytes(link.board.read_memory(own, 2), "little") * 8 if own is not None else None
     loop = max(stats, key=lambda s: s.count)
     return {
         "loop_cycles_max": loop.max_cycles,
         "loop_cycles_mean": round(loop.mean_cycles, 1),
         "loop_passes": loop.count,
         "loop_marker": f"wdr at 0x{loop.address:x} in main",
+        "firmware_own_loop_body_cycles_max": own_cycles,
         "loop_profile_top_pct": hot,
     }
 
@@ -253,7 +257,8 @@ def measure_gates(elf: Path, pinmap_path: Path, edges: int = 64) -> dict[str, An
         }
     return {
         "gate_timestamp_error_us_max": round(max(stamp_err), 2),
-        "gate_timestamp_error_us_mean": round(float(np.mean(stamp_err)), 2),
+        "gate_timestamp_error_us_median": round(float(np.median(stamp_err)), 2),
+        "gate_timestamp_errors_over_target": sum(1 for e in stamp_err if e > TARGETS["gate_timestamp_error_us_max"]),
         "gate_to_event_us_max": round(max(to_event), 1),
         "gate_edges": edges,
     }
