@@ -148,17 +148,19 @@ def _run(args: argparse.Namespace) -> int:
         stop.set()
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    target = SessionFaultTarget()
+    try:
+        # the MAVLink connection first: a bad --mav fails before the coil driver is touched
+        endpoint = MavlinkTrigger(config, target)
+    except EmassError as exc:
+        raise _cli_error(f"--mav {args.mav}: {exc}") from exc
     try:
         session_cfg = SessionConfig(port=args.port, data_dir=args.data_dir, operator_note=args.note,
                                     install_signal_handlers=False)
         with Session(session_cfg) as session:
+            target.session = session
             if not args.no_pre_arm:
                 session.arm()  # a trigger must not wait for ARM (up to one 200 ms device heartbeat)
-            target = SessionFaultTarget(session)
-            try:
-                endpoint = MavlinkTrigger(config, target)
-            except EmassError as exc:
-                raise _cli_error(f"--mav {args.mav}: {exc}") from exc
             endpoint.on_decision = lambda source, result, text: say(
                 {"event": "decision", "source": source, "result": MAV_RESULT_NAMES.get(result, result),
                  "text": f"{source}: {MAV_RESULT_NAMES.get(result, result)} ({text})"})
@@ -169,7 +171,7 @@ def _run(args: argparse.Namespace) -> int:
                  "text": f"listening on {args.mav} as {config.system_id}/{config.component_id}, coil driver "
                  f"{args.port}, motor map {config.motor_map.describe()}, SYS_FAILURE_EN="
                  f"{int(config.failure_enabled)}"})
-            endpoint.start()
+            endpoint.start()  # subscribes to the session's status and starts answering MAVLink
             try:
                 deadline = time.monotonic() + args.duration if args.duration > 0 else None
                 while not stop.is_set():
@@ -189,6 +191,7 @@ def _run(args: argparse.Namespace) -> int:
     except EmassError as exc:
         raise _cli_error(str(exc)) from exc
     finally:
+        endpoint.stop()  # idempotent: closes the MAVLink socket on every path
         for s, handler in old.items():
             signal.signal(s, handler)
     return 0

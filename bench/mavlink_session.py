@@ -41,8 +41,8 @@ def _trigger_dict(trigger: TriggerInfo) -> dict[str, Any]:
 class SessionFaultTarget:
     """Adapter: trigger requests -> session runs; session status -> trigger snapshot; MAVLink -> run log."""
 
-    def __init__(self, session: Any) -> None:
-        self.session = session
+    def __init__(self, session: Any | None = None) -> None:
+        self.session = session  # may be attached later (before MavlinkTrigger.start())
         self.run_ids: list[str] = []
 
     def start_scenario(self, paper_motor: int, trigger: TriggerInfo) -> None:

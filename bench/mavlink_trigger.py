@@ -270,6 +270,24 @@ def parse_signing_key(text: str) -> bytes:
     return signing_key_from_passphrase(text)
 
 
+_MAV_URL_FORMS = ("udpin:HOST:PORT", "udpout:HOST:PORT", "udp:HOST:PORT", "udpbcast:HOST:PORT",
+                  "tcp:HOST:PORT", "tcpin:HOST:PORT", "a serial device (/dev/ttyACM0 or /dev/ttyACM0,57600)")
+
+
+def check_mav_url(url: str) -> None:
+    """Reject connection strings pymavlink would misread, naming the accepted forms."""
+    if not url:
+        raise ConfigError("no MAVLink connection string (e.g. udpin:127.0.0.1:14550)")
+    m = re.fullmatch(r"(udpin|udpout|udp|udpbcast|tcp|tcpin):([^:]+):(\d+)", url)
+    if m:
+        if not 0 < int(m.group(3)) < 65536:
+            raise ConfigError(f"MAVLink connection {url!r}: port {m.group(3)} outside 1..65535")
+        return
+    if url.startswith(("/", "COM")) and re.fullmatch(r"[^,]+(,\d+)?", url):
+        return
+    raise ConfigError(f"MAVLink connection {url!r} not understood; use {', '.join(_MAV_URL_FORMS)}")
+
+
 @dataclass(slots=True)
 class TriggerConfig:
     """Configuration of the MAVLink endpoint (every field has a safe default)."""
@@ -294,8 +312,7 @@ class TriggerConfig:
     follow_autopilot: bool = False
 
     def __post_init__(self) -> None:
-        if not self.mav_url:
-            raise ConfigError("no MAVLink connection string (e.g. udpin:127.0.0.1:14550)")
+        check_mav_url(self.mav_url)
         if not 1 <= self.system_id <= 255:
             raise ConfigError(f"MAVLink system id {self.system_id} outside 1..255")
         if not 1 <= self.component_id <= 255:
@@ -451,6 +468,7 @@ class MavlinkTrigger:
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)
         self._stop = threading.Event()
+        self._closed = False
         self._thread: threading.Thread | None = None
         self._t0 = time.monotonic()
         self._next_heartbeat = 0.0
@@ -462,23 +480,29 @@ class MavlinkTrigger:
         self.on_ack: Callable[[int, int], None] | None = None  # hook for tests/benchmarks: (command, result)
         # (source, MAV_RESULT, explanation) of every executed (non-duplicate) trigger: the CLI prints them
         self.on_decision: Callable[[str, int, str], None] | None = None
-        target.add_transition_listener(self._on_transition)
+        self._listening = False
 
     # ------------------------------------------------------------ lifecycle
 
     def start(self) -> MavlinkTrigger:
+        """Subscribe to the target's transitions and run the endpoint in a background thread."""
         if self._thread is not None:
             raise MavlinkError("the MAVLink endpoint is already running")
+        self._subscribe()
         self._thread = threading.Thread(target=self._run, name="emass-mavlink", daemon=True)
         self._thread.start()
         return self
 
     def stop(self) -> None:
+        """Stop the thread and close the connection; calling it again does nothing."""
+        if self._closed:
+            return
         self._stop.set()
         self._wake()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
+        self._closed = True  # from here on _wake() must not touch the (soon reusable) pipe fds
         try:
             self._conn.close()
         finally:
@@ -499,6 +523,8 @@ class MavlinkTrigger:
             self.poll(0.05)
 
     def _wake(self) -> None:
+        if self._closed:
+            return
         try:
             os.write(self._wake_w, b"x")
         except OSError:
@@ -542,8 +568,16 @@ class MavlinkTrigger:
 
     # ------------------------------------------------------------ the loop
 
+    def _subscribe(self) -> None:
+        # at start, not in __init__: the connection can be opened (and its URL checked) before the target
+        # (the bench session) exists
+        if not self._listening:
+            self.target.add_transition_listener(self._on_transition)
+            self._listening = True
+
     def poll(self, timeout: float) -> None:
         """Handle what arrived within ``timeout`` s, send due heartbeats/telemetry/status texts."""
+        self._subscribe()
         now = time.monotonic()
         if now >= self._next_heartbeat:
             self._send_heartbeat()

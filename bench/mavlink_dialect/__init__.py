@@ -25,6 +25,8 @@ import threading
 from pathlib import Path
 from types import ModuleType
 
+from emass.protocol.errors import EmassError
+
 DIALECT_NAME = "emass_esc"
 DIALECT_XML = Path(__file__).with_name(f"{DIALECT_NAME}.xml")
 # The files common.xml pulls in (mavgen resolves <include> relative to the including file).
@@ -32,7 +34,7 @@ _INCLUDED_XML = ("common.xml", "standard.xml", "minimal.xml")
 _lock = threading.Lock()
 
 
-class DialectError(RuntimeError):
+class DialectError(EmassError, RuntimeError):
     """The dialect could not be generated or imported (names the file and the generator's complaint)."""
 
 
@@ -103,7 +105,11 @@ def load_dialect() -> ModuleType:
             return sys.modules[modname]
         path = cache_dir() / f"{DIALECT_NAME}.py"
         if not path.is_file():
-            generate(path.parent)
+            try:
+                generate(path.parent)
+            except OSError:
+                # an unwritable cache (read-only home): generate into a private temporary directory
+                path = generate(Path(tempfile.mkdtemp(prefix="emass-mavlink-dialect-")))
         spec = importlib.util.spec_from_file_location(modname, path)
         if spec is None or spec.loader is None:
             raise DialectError(f"cannot import the generated dialect {path}")

@@ -133,3 +133,15 @@ def test_dialect_matches_an_independent_mavlink_implementation() -> None:
     # ESC_TELEMETRY_1_TO_4 is ArduPilot-only (not in MAVSDK's common table): pin its CRC_EXTRA instead
     assert dialect.MAVLink_esc_telemetry_1_to_4_message.crc_extra == 144
     assert dialect.ESC_FAILURE_MOTOR_STUCK == 32 and dialect.ESC_FAILURE_GENERIC == 64
+
+
+def test_mav_url_forms() -> None:
+    from emass.bench.mavlink_trigger import check_mav_url
+
+    for ok in ("udpin:0.0.0.0:14550", "udpout:127.0.0.1:14540", "tcp:localhost:5760", "/dev/ttyACM0,57600",
+               "/dev/ttyUSB0"):
+        check_mav_url(ok)
+    for bad, match in (("bogus:thing", "not understood"), ("udpin:127.0.0.1:70000", "outside"),
+                       ("udpin:127.0.0.1", "not understood"), ("", "no MAVLink connection")):
+        with pytest.raises(ConfigError, match=match):
+            check_mav_url(bad)
