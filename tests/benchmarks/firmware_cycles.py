@@ -59,6 +59,7 @@ from emass.sim_backend.emu.transport import DEFAULT_ELF, EmuTransport
 
 F = AVR_FREQUENCY_HZ
 TCNT5 = 0x124  # data address of TCNT5L (TCNT5H follows): the firmware's free-running 2 MHz time base
+_STAMP = "gate_timestamp_error_us_max"
 TARGETS = {"loop_cycles_max": 4000, "gate_timestamp_error_us_max": 20.0, "gate_to_event_us_max": 3000.0}
 
 
@@ -258,7 +259,7 @@ def measure_gates(elf: Path, pinmap_path: Path, edges: int = 64) -> dict[str, An
     return {
         "gate_timestamp_error_us_max": round(max(stamp_err), 2),
         "gate_timestamp_error_us_median": round(float(np.median(stamp_err)), 2),
-        "gate_timestamp_errors_over_target": sum(1 for e in stamp_err if e > TARGETS["gate_timestamp_error_us_max"]),
+        "gate_timestamp_errors_over_target": sum(e > TARGETS[_STAMP] for e in stamp_err),
         "gate_to_event_us_max": round(max(to_event), 1),
         "gate_edges": edges,
     }
