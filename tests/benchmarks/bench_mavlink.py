@@ -214,6 +214,7 @@ def run_benchmark(cycles: int, workdir: Path) -> dict[str, Any]:
     off_ms: list[float] = []
     ok_ms: list[float] = []
     endpoint_ms: list[float] = []
+    session_ms: list[float] = []  # session call -> RUN_SCENARIO on the link (the bench session's share)
     for (info, action, called_ns), (t_ns, _seq, scen) in zip(triggers, frames, strict=True):
         expected = 5 if action == "neutral" else {"I": 1, "II": 2, "III": 3, "IV": 4}[action.split()[1]]
         if scen != expected:
@@ -221,6 +222,7 @@ def run_benchmark(cycles: int, workdir: Path) -> dict[str, Any]:
         (ok_ms if action == "neutral" else off_ms).append((t_ns - info.rx_monotonic_ns) / 1e6)
         # the endpoint's share: datagram readable -> the session's start_scenario/neutral called
         endpoint_ms.append((called_ns - info.rx_monotonic_ns) / 1e6)
+        session_ms.append((t_ns - called_ns) / 1e6)
     both = off_ms + ok_ms
     return {
         "trigger_to_command_ms_p50": summary(off_ms)["p50"],
@@ -231,6 +233,7 @@ def run_benchmark(cycles: int, workdir: Path) -> dict[str, Any]:
         "ok_triggers": summary(ok_ms) if ok_ms else None,
         "all_triggers": summary(both),
         "endpoint_share_ms": summary(endpoint_ms),
+        "session_share_ms": summary(session_ms),
         "cycles": cycles,
         "failed_triggers": failures,
         "rearms_between_triggers": rearms,
@@ -267,7 +270,10 @@ def main(argv: list[str] | None = None) -> int:
               f"p99 {ok['p99']:.3f} ms")
     ep = result["endpoint_share_ms"]
     print(f"  of which the MAVLink endpoint (datagram -> session call): p50 {ep['p50']:.3f} ms, "
-          f"p99 {ep['p99']:.3f} ms; the rest is the session's (queue to its I/O thread, write)")
+          f"p99 {ep['p99']:.3f} ms")
+    ss = result["session_share_ms"]
+    print(f"  and the bench session (start_scenario called -> frame on the link): p50 {ss['p50']:.3f} ms, "
+          f"p99 {ss['p99']:.3f} ms")
     print(f"  triggers not ACCEPTED {result['failed_triggers']}, re-arms between triggers "
           f"{result['rearms_between_triggers']}, wall {result['wall_s']} s; written {args.out}")
     return 0
