@@ -227,3 +227,44 @@ def test_cycle_profile_finds_the_busy_function(echo_elf: Path) -> None:
     # the test program spends its time in main's polling loop (loop_marker is a 5-cycle call)
     assert max(by_name, key=lambda n: by_name[n]) == "main"
     assert "loop_marker" in by_name
+
+
+def test_injected_input_levels_survive_pull_up_writes(echo_elf: Path) -> None:
+    with EmulatedBoard(echo_elf) as board:
+        board.run_until(1 * MS)
+        board.set_pins("K", 0xFF, 0x00)
+        board.send_uart(0, b"P")  # the program writes PORTK = 0xFF (pull-ups) and answers 'P'
+        res = board.run_until(5 * MS)
+        assert bytes(b.byte for b in res.uart_bytes).endswith(b"P")
+        assert board.read_io(0x106) == 0x00  # PINK still reads the driven level, not the pull-ups
+        assert all(c.value == 0 for c in res.port_changes if c.port == "A")
+
+
+def test_unix_socket_control_channel(echo_elf: Path, emulator_built: Path, tmp_path: Path) -> None:
+    import subprocess
+
+    sock_path = tmp_path / "emu.sock"
+    proc = subprocess.Popen(
+        [str(emulator_built), "--elf", str(echo_elf), "--control", f"unix:{sock_path}"],
+        stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 5
+        while not sock_path.exists() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.connect(str(sock_path))
+            s.settimeout(5)
+            s.sendall(b"r 32000\nq\n")
+            data = b""
+            while not data.endswith(b"\n") or b"\nk 32" not in data:
+                chunk = s.recv(4096)
+                if not chunk:
+                    break
+                data += chunk
+        lines = data.decode().splitlines()
+        assert lines[0].startswith("hello emass_emu 1 ")
+        assert "u 0 42 " in data.decode()  # the boot banner 'B'
+        assert lines[-1].startswith("k 32")
+    finally:
+        proc.wait(timeout=5)
