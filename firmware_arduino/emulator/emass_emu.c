@@ -484,6 +484,9 @@ static void run_until(uint64_t target) {
 		if (avr->pc == 0 && pc_before != 0) {
 			/* reset (watchdog, or a jump to the reset vector): cycle timers were cleared */
 			out_printf("R %llu\n", (unsigned long long)avr->cycle);
+			/* the reset cleared PORTx/DDRx without a register write: report the outputs going low */
+			for (int idx = 0; idx < N_PORTS; idx++)
+				if (port_last_out[idx] >= 0) report_port(idx);
 			for (int k = 0; k < n_watch; k++) watches[k].active = 0;
 			arm_timers();
 		}

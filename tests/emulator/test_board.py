@@ -93,10 +93,14 @@ def test_absent_imu_is_nacked_and_does_not_hang(echo_elf: Path) -> None:
 
 def test_watchdog_reset_is_reported_and_the_program_restarts(echo_elf: Path) -> None:
     with EmulatedBoard(echo_elf) as board:
+        board.set_pins("K", 0xFF, 0x0F)  # mirrored on port A: outputs high when the reset comes
         board.run_until(2 * MS)
         board.send_uart(0, b"W")
         res = board.run_until(40 * MS)
         assert len(res.resets) == 1
+        # the reset drops every output at once (PORTx/DDRx cleared); the program then mirrors K again
+        drops = [c for c in res.port_changes if c.port == "A" and c.value == 0]
+        assert drops and drops[0].cycle == res.resets[0]
         assert 2 * MS + 15 * MS <= res.resets[0] < 2 * MS + 25 * MS  # WDTO_15MS after the command
         # after the reset the banner comes again, with MCUSR.WDRF (bit 3)
         assert [b.byte for b in res.uart_bytes][-2:] == [ord("B"), 0x08]
