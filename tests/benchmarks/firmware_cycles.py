@@ -265,6 +265,26 @@ def measure_gates(elf: Path, pinmap_path: Path, edges: int = 64) -> dict[str, An
     }
 
 
+# ---------------------------------------------------------------- host speed (wall clock, machine-dependent)
+
+
+def measure_speed(elf: Path, pinmap: Path) -> dict[str, Any]:
+    """How fast this machine runs the firmware: free-running emulation, and lockstep with the physics."""
+    import time
+
+    out: dict[str, Any] = {}
+    with EmulatedBoard(elf) as board:
+        t = time.perf_counter()
+        board.run_until(2 * F)
+        out["free_run_avr_mhz"] = round(2 * F / (time.perf_counter() - t) / 1e6, 1)
+    for step_us in (100, 200, 1000):
+        with EmuTransport(f"emu://?elf={elf}&pinmap={pinmap}&step_us={step_us}") as link:
+            t = time.perf_counter()
+            link.clock.sleep(1.0)
+            out[f"lockstep_wall_s_per_avr_s_step_{step_us}us"] = round(time.perf_counter() - t, 2)
+    return out
+
+
 # ---------------------------------------------------------------- all of it
 
 
@@ -301,9 +321,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--elf", type=Path, default=None, help=f"firmware ELF (default {DEFAULT_ELF})")
     parser.add_argument("--pinmap", type=Path, default=None, help=f"pin map (default {DEFAULT_PINMAP})")
     parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
+    parser.add_argument("--speed", action="store_true", help="also time this machine (wall clock)")
     args = parser.parse_args(argv)
     try:
         figures = measure(args.elf, args.pinmap)
+        if args.speed:
+            elf, pinmap = Path(args.elf or DEFAULT_ELF), Path(args.pinmap or DEFAULT_PINMAP)
+            figures["host_speed"] = measure_speed(elf, pinmap)
     except ConfigError as exc:
         print(f"firmware_cycles: {exc}", file=sys.stderr)
         return 2
@@ -312,6 +336,8 @@ def main(argv: list[str] | None = None) -> int:
             target = TARGETS.get(key)
             print(f"{key:32s} {value}" + (f"   (target <= {target})" if target is not None else ""))
     for key, value in figures["emulator_details"].items():
+        print(f"  {key:30s} {value}")
+    for key, value in figures.get("host_speed", {}).items():
         print(f"  {key:30s} {value}")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
