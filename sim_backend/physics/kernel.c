@@ -122,6 +122,19 @@ static double fr_lookup(const em_tables *T, double d) {
 
 static double coil_centre(const em_tables *T, int32_t c) { return c * T->pitch_m; }
 
+/* The coils a law asked for in this step (so that clearing and combining touch only those, not all 32). */
+typedef struct {
+    int32_t n;
+    int32_t c[EM_MAX_COILS];
+} em_active;
+
+typedef double em_req[2][EM_MAX_COILS];
+
+static void put(em_req req, em_active *A, int j, int32_t c, double i) {
+    if (req[0][c] == 0.0 && req[1][c] == 0.0 && i != 0.0) A->c[A->n++] = c;
+    req[j][c] = i;
+}
+
 /* ------------------------------------------------------------------ control laws
  * Each law writes req[j][c] >= 0: the current (A) with which coil c should attract magnet j.
  * Laws see positions as arc lengths; eqs. 11-13 compare angles, which is the same (Section 3.3.1 converts).
@@ -129,44 +142,44 @@ static double coil_centre(const em_tables *T, int32_t c) { return c * T->pitch_m
  */
 
 /* eq. 11: i = i_max while phi_m < phi_c (single coil, increasing direction). */
-static void law_eq11(const em_tables *T, const em_run *R, const double *s, double req[2][EM_MAX_COILS]) {
+static void law_eq11(const em_tables *T, const em_run *R, const double *s, em_req req, em_active *A) {
     for (int j = 0; j < R->n_magnets; j++)
         for (int n = 0; n < R->set_len[j]; n++) {
             int32_t c = R->set[j][n];
-            if (wrap(s[j] - coil_centre(T, c), T->circ_m) < 0) req[j][c] = R->i_max;
+            if (wrap(s[j] - coil_centre(T, c), T->circ_m) < 0) put(req, A, j, c, R->i_max);
         }
 }
 
 /* eq. 12: i = i_max outside the dead band +-delta around the coil centre. */
-static void law_eq12(const em_tables *T, const em_run *R, const double *s, double req[2][EM_MAX_COILS]) {
+static void law_eq12(const em_tables *T, const em_run *R, const double *s, em_req req, em_active *A) {
     for (int j = 0; j < R->n_magnets; j++)
         for (int n = 0; n < R->set_len[j]; n++) {
             int32_t c = R->set[j][n];
             double e = wrap(s[j] - coil_centre(T, c), T->circ_m);
-            if (e < -R->dead_band_m || e > R->dead_band_m) req[j][c] = R->i_max;
+            if (e < -R->dead_band_m || e > R->dead_band_m) put(req, A, j, c, R->i_max);
         }
 }
 
 /* eq. 13: on if (phi_m < phi_c and phi_m < phi_d - delta) or (phi_m > phi_c and phi_m > phi_d + delta). */
-static void law_eq13(const em_tables *T, const em_run *R, const double *s, double req[2][EM_MAX_COILS]) {
+static void law_eq13(const em_tables *T, const em_run *R, const double *s, em_req req, em_active *A) {
     for (int j = 0; j < R->n_magnets; j++) {
         double ed = wrap(s[j] - R->target_m[j], T->circ_m);
         for (int n = 0; n < R->set_len[j]; n++) {
             int32_t c = R->set[j][n];
             double ec = wrap(s[j] - coil_centre(T, c), T->circ_m);
-            if ((ec < 0 && ed < -R->dead_band_m) || (ec > 0 && ed > R->dead_band_m)) req[j][c] = R->i_max;
+            if ((ec < 0 && ed < -R->dead_band_m) || (ec > 0 && ed > R->dead_band_m)) put(req, A, j, c, R->i_max);
         }
     }
 }
 
 /* Section 6 stepping: coil set[n] is powered alone during [n dwell, (n+1) dwell); the last one then stays
  * on (holding), as the prototype ends with its target coil energised. */
-static void law_stepping(const em_run *R, double t, double req[2][EM_MAX_COILS]) {
+static void law_stepping(const em_run *R, double t, em_req req, em_active *A) {
     for (int j = 0; j < R->n_magnets; j++) {
         if (R->set_len[j] == 0) continue;
         int64_t n = (int64_t)(t / R->dwell_s);
         if (n >= R->set_len[j]) n = R->set_len[j] - 1;
-        req[j][R->set[j][n]] = R->i_max;
+        put(req, A, j, R->set[j][n], R->i_max);
     }
 }
 
@@ -181,7 +194,7 @@ static void law_stepping(const em_run *R, double t, double req[2][EM_MAX_COILS])
  *   the other magnet's repulsion (0.026 N at 45 deg) and friction; leave hold if |e| > hold_exit_m.
  * a_b is set below the smallest braking force the commutation gives (with force scale 0.7 and friction 0),
  * which bounds the overshoot for a +-30% error in force scale and friction. */
-static void law_improved(const em_tables *T, const em_run *R, em_state *S, double req[2][EM_MAX_COILS]) {
+static void law_improved(const em_tables *T, const em_run *R, em_state *S, em_req req, em_active *A) {
     for (int j = 0; j < R->n_magnets; j++) {
         double e = wrap(R->target_m[j] - S->s[j], T->circ_m);
         double v = S->v[j];
@@ -192,28 +205,29 @@ static void law_improved(const em_tables *T, const em_run *R, em_state *S, doubl
             S->holding[j] = 1;
         }
         if (S->holding[j]) {
-            int32_t c = (int32_t)floor(R->target_m[j] / T->pitch_m + 0.5);
+            int32_t c = ifloor(R->target_m[j] * T->inv_pitch + 0.5);
             c = mod_coil(c, T->n_coils);
-            req[j][c] = R->hold_current_a;
+            put(req, A, j, c, R->hold_current_a);
             continue;
         }
         double u = e >= 0 ? 1.0 : -1.0;
         double sigma = (v * u < 0 || v * v < 2.0 * R->brake_decel_m_s2 * ae) ? u : -u;
         /* nearest coil strictly beyond switch_ahead_m in direction sigma */
-        double x = S->s[j] / T->pitch_m;
+        double x = S->s[j] * T->inv_pitch;
+        double w = R->switch_ahead_m * T->inv_pitch;
         int32_t k;
-        if (sigma > 0) k = (int32_t)floor(x + R->switch_ahead_m / T->pitch_m) + 1;
-        else k = (int32_t)ceil(x - R->switch_ahead_m / T->pitch_m) - 1;
+        if (sigma > 0) k = ifloor(x + w) + 1;
+        else k = -ifloor(-(x - w)) - 1; /* ceil(x - w) - 1 */
         for (int m = 0; m < 2; m++) {
             int32_t c = k + (sigma > 0 ? m : -m);
             c = mod_coil(c, T->n_coils);
-            req[j][c] = R->i_max;
+            put(req, A, j, c, R->i_max);
         }
     }
 }
 
 /* Per-magnet requests -> the 32 coil commands, per coupling and driver. */
-static void combine(const em_tables *T, const em_run *R, double req[2][EM_MAX_COILS], double *cmd) {
+static void combine(const em_tables *T, const em_run *R, em_req req, double *cmd) {
     int n = T->n_coils;
     for (int c = 0; c < n; c++) {
         double x;
@@ -241,8 +255,7 @@ static void clip_external(const em_tables *T, const em_run *R, double *cmd) {
 }
 
 /* Force of the coils on magnet j: eq. 10 summed over the coils within the support. */
-static double coil_force(const em_tables *T, const em_run *R, const em_state *S, double req[2][EM_MAX_COILS],
-                         int j) {
+static double coil_force(const em_tables *T, const em_run *R, const em_state *S, em_req req, int j) {
     int n = T->n_coils;
     double s = S->s[j];
     double x = s * T->inv_pitch;
@@ -275,28 +288,50 @@ static void back_emf(const em_tables *T, const em_run *R, const em_state *S, dou
     }
 }
 
-static void step(const em_tables *T, const em_run *R, em_state *S, double *rec) {
-    double req[2][EM_MAX_COILS];
-    double cmd[EM_MAX_COILS];
+static void run_law(const em_tables *T, const em_run *R, em_state *S, em_req req, em_active *A) {
+    switch (R->law) {
+    case LAW_EQ11: law_eq11(T, R, S->s, req, A); break;
+    case LAW_EQ12: law_eq12(T, R, S->s, req, A); break;
+    case LAW_EQ13: law_eq13(T, R, S->s, req, A); break;
+    case LAW_STEPPING: law_stepping(R, S->t, req, A); break;
+    case LAW_IMPROVED: law_improved(T, R, S, req, A); break;
+    default: break;
+    }
+}
+
+/* Coil current of coil c from the requests, per coupling and driver (see combine). */
+static double combined(const em_run *R, em_req req, int32_t c) {
+    double x;
+    if (R->coupling == COUPLING_PAPER) return req[0][c] > req[1][c] ? req[0][c] : req[1][c]; /* for the record */
+    if (R->driver == DRIVER_UNIDIRECTIONAL) {
+        x = req[0][c] + req[1][c];
+        if (x > R->i_max) x = R->i_max;
+    } else {
+        x = R->polarity[0] * req[0][c] + R->polarity[1] * req[1][c];
+        if (x > R->i_max) x = R->i_max;
+        if (x < -R->i_max) x = -R->i_max;
+    }
+    return x;
+}
+
+/* One integration step. req and the active lists persist across steps: req holds zeros except for the
+ * coils in A (this step's requests, cleared at the end); prev holds the coils energised in the last step. */
+static void step(const em_tables *T, const em_run *R, em_state *S, double *rec, em_req req, em_active *A,
+                 em_active *prev) {
     int n = T->n_coils;
     int nm = R->n_magnets;
     double dt = R->dt;
-    memset(req[0], 0, sizeof(double) * n); /* only the coils that exist: this runs every step */
-    memset(req[1], 0, sizeof(double) * n);
-    switch (R->law) {
-    case LAW_EQ11: law_eq11(T, R, S->s, req); break;
-    case LAW_EQ12: law_eq12(T, R, S->s, req); break;
-    case LAW_EQ13: law_eq13(T, R, S->s, req); break;
-    case LAW_STEPPING: law_stepping(R, S->t, req); break;
-    case LAW_IMPROVED: law_improved(T, R, S, req); break;
-    default: break;
-    }
-    if (R->law == LAW_EXTERNAL) clip_external(T, R, cmd);
-    else if (R->coupling == COUPLING_MACHINE) combine(T, R, req, cmd);
-    else memset(cmd, 0, sizeof(double) * n);
+    A->n = 0;
+    run_law(T, R, S, req, A);
 
-    if (R->coupling == COUPLING_MACHINE || R->law == LAW_EXTERNAL) {
-        if (R->electrical == 1) {
+    if (R->law == LAW_EXTERNAL || R->electrical == 1) {
+        double cmd[EM_MAX_COILS];
+        if (R->law == LAW_EXTERNAL) clip_external(T, R, cmd);
+        else {
+            for (int c = 0; c < n; c++) cmd[c] = 0.0;
+            for (int k = 0; k < A->n; k++) cmd[A->c[k]] = combined(R, req, A->c[k]);
+        }
+        if (R->electrical == 1 && (R->coupling == COUPLING_MACHINE || R->law == LAW_EXTERNAL)) {
             double emf[EM_MAX_COILS];
             back_emf(T, R, S, emf);
             double vmax = R->supply_v - R->switch_drop_v;
@@ -318,8 +353,11 @@ static void step(const em_tables *T, const em_run *R, em_state *S, double *rec) 
             memcpy(S->i, cmd, sizeof(double) * n);
         }
     } else {
-        /* paper coupling: report each coil's larger block current as "the" coil current for the record */
-        for (int c = 0; c < n; c++) S->i[c] = req[0][c] > req[1][c] ? req[0][c] : req[1][c];
+        /* ideal source: only the coils switched in the last step or in this one change */
+        for (int k = 0; k < prev->n; k++) S->i[prev->c[k]] = 0.0;
+        for (int k = 0; k < A->n; k++) S->i[A->c[k]] = combined(R, req, A->c[k]);
+        prev->n = A->n;
+        memcpy(prev->c, A->c, sizeof(int32_t) * A->n);
     }
 
     double Fr[2] = {0, 0};
@@ -397,6 +435,7 @@ static void step(const em_tables *T, const em_run *R, em_state *S, double *rec) 
         double past = R->travel_dir[j] * wrap(S->s[j] - R->target_m[j], T->circ_m);
         if (past > S->max_overshoot_m[j]) S->max_overshoot_m[j] = past;
     }
+    for (int k = 0; k < A->n; k++) req[0][A->c[k]] = req[1][A->c[k]] = 0.0;
     if (rec) {
         rec[0] = S->t;
         for (int j = 0; j < 2; j++) {
@@ -423,9 +462,16 @@ int32_t em_sizeof_tables(void) { return (int32_t)sizeof(em_tables); }
 int64_t em_simulate(const em_tables *T, const em_run *R, em_state *S, double *rec, int64_t rec_rows) {
     int64_t rows = 0;
     int w = EM_REC_FIXED + T->n_coils;
+    em_req req;
+    em_active A, prev;
+    memset(req, 0, sizeof(req));
+    A.n = 0;
+    prev.n = 0;
+    for (int c = 0; c < T->n_coils; c++) /* currents left on by a previous call */
+        if (S->i[c] != 0.0) prev.c[prev.n++] = c;
     for (int64_t k = 0; k < R->n_steps; k++) {
         int want = rec && R->record_every > 0 && (k % R->record_every) == R->record_every - 1 && rows < rec_rows;
-        step(T, R, S, want ? rec + rows * w : 0);
+        step(T, R, S, want ? rec + rows * w : 0, req, &A, &prev);
         if (want) rows++;
     }
     return rows;
@@ -438,15 +484,10 @@ void em_simulate_batch(const em_tables *T, const em_run *runs, em_state *states,
 
 /* The laws alone (for the simulated driver and firmware cross-checks): coil commands for given positions. */
 void em_law_commands(const em_tables *T, const em_run *R, em_state *S, double *cmd) {
-    double req[2][EM_MAX_COILS];
+    em_req req;
+    em_active A;
     memset(req, 0, sizeof(req));
-    switch (R->law) {
-    case LAW_EQ11: law_eq11(T, R, S->s, req); break;
-    case LAW_EQ12: law_eq12(T, R, S->s, req); break;
-    case LAW_EQ13: law_eq13(T, R, S->s, req); break;
-    case LAW_STEPPING: law_stepping(R, S->t, req); break;
-    case LAW_IMPROVED: law_improved(T, R, S, req); break;
-    default: break;
-    }
+    A.n = 0;
+    run_law(T, R, S, req, &A);
     combine(T, R, req, cmd);
 }

@@ -1,0 +1,118 @@
+"""Benchmark of the physics model (make bench-sim): one malfunction in real time terms, batches, scipy.
+
+Figures (all printed and written to --out as JSON):
+  scenario_wall_s   wall time of one malfunction (motor I, eq. 13, paper coupling), 2 s simulated, both
+                    magnets, 32 coils, at the config's converged step (median of repeats, one core)
+  realtime_factor   2 s / scenario_wall_s                                   (target >= 1000)
+  batch_runs_per_s  parameter variants per second, 1000 variants (force scale x friction) of the improved
+                    law on motor I, 2 s each, in one call, Python set-up included  (target >= 1000)
+  scipy_ratio       wall time of the solve_ivp implementation of the same model and scenario / ours
+  warmup_s          building/loading the C kernel and the force tables (outside the timed regions)
+  lockstep_sim_s_per_wall_s  Plant driven at 1 kHz through its lockstep API with the improved law
+"""
+
+from __future__ import annotations
+
+import os
+
+# numpy's BLAS pool spins on the other core after every call; the kernel is single-threaded anyway
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="build/bench/sim.json")
+    ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--batch", type=int, default=1000)
+    ap.add_argument("--no-scipy", action="store_true", help="skip the (slow, ~10 s) scipy comparison")
+    args = ap.parse_args(argv)
+    if hasattr(os, "sched_setaffinity"):
+        cpus = sorted(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {cpus[-1]})  # one core, as the target says
+
+    t0 = time.perf_counter()
+    from emass.sim_backend.physics import kernel
+    from emass.sim_backend.physics.config import SCENARIOS, load_config
+    from emass.sim_backend.physics.dynamics import LawSpec, Model
+    from emass.sim_backend.physics.laws import scenario_law
+    from emass.sim_backend.physics.plant import Plant
+    from emass.sim_backend.physics.reference import simulate_reference
+
+    cfg = load_config().replace(**{"drive.coupling": "paper"})
+    model = Model(cfg)
+    kernel.lib()
+    sc = SCENARIOS[1]
+    law = LawSpec("eq13", sc.coils, sc.targets_deg)
+    model.simulate(law, 0.1)
+    warmup = time.perf_counter() - t0
+
+    walls = []
+    for _ in range(args.repeats):
+        t = time.perf_counter()
+        res = model.simulate(law, 2.0)
+        walls.append(time.perf_counter() - t)
+    scenario_wall = statistics.median(walls)
+    assert res.n_magnets == 2
+
+    machine = Model(load_config())
+    n = args.batch
+    variants = [{"force_scale": 0.7 + 0.6 * (k % 40) / 39, "mu": cfg.mechanics.friction_coefficient
+                 * (0.7 + 0.6 * (k // 40) / max(1, (n - 1) // 40))} for k in range(n)]
+    t = time.perf_counter()
+    batch = machine.simulate_batch(LawSpec("improved", sc.coils, sc.targets_deg), 2.0, variants)
+    batch_wall = time.perf_counter() - t
+    settled = sum(1 for r in batch if r.settle_s() is not None)
+
+    scipy_wall = None
+    if not args.no_scipy:
+        t = time.perf_counter()
+        ref = simulate_reference(cfg, law, 2.0)
+        scipy_wall = time.perf_counter() - t
+        del ref
+
+    plant = Plant(load_config(), seed=0)
+    plaw = scenario_law("improved", sc, plant.config)
+    t = time.perf_counter()
+    for _ in range(1000):
+        plant.set_coil_currents(plaw.currents(plant.time_s, plant.angles_deg, plant.velocities_deg_s))
+        plant.advance(0.001)
+    lockstep_wall = time.perf_counter() - t
+
+    out = {
+        "scenario": "malfunction 1 (motor I), eq. 13, paper coupling, 2 s simulated, 2 magnets, 32 coils",
+        "dt_s": cfg.simulation.dt_s,
+        "steps": int(round(2.0 / cfg.simulation.dt_s)),
+        "scenario_wall_s": scenario_wall,
+        "scenario_wall_min_s": min(walls),
+        "realtime_factor": 2.0 / scenario_wall,
+        "ns_per_step": scenario_wall / (2.0 / cfg.simulation.dt_s) * 1e9,
+        "batch_variants": n,
+        "batch_wall_s": batch_wall,
+        "batch_runs_per_s": n / batch_wall,
+        "batch_settled": settled,
+        "scipy_wall_s": scipy_wall,
+        "scipy_ratio": (scipy_wall / scenario_wall) if scipy_wall else None,
+        "warmup_s": warmup,
+        "lockstep_sim_s_per_wall_s": 1.0 / lockstep_wall,
+        "targets": {"realtime_factor": 1000, "batch_runs_per_s": 1000},
+        "load_average_at_end": os.getloadavg(),
+        "python": sys.version.split()[0],
+    }
+    for k, v in out.items():
+        print(f"{k:28s} {v}")
+    p = Path(args.out)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps(out, indent=2) + "\n")
+    print(f"wrote {p}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
