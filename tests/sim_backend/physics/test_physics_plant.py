@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-
 from emass.protocol.errors import EmassError
 from emass.sim_backend.physics.config import SCENARIOS, gate_deg, load_config
 from emass.sim_backend.physics.forces import coil_heat_capacity_j_per_k

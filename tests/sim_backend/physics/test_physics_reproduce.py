@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from emass.bench.cli import main
 from emass.sim_backend.physics import plots
 from emass.sim_backend.physics.config import load_config
