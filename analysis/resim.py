@@ -360,10 +360,10 @@ class Resimulator:
         with_tilt: bool = True,
         t_end_s: float | None = None,
     ) -> SimTrace:
-        """Replay ``run`` from its segment start to its end (or ``t_end_s``) with ``params``."""
+        """Replay ``run`` from its segment start to its replay end (or ``t_end_s``) with ``params``."""
         p = params or self.base
         t0 = run.segment_start_s
-        t1 = run.run_end_s if t_end_s is None else t_end_s
+        t1 = run.replay_end_s if t_end_s is None else t_end_s
         t, s, v = self.integrate(run.coil_t_s, run.coil_a, t0, t1, run.initial_deg, p)
         ang = np.degrees(s / self._r)
         te, gate, blocked, mag = self.gate_edges(t, ang)

@@ -32,6 +32,8 @@ from .errors import RunDataError
 N_COILS = 32
 _TABLES = ("gate_events", "tilt", "coil_states", "magnet_states", "scenario_status", "events", "faults")
 NO_DEVICE_TIME = -(2**63)
+TAIL_S = 1.0
+"""How much of the segment after a run's end is replayed with it."""
 
 
 @dataclass
@@ -47,6 +49,9 @@ class RunLog:
     """Device time of the first record of the link segment (the re-simulation starts here, at rest)."""
     run_start_s: float
     run_end_s: float
+    replay_end_s: float
+    """End of the replay: the run's end plus TAIL_S, with what the segment logged after the run (the coils
+    that held the magnets until the session switched them off), so that settling is seen to its end."""
     initial_deg: tuple[float, float]
     """Magnet angles the device believed at the segment start (first MAGNET_STATE; park positions)."""
     coil_t_s: np.ndarray
@@ -125,8 +130,13 @@ def _counter_gaps(counters: np.ndarray) -> int:
     return int(np.sum(np.where(d > 1, d - 1, 0)))
 
 
-def load_runs(path: str | Path, run_ids: list[str] | None = None) -> list[RunLog]:
-    """Every run of the log at ``path`` (or those whose id starts with one of ``run_ids``), in log order."""
+def load_runs(
+    path: str | Path, run_ids: list[str] | None = None, skipped: list[str] | None = None
+) -> list[RunLog]:
+    """Every run of the log at ``path`` (or those whose id starts with one of ``run_ids``), in log order.
+
+    Without ``run_ids``, runs that cannot be re-simulated (a coil jog or monitor run has no scenario) are
+    left out, and why is appended to ``skipped``; a run asked for by id that cannot be used is an error."""
     p = Path(path)
     if not p.exists():
         raise RunDataError(f"log file {p} does not exist")
@@ -143,13 +153,20 @@ def load_runs(path: str | Path, run_ids: list[str] | None = None) -> list[RunLog
         rid = start.get("run_id", "")
         if run_ids and not any(rid.startswith(r) for r in run_ids):
             continue
-        out.append(_cut_run(p, t, start, stops.get(rid), float(row["host_s"]), handshakes))
+        try:
+            out.append(_cut_run(p, t, start, stops.get(rid), float(row["host_s"]), handshakes))
+        except RunDataError as exc:
+            if run_ids:
+                raise
+            if skipped is not None:
+                skipped.append(str(exc))
     if run_ids:
         missing = [r for r in run_ids if not any(x.run_id.startswith(r) for x in out)]
         if missing:
             raise RunDataError(f"{p}: no run with id {missing[0]!r} in this log")
     if not out:
-        raise RunDataError(f"{p}: the log holds no run (no run_start event)")
+        why = f" ({'; '.join(skipped)})" if skipped else ""
+        raise RunDataError(f"{p}: the log holds no run that can be re-simulated{why}")
     return out
 
 
@@ -196,7 +213,9 @@ def _cut_run(
     run_end_s = max(float(x.max()) for x in run_times if len(x))
     coils = seg(t["coil_states"])
     coil_t = _dev_s(coils)
-    keep = coil_t <= run_end_s + 1e-9
+    # past the end of the log the last logged currents are held (after a session's ESTOP: all off)
+    replay_end_s = run_end_s + TAIL_S
+    keep = coil_t <= replay_end_s + 1e-9
     coils = coils[keep]
     coil_t = coil_t[keep]
     cur_cols = [f"current_a_{i:02d}" for i in range(N_COILS)]
@@ -238,6 +257,7 @@ def _cut_run(
         segment_start_s=segment_start_s,
         run_start_s=run_start_s,
         run_end_s=run_end_s,
+        replay_end_s=replay_end_s,
         initial_deg=initial,
         coil_t_s=coil_t,
         coil_a=coil_a,
