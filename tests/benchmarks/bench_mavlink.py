@@ -101,8 +101,10 @@ def percentile(values: list[float], q: float) -> float:
 
 def summary(values_ms: list[float]) -> dict[str, float]:
     return {"n": len(values_ms), "p50": round(percentile(values_ms, 50), 4),
-            "p99": round(percentile(values_ms, 99), 4), "max": round(max(values_ms), 4),
-            "mean": round(statistics.fmean(values_ms), 4), "min": round(min(values_ms), 4)}
+            "p90": round(percentile(values_ms, 90), 4), "p99": round(percentile(values_ms, 99), 4),
+            "max": round(max(values_ms), 4), "mean": round(statistics.fmean(values_ms), 4),
+            "min": round(min(values_ms), 4),
+            "share_over_target": round(sum(v > TARGET_P99_MS for v in values_ms) / len(values_ms), 4)}
 
 
 def run_benchmark(cycles: int, workdir: Path) -> dict[str, Any]:
