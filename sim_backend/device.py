@@ -80,7 +80,7 @@ from emass.sim_backend.estimator import (
     signed_diff_deg,
     wrap_deg,
 )
-from emass.sim_backend.link import ImpairedLink
+from emass.sim_backend.link import TIME_EPS_S, ImpairedLink
 
 FW_VERSION = (0, 1, 0)
 """Version of the simulated driver reported in HELLO_REPLY."""
@@ -208,6 +208,7 @@ class SimDevice:
         self.plant = Plant(self.mechanism, seed=self.options.seed)
         self.coil_count = self.mechanism.geometry.n_coils
         self.t_s = start_s
+        self._ticks = 0
         self._boot_s = start_s
         # as applied: binary32 like every value that crossed the wire (SPEC §3.4)
         self.params: dict[Param, float] = {p: to_f32(spec.default) for p, spec in PARAM_SPECS.items()}
@@ -258,8 +259,13 @@ class SimDevice:
     def run_until(self, t_s: float) -> None:
         """Run the control loop (and with it plant and link) up to simulation time ``t_s``."""
         dt = self.options.loop_dt_s
-        while self.t_s + dt <= t_s + 1e-12:
-            self._tick(self.t_s + dt)
+        while True:
+            # tick times from an integer count: no drift from adding dt a million times
+            t_next = self._boot_s + (self._ticks + 1) * dt
+            if t_next > t_s + TIME_EPS_S:
+                break
+            self._ticks += 1
+            self._tick(t_next)
         if t_s > self.t_s:
             # a partial loop period: deliver host bytes that arrived, without a control update
             self._poll_rx(t_s)
@@ -356,7 +362,9 @@ class SimDevice:
         return self.state in (DeviceState.ARMED, DeviceState.RUNNING)
 
     def _watchdog(self, t_s: float) -> None:
-        if self._armed() and t_s - self._last_host_frame_s > self.params[Param.WATCHDOG_TIMEOUT_S]:
+        # ">=": the coils are off once WATCHDOG_TIMEOUT_S has passed, not one loop later
+        timeout_s = self.params[Param.WATCHDOG_TIMEOUT_S]
+        if self._armed() and t_s - self._last_host_frame_s >= timeout_s - TIME_EPS_S:
             self._fault(FaultCode.WATCHDOG, 0)
 
     def _coils_off(self) -> None:

@@ -359,13 +359,19 @@ class GateEstimator:
             m.ambiguous_clear = braking and passed
         direction = m.entry_dir if passed else -m.entry_dir
         if self.model is not None and not passed:
-            # it turned back inside the beam: under the (nearly constant) deceleration a the model gives
-            # there, going in and out again took T = 2 v / a, so it leaves as fast as it came: v = a T / 2
+            # It turned back inside the beam. Two lower bounds of its exit speed, each poor where the other
+            # is good: (1) under the (nearly constant) deceleration a the model gives in the beam, going in
+            # and out took T = 2 v / a, so v = a T / 2 (good for a coil braking it, where the entry speed
+            # estimate may lag); (2) the force field held during the stay is conservative, so it leaves as
+            # fast as it came, less the friction work over twice its penetration d = v T / 4 (good for a
+            # bounce off the other magnet's stiff repulsion, which (1) underestimates).
             probe = wrap_deg(g_deg - m.entry_dir * cfg.half_body_deg / 2.0)
             angles = [probe if k == owner else x.angle_deg for k, x in enumerate(self.magnets)]
             acc, lim = self.model.accelerations((angles[0], angles[1]), (0.0, 0.0), self._currents)
             decel = max(0.0, -m.entry_dir * acc[owner] + lim[owner])
-            speed = decel * blocked_s / 2.0
+            v_in = m.entry_speed_deg_s
+            depth = min(v_in * blocked_s / 4.0, 2.0 * cfg.half_body_deg)
+            speed = max(decel * blocked_s / 2.0, math.sqrt(max(0.0, v_in * v_in - 4.0 * lim[owner] * depth)))
         elif self.model is not None and m.velocity_deg_s * direction > 0:
             speed = abs(m.velocity_deg_s)
         elif passed:

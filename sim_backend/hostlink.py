@@ -59,6 +59,8 @@ class HostLink:
     tracker: LinkTracker = field(default_factory=LinkTracker)
     stats: HostStats = field(default_factory=HostStats)
     received: list[Received] = field(default_factory=list)
+    last_sent_s: float | None = None
+    """Host-clock time of the last frame written (the watchdog counts from its arrival)."""
     _seq: int = 0
     _next_heartbeat_s: float = 0.0
     _mark: int = 0
@@ -80,12 +82,14 @@ class HostLink:
         wire = encode_message(msg, seq)
         self.transport.write(wire)
         self.stats.bytes_sent += len(wire)
+        self.last_sent_s = self.now()
         return seq
 
     def send_raw(self, wire: bytes) -> None:
         """Send bytes as they are (for tests of the device's handling of bad frames)."""
         self.transport.write(wire)
         self.stats.bytes_sent += len(wire)
+        self.last_sent_s = self.now()
 
     def next_seq(self) -> int:
         """Reserve a seq (for a caller that builds its own frame)."""
@@ -108,18 +112,23 @@ class HostLink:
         """Read what arrives within ``timeout_s`` (heartbeats keep going); returns the new frames."""
         start = len(self.received)
         deadline = self.now() + timeout_s
-        while True:
-            self._heartbeat_if_due()
-            remaining = deadline - self.now()
-            if remaining <= 0:
-                break
-            wait = remaining
-            if self.heartbeats:
-                wait = min(remaining, max(1e-4, self._next_heartbeat_s - self.now()))
-            data = self.transport.read(4096, timeout=wait)
-            if data:
-                self._ingest(data)
+        while self._read_some(deadline):
+            pass
         return self.received[start:]
+
+    def _read_some(self, deadline: float) -> bool:
+        """One read, for at most until ``deadline`` or the next heartbeat; False once the deadline passed."""
+        self._heartbeat_if_due()
+        remaining = deadline - self.now()
+        if remaining <= 0:
+            return False
+        wait = remaining
+        if self.heartbeats:
+            wait = min(remaining, max(1e-4, self._next_heartbeat_s - self.now()))
+        data = self.transport.read(4096, timeout=wait)
+        if data:
+            self._ingest(data)
+        return True
 
     def _ingest(self, data: bytes) -> None:
         t = self.now()
@@ -129,7 +138,8 @@ class HostLink:
 
     def wait_for(self, predicate: Callable[[Message], bool], timeout_s: float,
                  since: int | None = None) -> Message | None:
-        """The first message (received at index ``since`` or later) for which ``predicate`` holds."""
+        """The first message (received at index ``since`` or later) for which ``predicate`` holds; returns
+        as soon as it has arrived, None after ``timeout_s``."""
         idx = len(self.received) if since is None else since
         deadline = self.now() + timeout_s
         while True:
@@ -138,10 +148,12 @@ class HostLink:
                 idx += 1
                 if m is not None and predicate(m):
                     return m
-            remaining = deadline - self.now()
-            if remaining <= 0:
+            if not self._read_some(deadline):
                 return None
-            self.pump(min(remaining, self.heartbeat_period_s))
+
+    def received_at(self, msg: Message) -> float:
+        """Host-clock time at which ``msg`` (an object from ``received``) was decoded."""
+        return next(r.t_s for r in self.received if r.frame.message is msg)
 
     # ------------------------------------------------------------------ commands
 

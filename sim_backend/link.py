@@ -32,6 +32,8 @@ from dataclasses import dataclass, fields
 from emass.protocol.errors import ConfigError
 
 BITS_PER_BYTE_8N1 = 10
+TIME_EPS_S = 1e-9
+"""Times closer than this are the same instant (the clock and the device loop add floats differently)."""
 
 
 @dataclass(slots=True)
@@ -157,9 +159,9 @@ class LinkChannel:
         out = bytearray()
         while self._chunks:
             t0, dt, data = self._chunks[0]
-            if t0 > t_s:
+            if t0 > t_s + TIME_EPS_S:
                 break
-            ready = len(data) if dt == 0.0 else min(len(data), int((t_s - t0) / dt + 1e-9) + 1)
+            ready = len(data) if dt == 0.0 else min(len(data), int((t_s - t0 + TIME_EPS_S) / dt) + 1)
             if max_bytes is not None:
                 ready = min(ready, max_bytes - len(out))
             out += data[:ready]

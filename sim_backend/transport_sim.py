@@ -37,7 +37,7 @@ from emass.protocol.clock import VirtualClock, WallClock
 from emass.protocol.errors import ConfigError
 from emass.protocol.transport import BaseTransport, register_scheme
 from emass.sim_backend.device import DeviceOptions, SimDevice
-from emass.sim_backend.link import ImpairedLink, LinkImpairments
+from emass.sim_backend.link import TIME_EPS_S, ImpairedLink, LinkImpairments
 
 _MAX_BLOCK_S = 3600.0
 """A read with ``timeout=None`` gives up after this much simulated silence (a device sends 5 Hz heartbeats,
@@ -73,14 +73,18 @@ class SimEngine:
         """
         dev = self.device
         to_host = self.link.to_host
-        if not stop_on_output or to_host.next_arrival_s() is not None and to_host.next_arrival_s() <= dev.t_s:
+
+        def arrived() -> bool:
+            nxt = to_host.next_arrival_s()
+            return nxt is not None and nxt <= dev.t_s + TIME_EPS_S
+
+        if not stop_on_output or arrived():
             dev.run_until(t_s)
             return t_s
         dt = dev.options.loop_dt_s
-        while dev.t_s + dt <= t_s + 1e-12:
+        while dev.t_s + dt <= t_s + TIME_EPS_S:
             dev.run_until(dev.t_s + dt)
-            nxt = to_host.next_arrival_s()
-            if nxt is not None and nxt <= dev.t_s:
+            if arrived():
                 return dev.t_s
         dev.run_until(t_s)
         return t_s

@@ -155,15 +155,18 @@ def test_watchdog_de_energises_within_timeout_and_latches(device: Device) -> Non
     device.ack(SetCoil(coil=8, current_ma=4000))
     device.link.pump(0.2)
     device.link.heartbeats = False
-    t_stop = device.now()
+    t_stop = device.link.last_sent_s  # the host's last frame
+    assert t_stop is not None
     mark = device.link.mark()
     fault = device.link.wait_for(lambda m: isinstance(m, Fault) and m.code == FaultCode.WATCHDOG, 2.0,
                                  since=mark)
     assert fault is not None, "no FAULT WATCHDOG after heartbeats stopped"
-    t_fault = device.now()
-    # the last host frame was sent just before t_stop; coils must be off within WATCHDOG_TIMEOUT_S (0.5 s),
-    # allowing one device loop period and the link
-    assert t_fault - t_stop <= 0.5 + 0.1
+    t_fault = device.link.received_at(fault)
+    # the last host frame was sent just before t_stop; coils must be off within WATCHDOG_TIMEOUT_S (0.5 s).
+    # The margin covers the link and, on wall-clock backends, the OS scheduling both processes on a busy
+    # machine (the exact bound is checked on the virtual clock in tests/sim_backend/test_device_watchdog.py)
+    margin = 0.01 if device.name == "sim" else 0.3
+    assert t_fault - t_stop <= 0.5 + margin
     received = [r.frame.message for r in device.link.received[mark:]]
     i_fault = received.index(fault)
     offs = [i for i, m in enumerate(received) if isinstance(m, CoilState) and m.energised == 0]

@@ -93,6 +93,14 @@ def test_gate_sensing_reaches_table2_targets(scenario: int) -> None:
     assert est.stats.edges > 0 and est.stats.inconsistent == 0
 
 
+def assert_de_energised(tr: object, link: HostLink) -> None:
+    """When the FAULT frame arrives the device has already commanded every coil off; the plant's coils
+    carry no current from its next step on (the ideal current source follows the command at once)."""
+    assert not any(tr.device.coil_currents_a)  # type: ignore[attr-defined]
+    link.pump(0.002)
+    assert not tr.device.plant.coil_currents_a.any()  # type: ignore[attr-defined]
+
+
 def test_results_are_seeded_and_machine_independent() -> None:
     a, _ = run_scenario(2, url="sim://?clock=virtual&seed=5")
     b, _ = run_scenario(2, url="sim://?clock=virtual&seed=5")
@@ -114,8 +122,7 @@ def test_wrong_estimate_is_detected_as_magnet_lost() -> None:
     assert end.result == ScenarioResult.MAGNET_LOST
     faults = link.messages(Fault, since=mark)
     assert faults and faults[0].code == FaultCode.MAGNET_LOST
-    assert not any(tr.device.coil_currents_a)  # type: ignore[attr-defined]
-    assert not any(tr.device.plant.coil_currents_a)  # type: ignore[attr-defined]
+    assert_de_energised(tr, link)
 
 
 def test_duty_limit_faults_and_de_energises() -> None:
@@ -128,6 +135,6 @@ def test_duty_limit_faults_and_de_energises() -> None:
     link.command(RunScenario.predefined(2, law=ControlLaw.EQ13))
     fault = link.wait_for(lambda m: isinstance(m, Fault) and m.code != FaultCode.RESET, 2.0, since=mark)
     assert fault is not None and fault.code == FaultCode.OVER_TEMPERATURE
-    assert not any(tr.device.plant.coil_currents_a)  # type: ignore[attr-defined]
+    assert_de_energised(tr, link)
     end = link.messages(ScenarioStatus, since=mark)[-1]
     assert end.state == ScenarioState.FAILED and end.result == ScenarioResult.FAULT

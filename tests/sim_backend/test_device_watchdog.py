@@ -22,13 +22,15 @@ from emass.protocol.transport import open_transport
 from emass.sim_backend.hostlink import HostLink
 
 STEP_S = 0.0005
+LOOPS_3 = 0.003 + 1e-9
 
 
 def coils_off_after_silence(link: HostLink, limit_s: float) -> tuple[float, float]:
     """Stop heartbeats now; returns (silence start, instant the plant's coils are all off)."""
     dev = link.transport.device
     link.heartbeats = False
-    t_silent = link.now()  # the last host frame was written before this instant
+    t_silent = link.last_sent_s  # when the host wrote its last frame
+    assert t_silent is not None
     clock = link.clock
     while clock.monotonic() - t_silent < limit_s:
         clock.sleep(STEP_S)
@@ -49,8 +51,10 @@ def test_silence_de_energises_every_coil_within_the_watchdog_time(timeout_s: flo
     link.pump(0.3)  # heartbeats keep it alive meanwhile
     assert tr.device.plant.coil_currents_a.any()
     t_silent, t_off = coils_off_after_silence(link, 2 * timeout_s)
-    # the device loop runs every 1 ms: off no later than one loop after the timeout, and not before it
-    assert timeout_s - 0.002 <= t_off - t_silent <= timeout_s + 0.002
+    # Off within three 1 ms loop periods of the timeout, and not before it: the last frame is taken in at
+    # the device's next loop, the expiry is seen at a loop (WATCHDOG_TIMEOUT_S is an f32, a hair above 0.1),
+    # and the plant's coils follow the command at its next step.
+    assert timeout_s <= t_off - t_silent <= timeout_s + LOOPS_3
     link.heartbeats = True
     faults = [f for f in link.pump(0.1) if isinstance(f.message, Fault)]
     assert faults and faults[0].message.code == FaultCode.WATCHDOG
@@ -62,11 +66,11 @@ def test_silence_during_a_scenario_fails_it_and_de_energises() -> None:
     link = HostLink(tr)
     link.command(Arm())
     mark = link.mark()
-    link.command(RunScenario.predefined(2, law=ControlLaw.IMPROVED))
+    link.command(RunScenario.predefined(1, law=ControlLaw.EQ13))  # eq. 13 takes 1.8 s: still running
     link.pump(0.1)
     assert tr.device.plant.coil_currents_a.any()
     t_silent, t_off = coils_off_after_silence(link, 1.0)
-    assert t_off - t_silent <= 0.5 + 0.002
+    assert t_off - t_silent <= 0.5 + LOOPS_3
     link.heartbeats = True
     link.pump(0.3)
     statuses = link.messages(ScenarioStatus, since=mark)
