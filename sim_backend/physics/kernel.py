@@ -70,7 +70,17 @@ class State(C.Structure):
 
 
 def _cache_dir() -> Path:
-    return Path(os.environ.get("EMASS_CACHE_DIR") or Path.home() / ".cache" / "emass")
+    """``$EMASS_CACHE_DIR``, else ``~/.cache/emass`` if it can be created, else the temp directory."""
+    if os.environ.get("EMASS_CACHE_DIR"):
+        return Path(os.environ["EMASS_CACHE_DIR"])
+    home = Path.home() / ".cache" / "emass"
+    try:
+        home.mkdir(parents=True, exist_ok=True)
+        if os.access(home, os.W_OK):
+            return home
+    except OSError:
+        pass
+    return Path(tempfile.gettempdir()) / f"emass-{os.getuid()}"
 
 
 def library_path() -> Path:

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from .config import SCENARIOS, MechanismConfig, load_config, to_dict
-from .dynamics import SETTLE_WINDOW_S, LawSpec, Model, RunResult
+from .dynamics import SETTLE_WINDOW_S, ImprovedParams, LawSpec, Model, RunResult
 from .forces import coil_heat_capacity_j_per_k, coil_resistance_ohm, coil_self_inductance_h
 from .plant import cog_xy_m
 
@@ -202,6 +202,9 @@ def run_reproduction(out_dir: str | Path, config: MechanismConfig | None = None,
     data["improved"] = {f"malfunction_{n}": _malfunction_entry(machine_cfg, improved_runs[n], n)
                         for n in SCENARIOS}
     data["improved"]["coupling"] = "machine"
+    hold = ImprovedParams().hold_current_a
+    data["improved"]["hold_current_a"] = hold
+    data["improved"]["hold_force_at_1mm_n"] = round(float(-hold * t.f(0.001)), 4)
     data["improved"]["speedup_vs_eq13"] = {
         f"malfunction_{n}": (_r(paper_runs[n].settle_s() / improved_runs[n].settle_s(), 2)
                              if paper_runs[n].settle_s() and improved_runs[n].settle_s() else None)
@@ -330,6 +333,16 @@ def render_report(d: dict[str, Any], plots: list[str]) -> str:
         f"mu m g = {fp['friction_n']:.4f} N; repulsion {fp['repulsion_at_contact_n']:.1f} N at contact and "
         f"{fp['repulsion_at_45deg_n']:.4f} N at 45 deg (the final spacing of every Table 2 scenario).",
         "",
+        "Conventions (ARCHITECTURE.md): r = 0.2 m, not Table 1's \"2 cm\": 32 coils of 39.27 mm make "
+        "2 pi x 0.2 m, and Section 3.3.1 converts 11.25 deg into 39.27 mm. Angles from the y axis (0 deg) "
+        "towards the x axis (90 deg); paper coil k centred at (k-1) x 11.25 deg; gate k between coils k and "
+        "k+1. Motors I..IV at 0, 90, 180, 270 deg: Fig. 8 is a drawing whose labels the text does not "
+        "give, so "
+        "they are read from Table 2 and Section 3.4 (a failed motor N sends the magnets around the opposite "
+        "motor, e.g. motor I -> 157.5/202.5 deg, \"in the direction of the 3rd motor\"). Magnets mounted "
+        "with "
+        "like poles facing: polarity +1 (magnet 1) and -1 (magnet 2) along the tube.",
+        "",
         "## Paper vs model",
         "",
         "| test | paper | ours | difference |",
@@ -425,13 +438,14 @@ def render_report(d: dict[str, Any], plots: list[str]) -> str:
         f"{rb['paper']['worst_overshoot_m'] * 1000:.2f} mm, {rb['paper']['unsettled_runs']} unsettled. "
         "One coil is 39.27 mm.",
         "",
-        "What holds a magnet at its target: with eq. 13 all coils go off inside the dead band (+-0.39 mm), "
-        "and "
-        f"the other magnet's repulsion at 45 deg ({fp['repulsion_at_45deg_n']:.4f} N) exceeds static "
-        "friction "
-        f"({fp['friction_n']:.4f} N), so the magnet creeps out until a coil switches on again; the "
-        "improved law "
-        "keeps the target coil energised (holding), a restoring force of about 1 N at 1 mm.",
+        "What holds a magnet at its target: with eq. 13 all coils go off inside the dead band "
+        f"(+-0.39 mm), and the other magnet's repulsion at 45 deg ({fp['repulsion_at_45deg_n']:.4f} N) "
+        f"exceeds static friction ({fp['friction_n']:.4f} N), so the magnet creeps to the edge of the dead "
+        "band, where the target coil then switches on and off at every step (a relay limit cycle of a few "
+        "micrometres, visible in the current plots after settling): eq. 13 holds the magnet by chattering "
+        "its coil at the step rate. The improved law keeps the target coil on at "
+        f"{d['improved']['hold_current_a']} A (a restoring force of {d['improved']['hold_force_at_1mm_n']} N "
+        "at 1 mm), a current the coil can carry continuously (see the thermal figures below).",
         "",
         "## eq. 13 on the machine as built",
         "",
@@ -472,7 +486,8 @@ def render_report(d: dict[str, Any], plots: list[str]) -> str:
         "",
         f"R = {th['coil_resistance_ohm'] * 1000:.1f} mOhm, L = {th['coil_inductance_h'] * 1e6:.1f} uH "
         f"(L/R = {th['coil_time_constant_s'] * 1000:.2f} ms, so the ideal current source is a fair "
-        "assumption), "
+        "assumption; the `rl` option models eq. 9 with open-loop PWM at its average voltage and the "
+        "magnet's motional EMF), "
         f"copper heat capacity {th['coil_heat_capacity_j_per_k']:.2f} J/K, thermal time constant "
         f"{th['thermal_time_constant_s']:.0f} s; at {d['config']['drive']['max_current_a']} A a coil reaches "
         f"{d['config']['thermal']['max_coil_temperature_c']} C after "
