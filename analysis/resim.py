@@ -18,7 +18,8 @@ The sensors are computed from the replayed path as the plant defines them (``phy
 * tilt: the hanging prototype as the damped pendulum of ``sensors.TiltPendulum`` driven by the CoG offset
   of eqs. 1-2 (with the hanging mass), linearised about its equilibrium tan(theta) = c / l and discretised
   exactly (zero-order hold over 1 ms), which is one linear filter over the whole run (scipy.signal.lfilter).
-  At the few degrees the mechanism can tilt the prototype the linearisation is below 0.001 deg.
+  At the 4 deg swings of the scenarios this differs from the plant's nonlinear pendulum by about 0.01 deg
+  (the pendulum's period grows with amplitude), a fifth of the IMU noise (tests/analysis/test_resim.py).
 
 :class:`ModelParams` are the parameters identification works on; everything else comes from the
 :class:`~emass.sim_backend.physics.config.MechanismConfig`.

@@ -1,0 +1,49 @@
+"""Helpers of the analysis tests: record runs with `emass run` against the simulated coil driver.
+
+The runs are real: the bench application (emass.bench) talks the protocol to the simulated driver
+(sim://, lockstep virtual clock), which runs the physics plant with the config given in the URL and closes
+its loop on gate estimates; the analysis only ever sees the log.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from emass.bench.cli import main
+
+# Known perturbed parameters of the self-check (issue 9), plus perturbed pendulum parameters
+TRUTH = {
+    "mechanics": {"friction_coefficient": 0.08, "damping_n_s_per_m": 0.2, "force_scale": 0.8},
+    "sensors": {"gate_latency_s": 0.002, "pivot_to_cog_m": 0.2, "tilt_damping_ratio": 0.08},
+}
+TRUTH_PARAMS = {"mu": 0.08, "b": 0.2, "force_scale": 0.8, "gate_latency_s": 0.002, "pivot_to_cog_m": 0.2,
+                "tilt_damping_ratio": 0.08}
+
+
+def write_config(path: Path, sections: dict[str, dict[str, float]]) -> Path:
+    lines = ["version = 1"]
+    for name, values in sections.items():
+        lines.append(f"[{name}]")
+        lines += [f"{k} = {v!r}" for k, v in values.items()]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def record_run(data_dir: Path, scenario: str, law: str, seed: int, config: Path | None = None,
+               capsys: pytest.CaptureFixture[str] | None = None) -> dict:
+    """`emass run SCENARIO --law LAW` against sim:// (in-process); returns its JSON result."""
+    url = f"sim://?clock=virtual&seed={seed}" + (f"&config={config}" if config else "")
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = main(["run", scenario, "--law", law, "--port", url, "--data-dir", str(data_dir), "--no-rrd",
+                   "--json"])
+    out = json.loads(buf.getvalue())
+    assert rc in (0, 1), out
+    return out
+
+

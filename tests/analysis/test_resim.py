@@ -1,0 +1,83 @@
+"""The open-loop replay reproduces runs of the simulated driver: every gate edge, the tilt, the CoG."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from analysis_helpers import record_run, write_config
+from emass.analysis.compare import compare_run
+from emass.analysis.errors import RunDataError
+from emass.analysis.resim import ModelParams, Resimulator
+from emass.analysis.runlog import load_runs
+from emass.sim_backend.physics.config import load_config
+
+
+def test_replay_of_a_nominal_run_matches_every_gate_edge(nominal_runs: tuple[Path, list[dict]]) -> None:
+    _, runs = nominal_runs
+    for rec in runs:
+        run = load_runs(rec["log"])[0]
+        c = compare_run(run, Resimulator().simulate(run))
+        d = c.as_dict()
+        assert d["gates"]["measured"] > 20
+        assert d["gates"]["missing"] == 0 and d["gates"]["extra"] == 0
+        err = d["gates"]["time_error"]
+        # the driver's gates have +-50 us uniform jitter (default.toml): rms 29 us, nothing beyond 50 us
+        assert err["rms_ms"] < 0.04 and abs(err["mean_ms"]) < 0.015 and err["max_abs_ms"] < 0.052
+        # tilt: IMU noise 0.05 deg, bias (0.1, -0.1) deg in default.toml
+        assert max(d["tilt"]["rms_deg"]) < 0.07
+        assert d["tilt"]["bias_deg"] == pytest.approx([0.1, -0.1], abs=0.03)
+        assert d["cog"]["rms_mm"] < 0.5
+
+
+def test_replay_without_jitter_is_exact_to_the_microsecond(tmp_path: Path) -> None:
+    cfg = write_config(tmp_path / "nojitter.toml", {"sensors": {"gate_jitter_s": 0.0, "imu_noise_deg": 0.0,
+                                                                "imu_bias_deg": [0.0, 0.0]}})
+    rec = record_run(tmp_path / "data", "3", "improved", 4, cfg)
+    run = load_runs(rec["log"])[0]
+    c = compare_run(run, Resimulator(load_config(cfg)).simulate(run))
+    err = c.match.errors_s(run, c.trace)
+    assert len(err) == len(run.gate_t_s) > 20
+    assert np.max(np.abs(err)) <= 1.01e-6  # the wire carries microseconds
+    # tilt: the linearised, exactly discretised pendulum vs the plant's nonlinear one, both noise-free (the
+    # wire carries centidegrees): ~0.01 deg at the ~4 deg swing of a scenario
+    assert max(c.tilt["measured_range_deg"]) > 3.0
+    assert max(c.tilt["max_abs_deg"]) < 0.02
+
+
+def test_a_perturbed_model_is_seen_in_the_metrics(nominal_runs: tuple[Path, list[dict]]) -> None:
+    run = load_runs(nominal_runs[1][0]["log"])[0]
+    rs = Resimulator()
+    good = compare_run(run, rs.simulate(run)).gate_stats["time_error"]["rms_ms"]
+    bad_trace = rs.simulate(run, rs.base.with_values(force_scale=0.9))
+    bad = compare_run(run, bad_trace).as_dict()["gates"]
+    assert bad["missing"] + bad["extra"] > 0 or bad["time_error"]["rms_ms"] > 20 * good
+
+
+def test_latency_shifts_every_predicted_edge(nominal_runs: tuple[Path, list[dict]]) -> None:
+    run = load_runs(nominal_runs[1][0]["log"])[0]
+    rs = Resimulator()
+    a = rs.simulate(run, with_tilt=False)
+    b = rs.simulate(run, rs.base.with_values(gate_latency_s=rs.base.gate_latency_s + 0.001), with_tilt=False)
+    assert len(a.edge_t_s) == len(b.edge_t_s)
+    assert np.allclose(b.edge_t_s - a.edge_t_s, 0.001, atol=1e-12)
+
+
+def test_debounce_drops_glitch_pairs() -> None:
+    t = np.array([0.0, 0.0001, 0.01, 0.02, 0.0201])
+    gate = np.array([3, 3, 3, 5, 4])
+    keep = Resimulator.debounce(t, gate, np.zeros(5, bool), np.zeros(5, int), 0.0002)
+    assert keep.tolist() == [False, False, True, True, True]
+
+
+def test_bad_inputs_name_what_is_wrong(tmp_path: Path, nominal_runs: tuple[Path, list[dict]]) -> None:
+    with pytest.raises(RunDataError, match="does not exist"):
+        load_runs(tmp_path / "none.emlog")
+    with pytest.raises(RunDataError, match="no run with id 'ffffffff'"):
+        load_runs(nominal_runs[1][0]["log"], ["ffffffff"])
+    with pytest.raises(Exception, match="unknown model parameter 'nu'"):
+        ModelParams().with_values(nu=1.0)
+    run = load_runs(nominal_runs[1][0]["log"])[0]
+    with pytest.raises(RunDataError, match="nothing to re-simulate"):
+        Resimulator().integrate(run.coil_t_s, run.coil_a, 1.0, 0.5, run.initial_deg, ModelParams())
