@@ -9,13 +9,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from emass.protocol.errors import DeviceTimeout
-from emass.protocol.frames import Decoder, Frame, encode_message
+from emass.protocol.errors import DeviceTimeout, ProtocolError
+from emass.protocol.frames import Decoder, Frame, decode_frame, encode_message
 from emass.protocol.messages import Ack, HostHeartbeat, Message, Nack
 
+from .board import UartByte
 from .transport import EmuTransport
 
-__all__ = ["ProtocolHost", "Reply"]
+__all__ = ["ProtocolHost", "Reply", "split_wire", "frames_with_cycles"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -105,3 +106,30 @@ class ProtocolHost:
     def messages(self, kind: type[Message]) -> list[tuple[float, Message]]:
         """Every received message of ``kind`` with its receive time."""
         return [(t, f.message) for t, f in self.log if isinstance(f.message, kind)]
+
+
+def split_wire(uart_bytes: list[UartByte]) -> list[tuple[int, bytes]]:
+    """Split a UART byte log at each 0x00: (cycle of the frame's first byte, wire bytes incl. the 0x00)."""
+    out: list[tuple[int, bytes]] = []
+    cur = bytearray()
+    first = 0
+    for b in uart_bytes:
+        if not cur:
+            first = b.cycle
+        cur.append(b.byte)
+        if b.byte == 0:
+            if len(cur) > 1:  # a lone delimiter is no frame
+                out.append((first, bytes(cur)))
+            cur = bytearray()
+    return out
+
+
+def frames_with_cycles(uart_bytes: list[UartByte], direction: str = "to_host") -> list[tuple[int, Frame]]:
+    """The valid frames in a UART byte log, each with the AVR cycle at which its first byte went out."""
+    frames = []
+    for cycle, wire in split_wire(uart_bytes):
+        try:
+            frames.append((cycle, decode_frame(wire, direction)))  # type: ignore[arg-type]
+        except ProtocolError:
+            continue
+    return frames

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 from emass.protocol.errors import ConfigError
-from emass.protocol.frames import decode_frame, encode_message
+from emass.protocol.frames import encode_message
 from emass.protocol.messages import (
     GET_PARAM_ALL,
     Arm,
@@ -49,11 +49,12 @@ from emass.sim_backend.emu.board import (
     AVR_FREQUENCY_HZ,
     REPO_ROOT,
     EmulatedBoard,
+    UartByte,
     avr_tool,
     elf_symbols,
     function_ranges,
 )
-from emass.sim_backend.emu.host import ProtocolHost
+from emass.sim_backend.emu.host import ProtocolHost, frames_with_cycles
 from emass.sim_backend.emu.pinmap import DEFAULT_PINMAP, PinMap
 from emass.sim_backend.emu.transport import DEFAULT_ELF, EmuTransport
 
@@ -174,22 +175,6 @@ def measure_decode(elf: Path) -> dict[str, Any]:
 # ---------------------------------------------------------------- gate timing
 
 
-def _frames_with_first_cycle(uart_bytes: list[tuple[int, int]]) -> list[tuple[int, bytes]]:
-    """Split (byte, cycle) pairs at 0x00 into (cycle of the first byte, wire bytes incl. the delimiter)."""
-    out: list[tuple[int, bytes]] = []
-    cur = bytearray()
-    first = 0
-    for byte, cycle in uart_bytes:
-        if not cur:
-            first = cycle
-        cur.append(byte)
-        if byte == 0:
-            if len(cur) > 1:
-                out.append((first, bytes(cur)))
-            cur = bytearray()
-    return out
-
-
 def _device_time_offset_us(board: EmulatedBoard, elf: Path) -> float:
     """(cycle / 16) - device_time_us at this instant, from Timer 5 (2 MHz) and its overflow count."""
     hi_addr = _data_symbol(elf, r"g_time_hi_us")
@@ -224,20 +209,16 @@ def measure_gates(elf: Path, pinmap_path: Path, edges: int = 64) -> dict[str, An
                 level = active if blocked else 1 - active
                 board.set_pins(pin.port, 1 << pin.bit, level << pin.bit, cycle)
                 schedule.append((cycle, gate, blocked))
-        log: list[tuple[int, int]] = []
+        log: list[UartByte] = []
         end = t0 + (edges // 2 + 2) * 7 * F // 1000
         while board.cycle < end:
             res = board.run_until(board.cycle + F // 100)
-            log += [(b.byte, b.cycle) for b in res.uart_bytes if b.uart == 0]
+            log += [b for b in res.uart_bytes if b.uart == 0]
     pending = {(gate, blocked): [] for _c, gate, blocked in schedule}
     for cycle, gate, blocked in schedule:
         pending[(gate, blocked)].append(cycle)
     stamp_err, to_event = [], []
-    for first_cycle, wire in _frames_with_first_cycle(log):
-        try:
-            frame = decode_frame(wire, "to_host")
-        except ValueError:
-            continue
+    for first_cycle, frame in frames_with_cycles(log):
         msg = frame.message
         if not isinstance(msg, GateEvent):
             continue

@@ -8,7 +8,10 @@ import sys
 from pathlib import Path
 
 import pytest
-from emass.sim_backend.emu.board import EmulatedBoard
+from emass.protocol.frames import encode_message
+from emass.protocol.messages import Ack, MsgType
+from emass.sim_backend.emu.board import EmulatedBoard, UartByte
+from emass.sim_backend.emu.host import frames_with_cycles, split_wire
 
 _SPEC = importlib.util.spec_from_file_location(
     "firmware_cycles", Path(__file__).resolve().parents[1] / "benchmarks" / "firmware_cycles.py"
@@ -21,7 +24,15 @@ _SPEC.loader.exec_module(fc)
 
 def test_frames_are_split_at_delimiters_with_their_first_byte_cycle() -> None:
     stream = [(0, 5), (3, 10), (1, 11), (0, 12), (0, 13), (7, 20), (0, 21), (9, 30)]
-    assert fc._frames_with_first_cycle(stream) == [(10, b"\x03\x01\x00"), (20, b"\x07\x00")]
+    log = [UartByte(0, b, c) for b, c in stream]
+    assert split_wire(log) == [(10, b"\x03\x01\x00"), (20, b"\x07\x00")]
+
+
+def test_frames_with_cycles_decodes_and_skips_garbage() -> None:
+    wire = encode_message(Ack(acked_seq=7, acked_type=MsgType.HELLO), 3)
+    log = [UartByte(0, b, 100 + k) for k, b in enumerate(b"\x05junk\x00" + wire)]
+    ((cycle, frame),) = frames_with_cycles(log)
+    assert cycle == 106 and frame.message == Ack(acked_seq=7, acked_type=MsgType.HELLO)
 
 
 def test_the_loop_marker_is_found_and_counts_loop_passes(echo_elf: Path) -> None:

@@ -18,7 +18,7 @@ from emass.protocol.messages import (
     HelloReply,
     SetCoil,
 )
-from emass.sim_backend.emu.host import ProtocolHost
+from emass.sim_backend.emu.host import ProtocolHost, frames_with_cycles
 from emass.sim_backend.emu.transport import EmuTransport
 
 F = 16_000_000
@@ -63,6 +63,7 @@ def test_heartbeat_stop_switches_every_coil_off_within_watchdog_plus_one_loop(
     with _open(firmware, step_us="1000") as link:
         host = ProtocolHost(link)
         _armed_with_coil_on(host, coil=5)
+        link.cosim.keep_uart_log = True
         host.heartbeats = False
         # the last host frame (a heartbeat or the SET_COIL) is fully received one byte time per byte after it
         # entered the receiver (simavr paces received bytes; nothing else is queued on the link then)
@@ -77,6 +78,12 @@ def test_heartbeat_stop_switches_every_coil_off_within_watchdog_plus_one_loop(
         assert delay_cycles >= WATCHDOG_S * F - BYTE_CYCLES  # and not early
         faults = [m.code for _t, m in host.messages(Fault)]
         assert FaultCode.WATCHDOG in faults
+        # SPEC §3.6: every coil is off before the FAULT frame is sent - on the pins, before its first byte
+        fault_cycle = next(
+            c for c, f in frames_with_cycles(cosim.uart_log)
+            if isinstance(f.message, Fault) and f.message.code == FaultCode.WATCHDOG
+        )  # fmt: skip
+        assert off[-1].cycle < fault_cycle
         assert cosim.resets == []
 
 
