@@ -86,7 +86,7 @@ class Plant:
             what = f"shape {arr.shape}" if arr.shape != (self._n,) else "a non-finite value"
             raise PlantInputError(f"set_coil_currents: need {self._n} finite currents (A), got {what}")
         lo = 0.0 if self.config.drive.driver == "unidirectional" else -self.config.drive.max_current_a
-        self._currents = np.clip(arr, lo, self.config.drive.max_current_a)
+        self._currents = np.ascontiguousarray(np.clip(arr, lo, self.config.drive.max_current_a))
 
     def de_energise(self) -> None:
         """All coils off (the fault path)."""
@@ -119,9 +119,10 @@ class Plant:
         run.dt = h
         run.n_steps = n
         run.record_every = 1
-        for c in range(self._n):
-            run.ext_current[c] = float(self._currents[c])
-            run.coil_r_ohm[c] = self._resistance(self._temps[c])
+        # bulk copies into the struct's arrays (a Python loop over 2 x 32 fields costs more than the physics)
+        res = self._resistances()
+        C.memmove(C.addressof(run) + K.Run.ext_current.offset, self._currents.ctypes.data, 8 * self._n)
+        C.memmove(C.addressof(run) + K.Run.coil_r_ohm.offset, res.ctypes.data, 8 * self._n)
         rec = np.zeros((n, self._width))
         t_prev = self._state.t
         angles_prev = self.angles_deg
@@ -143,13 +144,14 @@ class Plant:
         i2 = np.mean(rec[:, K.REC_FIXED:] ** 2, axis=0)
         rth = cfg.thermal.thermal_resistance_k_per_w
         tau = rth * self._heat_capacity
-        res = np.array([self._resistance(t) for t in self._temps])
         t_ss = cfg.thermal.ambient_c + i2 * res * rth
         self._temps = t_ss + (self._temps - t_ss) * math.exp(-dt_s / tau)
 
-    def _resistance(self, temp_c: float) -> float:
+    def _resistances(self) -> np.ndarray:
+        """Coil resistances at their present temperatures (copper's temperature coefficient)."""
         d = self.config.drive
-        return self._model.coil_r_ohm * (1.0 + d.copper_temp_coeff_per_k * (temp_c - 25.0))
+        return np.ascontiguousarray(self._model.coil_r_ohm
+                                    * (1.0 + d.copper_temp_coeff_per_k * (self._temps - 25.0)), dtype=float)
 
     def _hanging_offsets(self, angles_deg: np.ndarray) -> np.ndarray:
         x, y = cog_xy_m(self.config, angles_deg, total_mass_kg=self.config.sensors.hanging_mass_kg)

@@ -15,6 +15,7 @@ dips; ``pitch`` turns about the y axis and is positive when the +x side (motor I
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -34,10 +35,15 @@ class GateEdge:
     magnet: int        # 0-based magnet that caused it
 
 
+@functools.lru_cache(maxsize=8)
+def _gate_angles(n_coils: int) -> np.ndarray:
+    return np.array([gate_deg(k, n_coils) for k in range(n_coils)])
+
+
 def gates_blocked(angles_deg: np.ndarray, cfg: MechanismConfig) -> np.ndarray:
     """True blocked state of every gate for magnet angles (..., n_magnets) -> (..., n_coils) bools."""
     g = cfg.geometry
-    gates = np.array([gate_deg(k, g.n_coils) for k in range(g.n_coils)])
+    gates = _gate_angles(g.n_coils)
     half = 0.5 * g.magnet_arc_deg
     diff = (np.asarray(angles_deg)[..., :, None] - gates + 180.0) % 360.0 - 180.0
     return np.any(np.abs(diff) < half, axis=-2)
@@ -47,7 +53,7 @@ def gate_edges(t_prev: float, angles_prev: np.ndarray, times: np.ndarray, angles
                cfg: MechanismConfig) -> list[tuple[float, int, bool, int]]:
     """True edges (t, gate, blocked, magnet) along a sampled path; ``angles`` is (n, n_magnets)."""
     g = cfg.geometry
-    gates = np.array([gate_deg(k, g.n_coils) for k in range(g.n_coils)])
+    gates = _gate_angles(g.n_coils)
     half = 0.5 * g.magnet_arc_deg
     t_all = np.concatenate([[t_prev], times])
     a_all = np.vstack([angles_prev[None, :], angles])
@@ -80,13 +86,17 @@ class TiltPendulum:
         self.omega = np.zeros(2)
 
     def advance(self, offsets_m: np.ndarray, dt_s: float) -> None:
-        """Integrate over rows of (roll offset = y_c, pitch offset = x_c), each held for dt_s."""
+        """Integrate (semi-implicit Euler) over rows of (roll offset = y_c, pitch offset = x_c), each held
+        for dt_s; plain floats, as this runs on every plant sub-step."""
         k = self.g / self.l_m
         c = 2.0 * self.zeta * self.omega0
-        for off in offsets_m:
-            acc = -k * (np.sin(self.theta) - (off / self.l_m) * np.cos(self.theta)) - c * self.omega
-            self.omega = self.omega + dt_s * acc
-            self.theta = self.theta + dt_s * self.omega
+        inv_l = 1.0 / self.l_m
+        for axis in range(2):
+            th, om = float(self.theta[axis]), float(self.omega[axis])
+            for off in offsets_m[:, axis].tolist():
+                om += dt_s * (-k * (math.sin(th) - off * inv_l * math.cos(th)) - c * om)
+                th += dt_s * om
+            self.theta[axis], self.omega[axis] = th, om
 
     def equilibrium_deg(self, offsets_m: np.ndarray) -> np.ndarray:
         return np.degrees(np.arctan2(offsets_m, self.l_m))
