@@ -43,7 +43,7 @@ _FIXED_V1 = struct.Struct("<BBBBqqq")
 FIXED_LEN_V1 = _FIXED_V1.size  # 28
 MAX_BODY_LEN = 1 << 20  # a record body larger than 1 MiB is corruption, not data
 NO_DEVICE_TIME = -(1 << 63)  # device_us of a record that carries no device time
-DEFAULT_FSYNC_INTERVAL_S = 0.010
+DEFAULT_FSYNC_INTERVAL_S = 0.020
 
 
 class RecordKind(enum.IntEnum):
@@ -214,8 +214,9 @@ class LogWriter:
                 self._dirty = True
                 self._cond.notify()
 
-    def event(self, event_name: str, host_mono_ns: int, device_us: int | None = None, /,
-              **fields: Any) -> None:
+    def event(
+        self, event_name: str, host_mono_ns: int, device_us: int | None = None, /, **fields: Any
+    ) -> None:
         """Write an EVENT record ``{"event": event_name, **fields}``."""
         payload = json.dumps({"event": event_name, **fields}, default=_json_default, separators=(",", ":"))
         self.write(RecordKind.EVENT, host_mono_ns, time.time_ns(), device_us, payload.encode("utf-8"))
@@ -250,8 +251,9 @@ class LogWriter:
             if arrivals:
                 now = time.perf_counter()
                 lat = self.stats.latencies_s
-                room = self.stats.max_samples - len(lat)
-                lat.extend(now - a for a in arrivals[: max(0, room)])
+                lat.extend(now - a for a in arrivals)
+                if len(lat) > 2 * self.stats.max_samples:  # keep the most recent samples, bounded memory
+                    del lat[: len(lat) - self.stats.max_samples]
 
     def close(self) -> None:
         with self._lock:

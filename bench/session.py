@@ -113,6 +113,7 @@ from emass.protocol.messages import (
 from emass import __version__
 
 LATCHING_FAULTS = {1, 2, 3, 4, 6, 7}  # SPEC §3.6
+READ_TIMEOUT_S = 0.02
 _TERMINAL = {ScenarioState.SETTLED, ScenarioState.ABORTED, ScenarioState.FAILED}
 _STATE_AFTER_ACK = {
     MsgType.ARM: DeviceState.ARMED,
@@ -1083,12 +1084,10 @@ class Session:
             return
         now = self.clock.monotonic()
         self._service(now)
-        timeout = 0.02
-        for p in self._inflight.values():
-            timeout = min(timeout, p.deadline_s - now)
-        timeout = min(timeout, self._next_hb_s - now)
+        # a fixed read timeout: reads return as soon as bytes arrive, and a constant value spares serial
+        # ports a reconfiguration per read; heartbeats and retransmissions are at most one step late
         try:
-            data = self.transport.read(4096, timeout=max(0.001, timeout))
+            data = self.transport.read(4096, timeout=READ_TIMEOUT_S)
         except (TransportError, OSError) as exc:
             self._on_link_lost(f"read failed: {exc}")
             return

@@ -4,23 +4,32 @@ scenario state. Every session saves an ``.rrd`` next to its log; ``--view`` also
 The view never slows acquisition: the session hands updates to :meth:`LiveView.submit_message`, which
 rate-limits per stream and puts them in a bounded queue without blocking; when the queue is full the
 update is dropped and counted (``dropped``). Log records are written before the view is ever involved.
+The view thread renders in batches every :data:`BATCH_PERIOD_S` (time series as rerun columns).
 """
 
 from __future__ import annotations
 
+import math
 import os
 import queue
 import threading
+import time
 from collections import deque
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from emass.bench.mechanism import RADIUS_M, cog_m, magnet_xy_m
 
 QUEUE_SIZE = 4096
 # Per-stream maximal view rates (Hz): a human cannot follow more, and it bounds the view thread's CPU
-MAX_RATE_HZ = {"TiltSample": 50.0, "MagnetState": 50.0, "CoilState": 50.0, "DeviceHeartbeat": 5.0}
+MAX_RATE_HZ = {"TiltSample": 100.0, "MagnetState": 50.0, "CoilState": 20.0, "DeviceHeartbeat": 2.0}
+# updates are rendered in batches: one rerun call per series per batch (a rerun call costs 25-300 us of CPU;
+# a BarChart ~0.3 ms, a labelled Points2D ~0.1 ms on this machine), the mechanism picture once per batch
+BATCH_PERIOD_S = 0.2
 TRAIL_POINTS = 500
+_STATE_COLORS = [(230, 60, 60), (60, 60, 230), (20, 180, 20)]
+_STATE_LABELS = ["magnet 1", "magnet 2", "CoG ×20"]
 
 
 def _quiet_rerun_env() -> None:
@@ -85,22 +94,110 @@ class LiveView:
         except queue.Full:
             self.dropped += 1
 
-    # -- consumer side
+    # -- consumer side: wakes every BATCH_PERIOD_S, drains the queue, sends series as columns
     def _loop(self) -> None:
         while True:
-            item = self._q.get()
-            if item[0] == "__close__":
-                return
+            items: list[tuple[str, float, Any]] = []
             try:
-                self._render(*item)
-                self.rendered += 1
-            except Exception:  # noqa: BLE001 - a view problem must never reach acquisition
-                self.dropped += 1
+                items.append(self._q.get(timeout=BATCH_PERIOD_S))
+                while len(items) < QUEUE_SIZE:
+                    items.append(self._q.get_nowait())
+            except queue.Empty:
+                pass
+            closing = any(k == "__close__" for k, _, _ in items)
+            if items:
+                try:
+                    self._render_batch([it for it in items if it[0] != "__close__"])
+                except Exception:  # noqa: BLE001 - a view problem must never reach acquisition
+                    self.dropped += len(items)
+            if closing:
+                return
+            time.sleep(BATCH_PERIOD_S)  # let updates accumulate: one column per series and batch
+
+    def _render_batch(self, items: list[tuple[str, float, Any]]) -> None:
+        rr = self._rr
+        rec = self.rec
+        if not self._static_done:
+            self._static()
+        series: dict[str, tuple[list[float], list[float]]] = {}
+
+        def add(path: str, t: float, v: float) -> None:
+            ts, vs = series.setdefault(path, ([], []))
+            ts.append(t)
+            vs.append(v)
+
+        last: dict[str, tuple[float, Any]] = {}
+        for kind, t_s, m in items:
+            self.rendered += 1
+            if kind == "TiltSample":
+                add("tilt/roll_deg", t_s, m.roll_cdeg / 100.0)
+                add("tilt/pitch_deg", t_s, m.pitch_cdeg / 100.0)
+            elif kind == "MagnetState":
+                a1, a2 = m.angle1_cdeg / 100.0, m.angle2_cdeg / 100.0
+                x, y = cog_m(a1, a2)
+                add("magnets/angle1_deg", t_s, a1)
+                add("magnets/angle2_deg", t_s, a2)
+                add("cog/x_mm", t_s, x * 1000)
+                add("cog/y_mm", t_s, y * 1000)
+                self._trail.append((x * 20, y * 20))
+                last[kind] = (t_s, (a1, a2, x, y))
+            elif kind == "GateEvent":
+                add(f"gates/{int(m.gate)}", t_s, 1.0 if m.blocked else 0.0)
+            elif kind == "CoilState":
+                last[kind] = (t_s, m)
+            elif kind == "ScenarioStatus":
+                add("scenario/progress_pct", t_s, float(m.progress_pct))
+                rec.set_time("t", duration=t_s)
+                state = getattr(m.state, "name", str(m.state))
+                result = getattr(m.result, "name", str(m.result))
+                rec.log("scenario/state", rr.TextLog(f"scenario {int(m.scenario)} {state} {result}"))
+            elif kind == "Fault":
+                rec.set_time("t", duration=t_s)
+                rec.log(
+                    "events",
+                    rr.TextLog(
+                        f"FAULT {getattr(m.code, 'name', m.code)} detail {int(m.detail)}",
+                        level=rr.TextLogLevel.ERROR,
+                    ),
+                )
+            elif kind in ("event", "run", "run_end"):
+                rec.set_time("t", duration=t_s)
+                rec.log("events", rr.TextLog(f"{kind}: {m}", level=rr.TextLogLevel.INFO))
+        for path, (ts, vs) in series.items():
+            # numpy arrays: rerun converts them three times faster than lists
+            rec.send_columns(
+                path,
+                indexes=[rr.TimeColumn("t", duration=np.asarray(ts))],
+                columns=rr.Scalars.columns(scalars=np.asarray(vs)),
+            )
+        if "MagnetState" in last:
+            # the picture of the mechanism: its latest state per batch (the plots have every sample)
+            t_s, (a1, a2, x, y) = last["MagnetState"]
+            rec.set_time("t", duration=t_s)
+            rec.log(
+                "mechanism/state",
+                rr.Points2D(
+                    [magnet_xy_m(a1), magnet_xy_m(a2), (x * 20, y * 20)],
+                    radii=[0.008, 0.008, 0.006],
+                    colors=_STATE_COLORS,
+                    labels=_STATE_LABELS,
+                ),
+            )
+            rec.log("mechanism/cog_trail", rr.LineStrips2D([list(self._trail)], colors=[(20, 180, 20)]))
+        if "CoilState" in last:
+            t_s, m = last["CoilState"]
+            currents = [0.0] * 32
+            vals = list(m.current_ma)
+            j = 0
+            for i in range(32):
+                if int(m.energised) >> i & 1 and j < len(vals):
+                    currents[i] = vals[j] / 1000.0
+                    j += 1
+            rec.set_time("t", duration=t_s)
+            rec.log("coils/current_a", rr.BarChart(currents))
 
     def _static(self) -> None:
         rr = self._rr
-        import math
-
         circle = [
             (RADIUS_M * math.sin(math.radians(a)), RADIUS_M * math.cos(math.radians(a)))
             for a in range(0, 361, 3)
@@ -118,70 +215,16 @@ class LiveView:
             rr.Points2D(motors, radii=0.01, colors=[(200, 200, 200)], labels=["I", "II", "III", "IV"]),
             static=True,
         )
-        self.rec.log(
-            "tilt",
-            rr.SeriesLines(names=["roll", "pitch"], colors=[(220, 80, 80), (80, 160, 220)]),
-            static=True,
-        )
+        for path, name, color in (
+            ("tilt/roll_deg", "roll", (220, 80, 80)),
+            ("tilt/pitch_deg", "pitch", (80, 160, 220)),
+            ("cog/x_mm", "x_c", (20, 180, 20)),
+            ("cog/y_mm", "y_c", (20, 120, 60)),
+            ("magnets/angle1_deg", "magnet 1", (230, 60, 60)),
+            ("magnets/angle2_deg", "magnet 2", (60, 60, 230)),
+        ):
+            self.rec.log(path, rr.SeriesLines(names=[name], colors=[color]), static=True)
         self._static_done = True
-
-    def _render(self, kind: str, t_s: float, m: Any) -> None:
-        rr = self._rr
-        rec = self.rec
-        if not self._static_done:
-            self._static()
-        rec.set_time("t", duration=t_s)
-        if kind == "MagnetState":
-            a1, a2 = m.angle1_cdeg / 100.0, m.angle2_cdeg / 100.0
-            rec.log(
-                "mechanism/magnets",
-                rr.Points2D(
-                    [magnet_xy_m(a1), magnet_xy_m(a2)],
-                    radii=0.008,
-                    colors=[(230, 60, 60), (60, 60, 230)],
-                    labels=["1", "2"],
-                ),
-            )
-            x, y = cog_m(a1, a2)
-            # the CoG offset is millimetres: show it scaled ×20 on the mechanism, and true-scale in plots
-            self._trail.append((x * 20, y * 20))
-            rec.log(
-                "mechanism/cog",
-                rr.Points2D([(x * 20, y * 20)], radii=0.006, colors=[(20, 180, 20)], labels=["CoG ×20"]),
-            )
-            rec.log("mechanism/cog_trail", rr.LineStrips2D([list(self._trail)], colors=[(20, 180, 20)]))
-            rec.log("cog/x_mm", rr.Scalars(x * 1000))
-            rec.log("cog/y_mm", rr.Scalars(y * 1000))
-            rec.log("magnets/angle1_deg", rr.Scalars(a1))
-            rec.log("magnets/angle2_deg", rr.Scalars(a2))
-        elif kind == "TiltSample":
-            rec.log("tilt", rr.Scalars([m.roll_cdeg / 100.0, m.pitch_cdeg / 100.0]))
-        elif kind == "CoilState":
-            currents = [0.0] * 32
-            vals = list(m.current_ma)
-            j = 0
-            for i in range(32):
-                if int(m.energised) >> i & 1 and j < len(vals):
-                    currents[i] = vals[j] / 1000.0
-                    j += 1
-            rec.log("coils/current_a", rr.BarChart(currents))
-        elif kind == "GateEvent":
-            rec.log(f"gates/{int(m.gate)}", rr.Scalars(1.0 if m.blocked else 0.0))
-        elif kind == "ScenarioStatus":
-            rec.log("scenario/progress_pct", rr.Scalars(float(m.progress_pct)))
-            state = getattr(m.state, "name", str(m.state))
-            result = getattr(m.result, "name", str(m.result))
-            rec.log("scenario/state", rr.TextLog(f"scenario {int(m.scenario)} {state} {result}"))
-        elif kind == "Fault":
-            rec.log(
-                "events",
-                rr.TextLog(
-                    f"FAULT {getattr(m.code, 'name', m.code)} detail {int(m.detail)}",
-                    level=rr.TextLogLevel.ERROR,
-                ),
-            )
-        elif kind in ("event", "run", "run_end"):
-            rec.log("events", rr.TextLog(f"{kind}: {m}", level=rr.TextLogLevel.INFO))
 
     def close(self) -> None:
         """Render what is queued, then flush and close the recording (the .rrd is complete after this)."""
