@@ -115,7 +115,7 @@ class CoSimulation:
         self.coil_events: list[CoilEvent] = []
         self.uart_out: dict[int, bytearray] = {0: bytearray(), 1: bytearray()}
         self.uart_log: list[UartByte] = []
-        self.keep_uart_log = False
+        self.keep_uart_log = False  # True: every UART byte is also kept in uart_log with its cycle
         self.resets: list[int] = []
         self.stopped: str | None = None
         self.totals = _Totals()

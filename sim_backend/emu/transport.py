@@ -105,8 +105,12 @@ class EmuTransport(BaseTransport):
             uart1="pipe",
             imu=opts["imu"],
         )
-        self.cosim = CoSimulation(self.board, pinmap, plant, CoSimConfig(step_s=opts["step_s"]))
-        self._closed = False
+        try:
+            self.cosim = CoSimulation(self.board, pinmap, plant, CoSimConfig(step_s=opts["step_s"]))
+        except BaseException:
+            self.board.close()  # no emulator process is left behind by a bad configuration
+            raise
+        self._error: BaseException | None = None
         self._lock = threading.RLock()
         self._data = threading.Condition(self._lock)
         self._thread: threading.Thread | None = None
@@ -118,7 +122,6 @@ class EmuTransport(BaseTransport):
         else:
             self._virtual = None
             self.clock = WALL_CLOCK
-            self._error: BaseException | None = None
             self._thread = threading.Thread(target=self._run_realtime, name="emu-realtime", daemon=True)
             self._thread.start()
 
@@ -132,6 +135,13 @@ class EmuTransport(BaseTransport):
             if self.cosim.advance_to(t_to, stop_on_uart=self._uart):
                 assert self._virtual is not None
                 self._virtual.stop_early(self.cosim.time_s)
+            self._trim_other_link()
+
+    def _trim_other_link(self) -> None:
+        """Nobody reads the other UART through this transport: keep only its last 64 KiB (for inspection)."""
+        other = self.cosim.uart_out.get(1 - self._uart)
+        if other is not None and len(other) > 65536:
+            del other[: len(other) - 65536]
 
     def _run_realtime(self) -> None:
         wall0 = time.perf_counter()
@@ -144,6 +154,7 @@ class EmuTransport(BaseTransport):
                     out = self.cosim.step()
                     if out:
                         self._data.notify_all()
+                        self._trim_other_link()
                 ahead = (self.cosim.time_s - emu0) - (time.perf_counter() - wall0)
                 if ahead > 0.002:
                     time.sleep(ahead)
@@ -156,7 +167,7 @@ class EmuTransport(BaseTransport):
 
     def _check(self, what: str = "I/O") -> None:
         self._check_open(what)
-        err = getattr(self, "_error", None)
+        err = self._error
         if err is not None:
             raise TransportError(f"{self.url}: emulator failed: {err}") from err
 

@@ -135,3 +135,27 @@ def test_serve_on_a_pty_for_any_serial_program(echo_elf: Path, echo_pinmap: Path
         proc.wait(timeout=10)
     assert proc.returncode == 0
     assert proc.stderr is not None and "stopped at" in proc.stderr.read()
+
+
+def test_bad_configuration_leaves_no_emulator_behind(
+    echo_elf: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import json
+
+    from emass.sim_backend.emu import transport as emu_transport
+    from emass.sim_backend.emu.board import EmulatedBoard
+
+    started: list[EmulatedBoard] = []
+
+    class Recorded(EmulatedBoard):
+        def __init__(self, *args: object, **kwargs: object) -> None:
+            super().__init__(*args, **kwargs)  # type: ignore[arg-type]
+            started.append(self)
+
+    monkeypatch.setattr(emu_transport, "EmulatedBoard", Recorded)
+    pinmap = tmp_path / "map.json"
+    pinmap.write_text(json.dumps({"coils": ["PA0"], "gates": ["PK0"]}))  # 1 gate; the plant has 32
+    with pytest.raises(ConfigError, match="gates but the pin map"):
+        EmuTransport(f"emu://?elf={echo_elf}&pinmap={pinmap}")
+    assert len(started) == 1
+    assert started[0]._proc.poll() is not None  # the emulator process has exited
