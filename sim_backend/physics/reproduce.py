@@ -239,15 +239,19 @@ def run_reproduction(out_dir: str | Path, config: MechanismConfig | None = None,
     # Section 6: the prototype's stepping (1 s per coil) on the unidirectional machine, and the static tilt
     proto_cfg = machine_cfg.replace(**{"drive.driver": "unidirectional"})
     px = Model(proto_cfg)
+    pxb = Model(machine_cfg)
     proto: dict[str, Any] = {"pivot_to_cog_m": proto_cfg.sensors.pivot_to_cog_m,
                              "hanging_mass_kg": proto_cfg.sensors.hanging_mass_kg}
     for n, sc in SCENARIOS.items():
         dur = max(len(sc.coils[0]), len(sc.coils[1])) * 1.0 + 1.0
-        res = px.simulate(LawSpec("stepping", sc.coils, sc.targets_deg, dwell_s=1.0), dur)
+        stepping = LawSpec("stepping", sc.coils, sc.targets_deg, dwell_s=1.0)
+        res = px.simulate(stepping, dur)
+        res_b = pxb.simulate(stepping, dur)
         x, y = cog_xy_m(proto_cfg, np.array(sc.targets_deg), total_mass_kg=proto_cfg.sensors.hanging_mass_kg)
         l_m = proto_cfg.sensors.pivot_to_cog_m
         proto[f"malfunction_{n}"] = {
             "stepping_final_deg": [_r(a, 3) for a in res.final_deg],
+            "stepping_h_bridge_final_deg": [_r(a, 3) for a in res_b.final_deg],
             "stepping_duration_s": dur - 1.0,
             "static_tilt_at_targets_deg": {"roll": _r(math.degrees(math.atan2(float(y), l_m)), 3),
                                            "pitch": _r(math.degrees(math.atan2(float(x), l_m)), 3)},
@@ -465,22 +469,27 @@ def render_report(d: dict[str, Any], plots: list[str]) -> str:
         "13's "
         "attraction requests for magnet 2 repel it.",
         "",
-        "## Section 6 prototype (hanging, stepping 1 s per coil, unidirectional switches)",
+        "## Section 6 prototype (hanging, stepping 1 s per coil)",
         "",
-        "| malfunction | stepping final angles (deg) | static tilt at the Table 2 targets (roll, pitch) |",
-        "|---|---|---|",
+        "| malfunction | stepping, unidirectional switches: final (deg) | stepping, H-bridge: final (deg) | "
+        "static tilt at the Table 2 targets (roll, pitch) |",
+        "|---|---|---|---|",
     ]
     pr = d["prototype_section6"]
     for n in range(1, 5):
         e = pr[f"malfunction_{n}"]
+        hb = e["stepping_h_bridge_final_deg"]
         lines.append(f"| {n} | {e['stepping_final_deg'][0]:.1f} / {e['stepping_final_deg'][1]:.1f} | "
+                     f"{hb[0]:.1f} / {hb[1]:.1f} | "
                      f"{e['static_tilt_at_targets_deg']['roll']:.2f} / "
                      f"{e['static_tilt_at_targets_deg']['pitch']:.2f} deg |")
     lines += [
         "",
         f"Tilt uses a pivot {pr['pivot_to_cog_m']} m above the CoG (an assumption: the paper does not give "
         "it) "
-        f"and the prototype's {pr['hanging_mass_kg']} kg.",
+        f"and the prototype's {pr['hanging_mass_kg']} kg. With the prototype's switches a powered coil pulls "
+        "magnet 1 but pushes magnet 2 (opposite polarity), so in this model only magnet 1 steps as intended; "
+        "the paper's Fig. 34 photographs cannot tell us how the real prototype avoided this.",
         "",
         "## Coil electrical and thermal figures (for firmware duty limits)",
         "",
