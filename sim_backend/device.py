@@ -77,7 +77,6 @@ from emass.sim_backend.estimator import (
     GateEstimator,
     PhysicsMotionModel,
     drive_sign,
-    signed_diff_deg,
     wrap_deg,
 )
 from emass.sim_backend.link import TIME_EPS_S, ImpairedLink
@@ -756,13 +755,17 @@ class SimDevice:
         slots = [int(round(wrap_deg(a) / pitch)) % self.coil_count for a in angles]
         targets = [slots[0] * pitch, slots[1] * pitch]
         targets[msg.magnet] = wrap_deg((slots[msg.magnet] + msg.steps) * pitch)
-        # magnets cannot pass each other: refuse a step onto or past the other magnet
+        # Magnets cannot pass each other: refuse a step onto or past the other magnet, measured along the
+        # circle in the step's direction (the law goes the short way, so also at most half a turn).
         other = 1 - msg.magnet
-        span = signed_diff_deg(angles[other], angles[msg.magnet])
-        if msg.steps and (msg.steps > 0) == (span > 0) and abs(msg.steps) * pitch >= abs(span) - pitch / 2:
+        ahead = (angles[other] - angles[msg.magnet]) % 360.0 if msg.steps > 0 else \
+            (angles[msg.magnet] - angles[other]) % 360.0
+        travel = abs(msg.steps) * pitch
+        if travel > 180.0 - pitch / 2 or (msg.steps and travel >= ahead - pitch / 2):
             return ErrorCode.OUT_OF_RANGE, [], None
         target = ScenarioTarget(0, (targets[0], targets[1]), ((), ()))
-        law_id = int(ControlLaw.EQ13)
+        # the improved law: eq. 13 at I_MAX_A overshoots a short step by several coils
+        law_id = int(ControlLaw.IMPROVED)
         return None, [], lambda: self._start(target, law_id, self.options.ideal_sensing)
 
     def _cmd_set_estimate(self, msg: Message) -> _Result:

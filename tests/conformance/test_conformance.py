@@ -37,6 +37,7 @@ from emass.protocol.messages import (
     SetCoil,
     SetEstimate,
     SetParam,
+    StepMagnet,
     StopScenario,
     TareTilt,
     TiltSample,
@@ -262,6 +263,42 @@ def test_malfunction_scenario_reaches_table2_targets(device: Device, scenario: i
     assert statuses[0].state == ScenarioState.RUNNING
     assert device.link.messages(GateEvent, since=mark), "magnets moving past gates produce GATE_EVENTs"
     assert device.state() == DeviceState.ARMED  # a finished scenario leaves the device armed
+
+
+def _end_angles(end: ScenarioStatus) -> tuple[float, float]:
+    return end.angle1_cdeg / 100.0, end.angle2_cdeg / 100.0
+
+
+def _near(a: float, b: float, tol: float = 0.573 + 0.01) -> bool:
+    return abs((a - b + 180.0) % 360.0 - 180.0) <= tol
+
+
+def test_step_magnet_moves_one_magnet_by_whole_coils(device: Device) -> None:
+    device.ack(Arm())
+    mark = device.link.mark()
+    device.ack(StepMagnet(magnet=0, steps=2))
+    end = device.scenario_end(5.0, since=mark)
+    assert end.result == ScenarioResult.OK
+    a1, a2 = _end_angles(end)
+    assert _near(a1, 90.0 + 2 * 11.25) and _near(a2, 270.0)
+    # onto or past the other magnet, or a magnet that does not exist: refused
+    assert device.nack(StepMagnet(magnet=0, steps=14)) == ErrorCode.OUT_OF_RANGE
+    assert device.nack(StepMagnet(magnet=1, steps=-14)) == ErrorCode.OUT_OF_RANGE
+    assert device.nack(StepMagnet.unchecked(magnet=2, steps=1)) == ErrorCode.OUT_OF_RANGE
+
+
+def test_custom_targets_then_neutral_returns_to_park(device: Device) -> None:
+    device.ack(Arm())
+    mark = device.link.mark()
+    device.ack(RunScenario(scenario=0, law=2, target1_cdeg=4500, target2_cdeg=31500))
+    end = device.scenario_end(6.0, since=mark)
+    assert end.result == ScenarioResult.OK
+    assert all(_near(a, t) for a, t in zip(_end_angles(end), (45.0, 315.0), strict=True))
+    mark = device.link.mark()
+    device.ack(RunScenario.predefined(5, law=2))  # neutral: PARK_DEG_1 / PARK_DEG_2
+    end = device.scenario_end(6.0, since=mark)
+    assert end.result == ScenarioResult.OK and end.scenario == 5
+    assert all(_near(a, t) for a, t in zip(_end_angles(end), (90.0, 270.0), strict=True))
 
 
 def test_stop_scenario_aborts_and_stays_armed(device: Device) -> None:
