@@ -1,6 +1,6 @@
 /* Fixed-step integrator of the E-MASS mechanism (paper eqs. 3-7, 9-13) and its control laws.
  *
- * Built at run time by emass.sim_backend.physics.kernel (cc -O2 -shared) and called through ctypes; the
+ * Built at run time by emass.sim_backend.physics.kernel (cc -O3 -shared) and called through ctypes; the
  * Python side owns all parameters (config.py) and tables (forces.py). Positions are arc lengths s (m) along
  * the circle of radius r, unwrapped (they may leave [0, 2 pi r)); every coil/target comparison wraps.
  *

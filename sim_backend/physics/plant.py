@@ -5,6 +5,10 @@ with the currents held (ideal current source, or the RL coil of eq. 9 when ``dri
 on sub-steps of at most ``simulation.dt_s``, and derives from the sub-steps the gate edges, the tilt of the
 hanging prototype and the coil temperatures. Results depend only on the config, the seed and the sequence
 of calls, never on the wall clock.
+
+The 32 currents act on both magnets with their polarities (``drive.coupling = "machine"``, the machine as
+built). With ``"paper"`` coupling both magnets are attracted by a positive current (polarity ignored), the
+closest a single set of 32 currents comes to the paper's separate coil blocks.
 """
 
 from __future__ import annotations

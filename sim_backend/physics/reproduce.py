@@ -145,8 +145,8 @@ def thermal_limits(cfg: MechanismConfig) -> dict[str, Any]:
 
 def fit_force_scale(model_factory: Callable[[float], Model], target_s: float) -> float:
     """Force scale that makes the single-coil drive reach the coil centre in ``target_s`` (bisection)."""
-    lo, hi = 0.02, 1.0
-    for _ in range(30):
+    lo, hi = 0.01, 100.0
+    for _ in range(40):
         mid = math.sqrt(lo * hi)
         m = model_factory(mid)
         t = t_reach_s(_single_magnet(m, LawSpec("eq11", ((1,), ()), (11.25, 0.0)), 1.0,
