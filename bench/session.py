@@ -114,6 +114,8 @@ from emass import __version__
 
 LATCHING_FAULTS = {1, 2, 3, 4, 6, 7}  # SPEC §3.6
 READ_TIMEOUT_S = 0.02
+HANDSHAKE_ATTEMPTS = 3
+REPLY_DATA_TIMEOUT_S = 0.5  # data that follows an ACK (HELLO_REPLY, PARAM_VALUE) is due within this
 _TERMINAL = {ScenarioState.SETTLED, ScenarioState.ABORTED, ScenarioState.FAILED}
 _STATE_AFTER_ACK = {
     MsgType.ARM: DeviceState.ARMED,
@@ -515,8 +517,12 @@ class Session:
             if not self.config.reconnect:
                 raise LinkLost(f"the link to {self.config.port} is {self.link_state.value}")
             # the link is being re-established: wait for the handshake and safe stop, not interleave with it
-            self._wait(lambda: self.link_state == LinkState.UP, self.config.reconnect_timeout_s,
-                       f"the link to {self.config.port} to come back", check_link=False)
+            self._wait(
+                lambda: self.link_state == LinkState.UP,
+                self.config.reconnect_timeout_s,
+                f"the link to {self.config.port} to come back",
+                check_link=False,
+            )
         p = self._submit(msg, priority)
         budget = (
             timeout_s
@@ -542,7 +548,14 @@ class Session:
         spec.check(value)
         self.params.pop(spec.name, None)  # wait for the PARAM_VALUE this command produces
         self.command(SetParam(param=spec.param, value=float(value)))
-        self._wait(lambda: spec.name in self.params, 2.0, f"PARAM_VALUE {spec.name}")
+        for attempt in range(HANDSHAKE_ATTEMPTS):
+            try:
+                self._wait(lambda: spec.name in self.params, REPLY_DATA_TIMEOUT_S, f"PARAM_VALUE {spec.name}")
+                break
+            except DeviceTimeout:
+                if attempt == HANDSHAKE_ATTEMPTS - 1:
+                    raise
+                self.command(GetParam(param=int(spec.param)))  # the PARAM_VALUE was lost: ask again
         self._event("param_set", name=spec.name, value=float(value), applied=self.params.get(spec.name))
         return self.params[spec.name]
 
@@ -557,8 +570,10 @@ class Session:
         reply = self.command(Arm(), check=False)
         if isinstance(reply, Nack):
             if reply.error == ErrorCode.FAULT_ACTIVE:
-                raise DeviceFault("the device refused ARM: a latched fault is active; clear it with "
-                                  "--clear-faults (session.clear_faults()) after fixing the cause")
+                raise DeviceFault(
+                    "the device refused ARM: a latched fault is active; clear it with "
+                    "--clear-faults (session.clear_faults()) after fixing the cause"
+                )
             raise _rejected(Arm(), reply)
         self._wait(
             lambda: self.device_state in (DeviceState.ARMED, DeviceState.RUNNING),
@@ -668,8 +683,12 @@ class Session:
         pending = list(self._safety_pending)
         if pending:
             try:
-                self._wait(lambda: all(p.done.is_set() for p in pending), 5.0, "the interlock's ESTOP/DISARM",
-                           check_link=False)
+                self._wait(
+                    lambda: all(p.done.is_set() for p in pending),
+                    5.0,
+                    "the interlock's ESTOP/DISARM",
+                    check_link=False,
+                )
             except DeviceTimeout as exc:
                 self._event("safe_stop_error", error=str(exc), why="interlock")
         return run.result if run is not None else self._result_of(run_id)
@@ -984,6 +1003,7 @@ class Session:
     ) -> None:
         deadline = self.clock.monotonic() + timeout_s
         real_deadline = time.monotonic() + max(60.0, timeout_s * 10)  # a frozen clock must not hang us
+
         def unmet() -> bool:
             return not pred() and self.clock.monotonic() < deadline
 
@@ -1335,12 +1355,20 @@ class Session:
         self._next_hb_s = now
         # CONNECTING until the handshake (and, on a reconnect, the safe stop) is done: callers' commands wait
         self.link_state = LinkState.CONNECTING
-        hello = self._inline_command(Hello(host_protocol=PROTOCOL_VERSION))
-        if isinstance(hello, Nack):
-            raise VersionMismatch(
-                f"the device refused HELLO (protocol {PROTOCOL_VERSION}): {_name(hello.error)}"
-            )
-        self._inline_wait(lambda: self.device is not None, cfg.handshake_timeout_s, "HELLO_REPLY")
+        # HELLO_REPLY and PARAM_VALUE are not acknowledged: on a lossy link one may be lost after its ACK,
+        # so the request is repeated (a new command, a new seq) until the data came
+        for attempt in range(HANDSHAKE_ATTEMPTS):
+            hello = self._inline_command(Hello(host_protocol=PROTOCOL_VERSION))
+            if isinstance(hello, Nack):
+                raise VersionMismatch(
+                    f"the device refused HELLO (protocol {PROTOCOL_VERSION}): {_name(hello.error)}"
+                )
+            try:
+                self._inline_wait(lambda: self.device is not None, REPLY_DATA_TIMEOUT_S, "HELLO_REPLY")
+                break
+            except DeviceTimeout:
+                if attempt == HANDSHAKE_ATTEMPTS - 1:
+                    raise
         dev = self.device
         assert dev is not None
         if dev.protocol != PROTOCOL_VERSION:
@@ -1359,11 +1387,24 @@ class Session:
                 )
         self.params.clear()
         self._inline_command(GetParam())
-        self._inline_wait(
-            lambda: len(self.params) >= len(PARAM_SPECS),
-            cfg.handshake_timeout_s,
-            "the parameter values (GET_PARAM all)",
-        )
+        missing = list(PARAM_SPECS)
+        for attempt in range(HANDSHAKE_ATTEMPTS + 1):
+            try:
+                self._inline_wait(
+                    lambda m=missing: all(PARAM_SPECS[p].name in self.params for p in m),
+                    REPLY_DATA_TIMEOUT_S,
+                    "the parameter values (GET_PARAM)",
+                )
+                break
+            except DeviceTimeout:
+                missing = [p for p in PARAM_SPECS if PARAM_SPECS[p].name not in self.params]
+                if attempt == HANDSHAKE_ATTEMPTS:
+                    names = ", ".join(PARAM_SPECS[p].name for p in missing)
+                    raise DeviceTimeout(
+                        f"no PARAM_VALUE for {names} from {cfg.port} after {attempt + 1} requests"
+                    ) from None
+                for p in missing:
+                    self._inline_command(GetParam(param=int(p)))
         self._event("handshake", device=asdict(dev), params=dict(self.params), initial=initial)
 
     def _inline_command(self, msg: Message) -> Ack | Nack:
