@@ -184,6 +184,7 @@ def _run(args: argparse.Namespace) -> int:
                 say({"event": "summary", "received": s.received, "sent": s.sent, "commands": s.commands,
                      "duplicates": s.duplicates, "rejected_signature": s.rejected_signature,
                      "acks": s.acks, "scenarios_started": s.scenarios_started, "runs": target.run_ids,
+                     "watcher_trips": s.watcher_trips, "log_errors": s.log_errors,
                      "log": str(session.log_path) if session.log_path else None,
                      "text": f"{s.commands} INJECT_FAILURE ({s.duplicates} duplicates), "
                      f"{s.rejected_signature} rejected by signing, {s.scenarios_started} scenarios started, "

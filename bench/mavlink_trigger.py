@@ -410,6 +410,7 @@ class TriggerStats:
     scenarios_started: int = 0
     neutral_requests: int = 0
     watcher_trips: int = 0
+    log_errors: int = 0  # MavlinkRecords the target failed to log
 
 
 def _header_fields(raw: bytes) -> tuple[int, int, int, bool]:
@@ -477,7 +478,6 @@ class MavlinkTrigger:
         # executed requests: (trigger, "start I".."start IV" | "neutral", time.monotonic_ns() when the
         # target was called); the latency benchmark splits trigger -> RUN_SCENARIO at that instant
         self.trigger_log: deque[tuple[TriggerInfo, str, int]] = deque(maxlen=100_000)
-        self.on_ack: Callable[[int, int], None] | None = None  # hook for tests/benchmarks: (command, result)
         # (source, MAV_RESULT, explanation) of every executed (non-duplicate) trigger: the CLI prints them
         self.on_decision: Callable[[str, int, str], None] | None = None
         self._listening = False
@@ -635,7 +635,7 @@ class MavlinkTrigger:
         try:
             self.target.log_mavlink(record)
         except Exception:  # noqa: BLE001 - a logging failure must not stop the trigger; counted instead
-            self.stats.acks["log_errors"] = self.stats.acks.get("log_errors", 0) + 1
+            self.stats.log_errors += 1
 
     def _handle(self, msg: Any, rx_ns: int) -> None:
         kind = msg.get_type()
@@ -904,8 +904,6 @@ class MavlinkTrigger:
         self._send(self._mav.command_ack_encode(cmd.command, result, 0, 0, cmd.get_srcSystem(),
                                                 cmd.get_srcComponent()),
                    note=f"{name}: {note}" if note else name)
-        if self.on_ack is not None:
-            self.on_ack(cmd.command, result)
 
     def _send_heartbeat(self) -> None:
         snap = self._snapshot()
