@@ -27,15 +27,54 @@ BACKENDS = ["sim", "sim-pty"] + [u.strip() for u in os.environ.get("EMASS_CONFOR
                                  if u.strip()]
 
 
-def _start_pty_server() -> tuple[subprocess.Popen[str], str]:
-    proc = subprocess.Popen([sys.executable, "-m", "emass.sim_backend.serve", "--pty", "--duration", "120"],
+def _start_pty_server() -> subprocess.Popen[str]:
+    return subprocess.Popen([sys.executable, "-m", "emass.sim_backend.serve", "--pty", "--duration", "300"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _pty_path(proc: subprocess.Popen[str]) -> str:
     assert proc.stdout is not None
     path = proc.stdout.readline().strip()
     if not path.startswith("/dev/"):
         proc.kill()
         raise RuntimeError(f"emass sim serve --pty printed {path!r}; stderr: {proc.stderr.read()}")
-    return proc, path
+    return path
+
+
+def _stop(proc: subprocess.Popen[str]) -> None:
+    proc.terminate()
+    try:
+        proc.wait(timeout=5)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+class _PtyServers:
+    """One fresh ``emass sim serve --pty`` per test; the next one starts while a test runs (a server
+    takes about a second to build its force tables), so tests do not wait for it."""
+
+    def __init__(self) -> None:
+        self._spare: subprocess.Popen[str] | None = None
+
+    def take(self) -> tuple[subprocess.Popen[str], str]:
+        proc = self._spare or _start_pty_server()
+        self._spare = _start_pty_server()
+        return proc, _pty_path(proc)
+
+    def close(self) -> None:
+        if self._spare is not None:
+            _stop(self._spare)
+            self._spare = None
+
+
+@pytest.fixture(scope="session")
+def pty_servers() -> Iterator[_PtyServers]:
+    servers = _PtyServers()
+    try:
+        yield servers
+    finally:
+        servers.close()
 
 
 @pytest.fixture(params=BACKENDS)
@@ -45,7 +84,7 @@ def device(request: pytest.FixtureRequest) -> Iterator[Device]:
     if request.param == "sim":
         url = "sim://?clock=virtual"
     elif request.param == "sim-pty":
-        proc, url = _start_pty_server()
+        proc, url = request.getfixturevalue("pty_servers").take()
     else:
         url = request.param
     transport = open_transport(url)
@@ -60,9 +99,4 @@ def device(request: pytest.FixtureRequest) -> Iterator[Device]:
         finally:
             transport.close()
             if proc is not None:
-                proc.terminate()
-                try:
-                    proc.wait(timeout=5)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
+                _stop(proc)

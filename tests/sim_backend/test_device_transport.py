@@ -40,8 +40,6 @@ def test_bad_sim_url_names_the_option(url: str, needle: str) -> None:
 
 
 def test_hello_reply_says_simulated() -> None:
-    head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                          cwd=__file__.rsplit("/", 3)[0]).stdout.strip()
     with open_transport("sim://?clock=virtual") as tr:
         link = HostLink(tr)
         link.command(Hello())
@@ -49,7 +47,11 @@ def test_hello_reply_says_simulated() -> None:
         assert reply is not None
         assert reply.board == Board.SIMULATED
         assert reply.capabilities == Capability.SIMULATED | Capability.IMU | Capability.BIDIRECTIONAL
-        assert reply.build_hash == bytes.fromhex(head)[:8]
+        # the first 8 bytes of a commit of this repository (others may have committed since it was read)
+        prefix = reply.build_hash.hex()
+        assert prefix != "00" * 8
+        subprocess.run(["git", "rev-parse", "--verify", "--quiet", f"{prefix}^{{commit}}"], check=True,
+                       capture_output=True, cwd=__file__.rsplit("/", 3)[0])
 
 
 def test_device_options_change_capabilities_and_behaviour() -> None:
