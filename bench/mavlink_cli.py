@@ -121,6 +121,21 @@ def build_trigger_config(args: argparse.Namespace) -> TriggerConfig:
                          follow_autopilot=args.follow_autopilot)
 
 
+def coil_driver_url(port: str) -> str:
+    """The session URL for ``--port``: MAVLink peers live on the wall clock, so a simulated coil driver must
+    too (``sim://`` defaults to the lockstep virtual clock, which only advances while the host waits)."""
+    if not port.startswith("sim://"):
+        return port
+    query = port.split("?", 1)[1] if "?" in port else ""
+    options = dict(item.split("=", 1) for item in query.split("&") if "=" in item)
+    if options.get("clock", "virtual") == "wall":
+        return port
+    if "clock" in options:
+        raise _cli_error(f"--port {port}: MAVLink peers run on the wall clock; use clock=wall "
+                         "(e.g. sim://?clock=wall)")
+    return port + ("&" if "?" in port else "?") + "clock=wall"
+
+
 def _run(args: argparse.Namespace) -> int:
     from emass.bench.mavlink_session import SessionFaultTarget
     from emass.bench.session import Session, SessionConfig
@@ -155,7 +170,8 @@ def _run(args: argparse.Namespace) -> int:
     except EmassError as exc:
         raise _cli_error(f"--mav {args.mav}: {exc}") from exc
     try:
-        session_cfg = SessionConfig(port=args.port, data_dir=args.data_dir, operator_note=args.note,
+        port = coil_driver_url(args.port)
+        session_cfg = SessionConfig(port=port, data_dir=args.data_dir, operator_note=args.note,
                                     install_signal_handlers=False)
         with Session(session_cfg) as session:
             target.session = session
@@ -164,12 +180,12 @@ def _run(args: argparse.Namespace) -> int:
             endpoint.on_decision = lambda source, result, text: say(
                 {"event": "decision", "source": source, "result": MAV_RESULT_NAMES.get(result, result),
                  "text": f"{source}: {MAV_RESULT_NAMES.get(result, result)} ({text})"})
-            say({"event": "ready", "mav": args.mav, "port": args.port, "sysid": config.system_id,
+            say({"event": "ready", "mav": args.mav, "port": port, "sysid": config.system_id,
                  "compid": config.component_id, "motor_map": config.motor_map.describe(),
                  "injection_enabled": config.failure_enabled, "signing": config.signing_key is not None,
                  "watchers": sorted(config.watchers.enabled),
                  "text": f"listening on {args.mav} as {config.system_id}/{config.component_id}, coil driver "
-                 f"{args.port}, motor map {config.motor_map.describe()}, SYS_FAILURE_EN="
+                 f"{port}, motor map {config.motor_map.describe()}, SYS_FAILURE_EN="
                  f"{int(config.failure_enabled)}"})
             endpoint.start()  # subscribes to the session's status and starts answering MAVLink
             try:

@@ -150,10 +150,11 @@ def test_mavproxy_triggers_the_scenario_on_the_simulated_device(tmp_path: Path) 
 def test_mavsdk_triggers_the_scenario_on_the_simulated_device(tmp_path: Path, motor: int, paper: int) -> None:
     port = free_udp_port()
     # no autopilot on this bench: `emass mavlink` takes component 1 so that MAVSDK finds it (test_peers.py)
-    app = EmassMavlink(["--mav", f"udpout:127.0.0.1:{port}", "--port", SIM_PORT, "--enable-injection",
-                        "--compid", "1", "--autopilot", "generic"], tmp_path / "runs")
+    # `sim://` without a clock option: the CLI runs the simulated device on the wall clock (peers do)
+    app = EmassMavlink(["--mav", f"udpout:127.0.0.1:{port}", "--port", "sim://?ideal_sensing=1",
+                        "--enable-injection", "--compid", "1", "--autopilot", "generic"], tmp_path / "runs")
     try:
-        app.wait_event("ready")
+        assert app.wait_event("ready")["port"] == "sim://?ideal_sensing=1&clock=wall"
         verdict = mavsdk_inject(port, motor=motor)
         assert verdict["result"] == "SUCCESS", verdict
     finally:
@@ -203,10 +204,12 @@ def test_bad_options_give_clear_errors(tmp_path: Path) -> None:
         (["--watch", "esc-info,nonsense"], "unknown MAVLink watcher"),
         (["--compid", "0"], "component id 0"),
         (["--signing-key-file", str(tmp_path / "missing.key")], "--signing-key-file"),
+        (["--mav", "udp127.0.0.1:14550"], "not understood"),
+        (["--port", "sim://?clock=virtual"], "wall clock"),
+        (["--port", "/dev/emass-no-such-port"], "emass-no-such-port"),
     ):
-        proc = subprocess.run([EMASS, "mavlink",
-                               "--mav", "udpin:127.0.0.1:9",
-                               "--port", SIM_PORT, "--data-dir", str(tmp_path), *args],
+        proc = subprocess.run([EMASS, "mavlink", "--mav", "udpin:127.0.0.1:9", "--port", SIM_PORT,
+                               "--data-dir", str(tmp_path), *args],
                               capture_output=True, text=True, timeout=60)
         assert proc.returncode == 2, (args, proc.stdout, proc.stderr)
         assert needle in proc.stderr, (args, proc.stderr)

@@ -317,3 +317,33 @@ def test_follow_autopilot_reacts_to_the_autopilots_acceptance(endpoint_factory, 
     assert gcs.acks() == [] and endpoint.stats.duplicates == 2
     follow = [r.note for r in target.records if r.msg_type == "AUTOPILOT_FOLLOW"]
     assert len(follow) == 3 and "ACCEPTED: scenario III started" in follow[0]
+
+
+def test_serial_link_over_a_pty_pair(tmp_path, target) -> None:
+    """The companion's usual link to the autopilot is a UART (TELEM2): a socat pty pair stands in for it."""
+    import shutil
+    import subprocess
+
+    from emass.bench.mavlink_trigger import MavlinkTrigger, TriggerConfig
+
+    socat = shutil.which("socat")
+    if socat is None:
+        pytest.skip("socat is not installed (apt-get install socat)")
+    a, b = tmp_path / "ttyA", tmp_path / "ttyB"
+    proc = subprocess.Popen([socat, f"pty,raw,echo=0,link={a}", f"pty,raw,echo=0,link={b}"])
+    try:
+        end = time.monotonic() + 5
+        while time.monotonic() < end and not (a.exists() and b.exists()):
+            time.sleep(0.02)
+        endpoint = MavlinkTrigger(TriggerConfig(mav_url=f"{a},57600", failure_enabled=True), target).start()
+        peer = Peer(f"{b},57600", system=255, component=190)
+        try:
+            send_long(peer, MOTOR, OFF, 4)
+            assert ack(peer).result == MAV_RESULT_ACCEPTED
+            assert [m for m, _ in target.started] == [2]  # motor 4 -> paper II
+        finally:
+            peer.close()
+            endpoint.stop()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=5)
