@@ -163,6 +163,7 @@ class SessionConfig:
     install_signal_handlers: bool = True
     log_path: str | Path | None = None  # default: DATA_DIR/logs/<date>-<session>.emlog
     stats_period_s: float = 1.0  # link_stats events in the log
+    clear_link_faults_on_reconnect: bool = True  # a WATCHDOG fault caused by the link gap only (logged)
 
     def __post_init__(self) -> None:
         if not self.port or not isinstance(self.port, str):
@@ -353,6 +354,7 @@ class Session:
         self._starting = False
         self._last_fault: str | None = None
         self._safety_pending: list[_Pending] = []
+        self._last_rx_before_loss_s = 0.0
 
     # ------------------------------------------------------------------------------------------ lifecycle
     def __enter__(self) -> Session:
@@ -1261,6 +1263,7 @@ class Session:
         if t is DeviceHeartbeat:
             self.device_state = msg.state
             self.device_faults = int(msg.faults)
+            self.counters["heartbeats"] += 1
         elif t is ParamValue:
             name = msg.param.name if isinstance(msg.param, Param) else f"PARAM_{int(msg.param)}"
             self.params[name] = float(msg.value)
@@ -1444,6 +1447,7 @@ class Session:
         now = self.clock.monotonic()
         self.link_state = LinkState.DOWN
         self._link_lost_at_s = now
+        self._last_rx_before_loss_s = self._last_rx_s
         self._next_reconnect_s = now
         assert self.log is not None
         if self._rx_partial:
@@ -1498,19 +1502,44 @@ class Session:
             except Exception:  # noqa: BLE001
                 pass
             return
-        gap = self.clock.monotonic() - self._link_lost_at_s if self.clock is clock else None
+        # the gap in the data: from the last frame before the loss to the link being usable again
+        gap = self.clock.monotonic() - self._last_rx_before_loss_s if self.clock is clock else None
         # the device may still be armed or have faulted during the gap: make it safe before anything else
         for msg in (Estop(), Disarm()):
             try:
                 self._inline_command(msg)
             except Exception as exc:  # noqa: BLE001
                 self._event("safe_stop_error", command=msg.NAME, error=str(exc), why="reconnect")
+        self._clear_link_faults()
         self.link_state = LinkState.UP
         self._event("link_restored", gap_s=gap, attempts=self.counters["reconnect_attempts"])
         for cb in self._event_cbs:
             _safe_cb(cb, "link_restored", {"gap_s": gap})
         self._link_lost_at_s = None
         self._notify_status()
+
+    def _clear_link_faults(self) -> None:
+        """After a reconnect: a latched WATCHDOG fault that the link gap itself caused is cleared (logged).
+
+        The device's watchdog did its job during the gap (coils off). Any other latched fault stays for the
+        operator to look at.
+        """
+        hb0 = self.counters["heartbeats"]
+        try:
+            self._inline_wait(lambda: self.counters["heartbeats"] > hb0, 1.0, "a device HEARTBEAT")
+        except DeviceTimeout:
+            return
+        watchdog = 1 << (FaultCode.WATCHDOG - 1)
+        if self.device_faults == watchdog and self.config.clear_link_faults_on_reconnect:
+            try:
+                self._inline_command(ClearFaults())
+            except Exception as exc:  # noqa: BLE001 - stays latched; the operator sees it in the log and status
+                self._event("faults_clear_error", error=str(exc))
+                return
+            self.device_faults = 0
+            self._event(
+                "faults_cleared", faults=["WATCHDOG"], why="the link gap made the device's watchdog trip"
+            )
 
     # ------------------------------------------------------------------------------------------ helpers
     def _event(self, event_name: str, /, **fields: Any) -> None:

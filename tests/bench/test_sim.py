@@ -56,8 +56,11 @@ def test_plan_of_the_four_scenarios_in_process(data_dir: Path, capsys: pytest.Ca
 
 @pytest.fixture
 def sim_pty() -> str:
-    proc = subprocess.Popen([sys.executable, "-m", "emass", "sim", "serve", "--pty", "--seed", "5"],
-                            stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "emass", "sim", "serve", "--pty", "--seed", "5"],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     assert proc.stdout is not None
     path = proc.stdout.readline().strip()
     assert path.startswith("/dev/"), path
@@ -69,11 +72,13 @@ def sim_pty() -> str:
         proc.kill()
 
 
-def test_scenario_and_neutral_over_a_pty(sim_pty: str, data_dir: Path, tmp_path: Path,
-                                         capsys: pytest.CaptureFixture[str]) -> None:
+def test_scenario_and_neutral_over_a_pty(
+    sim_pty: str, data_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     plan = tmp_path / "two.toml"
-    plan.write_text('name = "pty"\n[defaults]\nlaw = "improved"\n[[step]]\nscenario = 2\n[[step]]\n'
-                    'scenario = "neutral"\n')
+    plan.write_text(
+        'name = "pty"\n[defaults]\nlaw = "improved"\n[[step]]\nscenario = 2\n[[step]]\nscenario = "neutral"\n'
+    )
     rc = main(["plan", str(plan), "--port", sim_pty, "--json", "--no-rrd"])
     out = json.loads(capsys.readouterr().out)
     assert rc == 0, out
@@ -87,9 +92,23 @@ def test_scenario_and_neutral_over_a_pty(sim_pty: str, data_dir: Path, tmp_path:
 def test_kill_9_mid_run_then_verify_and_recover(data_dir: Path) -> None:
     """`emass run` killed with SIGKILL in the middle of a run: the log stays readable and repairable."""
     env = {**os.environ, "EMASS_DATA_DIR": str(data_dir)}
-    proc = subprocess.Popen([sys.executable, "-m", "emass", "run", "1", "--law", "stepping", "--no-rrd",
-                             "--port", "sim://?clock=wall&seed=2"], env=env, stderr=subprocess.DEVNULL,
-                            stdout=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "emass",
+            "run",
+            "1",
+            "--law",
+            "stepping",
+            "--no-rrd",
+            "--port",
+            "sim://?clock=wall&seed=2",
+        ],
+        env=env,
+        stderr=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+    )
     deadline = time.monotonic() + 60
     row = None
     while time.monotonic() < deadline and row is None:
@@ -115,3 +134,132 @@ def test_kill_9_mid_run_then_verify_and_recover(data_dir: Path) -> None:
     names = [ev["event"] for _, ev in LogReader(log).events()]
     assert "run_start" in names and "run_stop" not in names  # killed: the stop record never came
     assert len(read_tables(log)["coil_states"]) > 0
+
+
+def test_tilt_interlock_trips_on_the_simulated_tilt(
+    data_dir: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The simulated IMU tilts as the CoG moves (eqs. 1-2): a low host-side limit aborts to coils-off."""
+    rc = main(
+        [
+            "run",
+            "1",
+            "--law",
+            "improved",
+            "--port",
+            "sim://?clock=virtual&seed=1",
+            "--tilt-limit",
+            "0.3",
+            "--json",
+            "--no-rrd",
+        ]
+    )
+    res = json.loads(capsys.readouterr().out)
+    assert rc == 1 and res["status"] == "abort"
+    assert res["reason"].startswith("interlock tilt: ") and "beyond the limit of 0.3 deg" in res["reason"]
+    names = [ev["event"] for _, ev in LogReader(res["log"]).events()]
+    i = names.index("interlock_trip")
+    assert names.index("run_stop") > i and "coils_off" in names[i:]
+
+
+def test_manual_commands_and_monitor(data_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    sim = "sim://?clock=virtual&seed=1"
+    assert main(["step", "1", "2", "--port", sim, "--json", "--no-rrd"]) == 0
+    step = json.loads(capsys.readouterr().out)
+    assert abs(step["angles_deg"][0] - (90 + 2 * 11.25)) < 1.0 and abs(step["angles_deg"][1] - 270) < 0.5
+    assert main(["coil", "9", "--current", "3", "--on-time", "0.3", "--port", sim, "--json", "--no-rrd"]) == 0
+    coil = json.loads(capsys.readouterr().out)
+    assert coil["angles_deg"][0] > 92  # coil 9 (101.25 deg) pulled magnet 1 (polarity +1) from 90 deg
+    assert main(["monitor", "--duration", "1", "--port", sim, "--json", "--no-rrd"]) == 0
+    mon = json.loads(capsys.readouterr().out)
+    assert mon["link"]["streams"]["TILT_SAMPLE"]["received"] >= 90 and mon["link"]["frames_lost"] == 0
+    kinds = [r.kind for r in Catalogue(data_dir, readonly=True).list_runs()]
+    assert kinds == ["monitor", "coil", "step"]
+
+
+def test_firmware_older_than_required_names_both_versions(data_dir: Path) -> None:
+    from emass.bench.errors import VersionMismatch
+    from emass.bench.session import Session, SessionConfig
+
+    cfg = SessionConfig(
+        port="sim://?clock=virtual",
+        data_dir=data_dir,
+        save_rrd=False,
+        min_firmware=(9, 0, 0),
+        install_signal_handlers=False,
+    )
+    with pytest.raises(
+        VersionMismatch,
+        match=r"firmware \d+\.\d+\.\d+ on sim://\?clock=virtual is older than "
+        r"the 9\.0\.0 this emass requires",
+    ):
+        Session(cfg).open()
+
+
+def test_mavlink_traffic_is_logged_with_the_run(data_dir: Path) -> None:
+    from emass.bench.log import RecordKind
+    from emass.bench.session import Session, SessionConfig
+
+    cfg = SessionConfig(
+        port="sim://?clock=virtual", data_dir=data_dir, save_rrd=False, install_signal_handlers=False
+    )
+    with Session(cfg) as s:
+        run_id = s.start_scenario(2, 2, trigger={"source": "mavlink", "motor": 2})
+        s.log_external(1, "rx", b"\xfd\x09mavlink")
+        s.log_event("mavlink_ack", result="ACCEPTED")
+        s.wait_for_run(run_id, 30)
+        log = s.log_path
+    ext = [r for r in LogReader(log) if r.kind == RecordKind.EXT_RX]
+    assert [r.data for r in ext] == [b"\x01\xfd\x09mavlink"]
+    start = next(ev for _, ev in LogReader(log).events("run_start"))
+    assert start["trigger"] == {"source": "mavlink", "motor": 2}
+    tables = read_tables(log, run_id=run_id)
+    assert "mavlink_ack" in set(tables["events"]["event"])
+
+
+def test_link_drop_and_reconnect_with_the_simulated_driver(data_dir: Path) -> None:
+    """`emass sim serve --tcp` with SIM_LINK_DISCONNECT_S: the session notices, aborts the run, reconnects."""
+    from emass.bench.session import Session, SessionConfig
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "emass", "sim", "serve", "--tcp", "0", "--disconnect", "1.5", "--down", "1.5"],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        addr = proc.stdout.readline().strip()
+        cfg = SessionConfig(
+            port=f"socket://{addr}",
+            data_dir=data_dir,
+            save_rrd=False,
+            link_timeout_s=0.5,
+            reconnect_interval_s=0.2,
+            install_signal_handlers=False,
+        )
+        with Session(cfg) as s:
+            r1 = s.wait_for_run(s.start_scenario(1, 1), 20)  # the stepping law: still running at 1.5 s
+            s._wait(lambda: s.link_state.value == "up", 10, "the link to come back")
+            # the session works on the new link: parameters, arming, a fresh run that records streams
+            assert s.set_param("SETTLE_TIME_S", 0.4) == pytest.approx(0.4)
+            s.arm()
+            rx_before = s.link.seq.received
+            mon = s.begin_monitor_run("after the reconnect")
+            s.wait(0.5)
+            r2 = s.end_run("success", "monitor after reconnect")
+            assert s.link.seq.received - rx_before > 20
+            log = s.log_path
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+    assert r1.status == "abort" and r1.reason.startswith("link lost: no valid frame from the device for")
+    assert r2 is not None and r2.run_id == mon and r2.status == "success"  # a new run, not the old resumed
+    events = [ev for _, ev in LogReader(log).events()]
+    names = [ev["event"] for ev in events]
+    assert names.index("link_lost") < names.index("link_restored")
+    restored = events[names.index("link_restored")]
+    assert 1.3 < restored["gap_s"] < 5.0
+    # the device's watchdog latched during the gap; the session made it safe and cleared only that fault
+    cleared = [ev for ev in events if ev["event"] == "faults_cleared"]
+    assert cleared and cleared[0]["faults"] == ["WATCHDOG"]
+    assert names.index("handshake", names.index("link_lost")) < names.index("link_restored")
