@@ -255,14 +255,26 @@ static void clip_external(const em_tables *T, const em_run *R, double *cmd) {
 }
 
 /* Force of the coils on magnet j: eq. 10 summed over the coils within the support. */
-static double coil_force(const em_tables *T, const em_run *R, const em_state *S, em_req req, int j) {
+static double coil_force(const em_tables *T, const em_run *R, const em_state *S, em_req req,
+                         const em_active *A, int j) {
     int n = T->n_coils;
     double s = S->s[j];
+    double p = R->coupling == COUPLING_PAPER ? 1.0 : (double)R->polarity[j];
+    if (A) {
+        /* a law energised only the coils in A (and the ideal source carries exactly those): visit them */
+        const double *cur = R->coupling == COUPLING_PAPER ? req[j] : S->i;
+        double F = 0.0;
+        for (int k = 0; k < A->n; k++) {
+            int32_t c = A->c[k];
+            double i = cur[c];
+            if (i != 0.0) F += i * f_lookup(T, wrap(s - c * T->pitch_m, T->circ_m));
+        }
+        return F * p * R->force_scale;
+    }
     double x = s * T->inv_pitch;
     double w = T->support_m * T->inv_pitch;
     int32_t klo = ifloor(x - w) + 1, khi = ifloor(x + w); /* the coils whose centres are within the support */
     const double *cur = (R->coupling == COUPLING_PAPER && R->law != LAW_EXTERNAL) ? req[j] : S->i;
-    double p = R->coupling == COUPLING_PAPER ? 1.0 : (double)R->polarity[j];
     double F = 0.0;
     int32_t c = mod_coil(klo, n);
     for (int32_t k = klo; k <= khi; k++) {
@@ -371,10 +383,13 @@ static void step(const em_tables *T, const em_run *R, em_state *S, double *rec, 
     double m = R->mass_kg;
     double Fg = m * R->g;
     double inv_m = 1.0 / m;
+    /* with a law on the ideal source, the energised coils are exactly A: fewer than the support's 7? */
+    int few = R->law != LAW_EXTERNAL && R->electrical == 0 && A->n <= 6;
+    double snew[2] = {S->s[0], S->s[1]};
     double inv_denom = 1.0 / (1.0 + dt * R->b * inv_m);
     double out_a[2] = {0, 0}, out_fc[2] = {0, 0}, out_ff[2] = {0, 0}, out_fd[2] = {0, 0}, out_fn[2] = {0, 0};
     for (int j = 0; j < nm; j++) {
-        double Fc = coil_force(T, R, S, req, j);
+        double Fc = coil_force(T, R, S, req, few ? A : 0, j);
         double Fapp = Fc + Fr[j];
         double v = S->v[j];
         double FN = Fg;
@@ -404,10 +419,12 @@ static void step(const em_tables *T, const em_run *R, em_state *S, double *rec, 
             out_fn[j] = FN;
         }
         S->v[j] = vnew;
-        S->s[j] += dt * vnew;
+        snew[j] = S->s[j] + dt * vnew;
+        S->s[j] = snew[j];
     }
     if (nm == 2) {
-        double dfwd = wrap(S->s[1] - S->s[0], T->circ_m);
+        /* from the locals: reloading S->s as a pair right after the scalar stores stalls the CPU */
+        double dfwd = wrap(snew[1] - snew[0], T->circ_m);
         if (dfwd < 0) dfwd += T->circ_m;
         double dback = T->circ_m - dfwd;
         double L = R->magnet_length_m;
