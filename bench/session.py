@@ -516,7 +516,7 @@ class Session:
         if self.link_state != LinkState.UP and not self._thread_alive():
             raise LinkLost(f"the link to {self.config.port} is closed")
         if self.link_state != LinkState.UP:
-            if not self.config.reconnect:
+            if not self.config.reconnect or self._closed:
                 raise LinkLost(f"the link to {self.config.port} is {self.link_state.value}")
             # the link is being re-established: wait for the handshake and safe stop, not interleave with it
             self._wait(
@@ -898,6 +898,13 @@ class Session:
         self._last_fault = None
         self._run = run
         self.interlocks.scenario_running = kind in ("scenario", "neutral", "custom")
+        # streams that must keep flowing while a scenario runs (their silence trips ``stream_gap``)
+        expected = set()
+        if self.params.get("TILT_RATE_HZ", 0) > 0 and dev is not None and "IMU" in dev.capabilities:
+            expected.add("TiltSample")
+        if self.params.get("MAGNET_STATE_RATE_HZ", 0) > 0:
+            expected.add("MagnetState")
+        self.interlocks.expected_streams = expected
         if self._view is not None:
             self._view.submit("run", now_s, {"run_id": run_id, "kind": kind, "scenario": scenario})
         self._notify_status()
@@ -1308,6 +1315,14 @@ class Session:
         self._event("fault", code=code, detail=int(f.detail))
         for cb in self._event_cbs:
             _safe_cb(cb, "fault", {"code": code, "detail": int(f.detail)})
+        if int(f.code) == FaultCode.RESET:
+            # the device restarted: its clock, seq and stream counters start again, its state is lost
+            self.unwrapper.reset()
+            self.clock_est.reset()
+            self.link.reset()
+            self.interlocks.reset_streams()
+            if self._run is not None and self._run.acked:
+                self._finish_run("fail", f"the device reset during the run (cause 0x{int(f.detail):02x})")
         if int(f.code) in LATCHING_FAULTS:
             self._last_fault = f"{code} (detail {int(f.detail)})"
             self.device_faults |= 1 << (int(f.code) - 1)
