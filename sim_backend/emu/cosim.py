@@ -25,7 +25,7 @@ from typing import Any, Protocol
 
 from emass.protocol.errors import ConfigError
 
-from .board import EmulatedBoard, PortChange, UartByte
+from .board import EmulatedBoard, EmulatorError, PortChange, UartByte
 from .pinmap import PinMap
 
 __all__ = ["CoSimConfig", "CoSimulation", "CoilEvent", "PlantLike"]
@@ -188,6 +188,13 @@ class CoSimulation:
         span = max(1, c1 - c0)
         self._fraction = [a / span for a in acc]
 
+    def _de_energise(self) -> None:
+        """The board is gone (emulator failed): no coil current stays on in the physics either."""
+        self._signs = [0] * self.pinmap.coil_count
+        self._fraction = [0.0] * self.pinmap.coil_count
+        if self.plant is not None:
+            self.plant.set_coil_currents([0.0] * self.pinmap.coil_count)
+
     @property
     def coil_signs(self) -> list[int]:
         """Each coil now: 0 off, +1/-1 on (from the pin levels)."""
@@ -221,7 +228,11 @@ class CoSimulation:
             if c0 >= self._next_imu_cycle:
                 self._update_imu()
                 self._next_imu_cycle = c0 + self._imu_period_cycles
-        result = self.board.run_until(c1)
+        try:
+            result = self.board.run_until(c1)
+        except EmulatorError:
+            self._de_energise()
+            raise
         self._account_pins(result.port_changes, c0, result.cycle)
         for b in result.uart_bytes:
             self.uart_out.setdefault(b.uart, bytearray()).append(b.byte)

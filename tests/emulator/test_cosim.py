@@ -144,3 +144,20 @@ def test_lockstep_runs_are_identical(echo_elf: Path, echo_pinmap: Path) -> None:
 def test_bad_step_is_refused() -> None:
     with pytest.raises(ConfigError, match="step_s"):
         CoSimConfig(step_s=0.5)
+
+
+def test_a_failed_emulator_leaves_no_current_in_the_plant(echo_elf: Path, echo_pinmap: Path) -> None:
+    from emass.sim_backend.emu.board import EmulatorError
+
+    plant = ScriptedPlant([])
+    plant.gate_blocked[2] = True  # mirrored: coil 2 on
+    sim = _cosim(echo_elf, echo_pinmap, plant)
+    sim.advance_to(1e-3)
+    assert sim.coil_signs[2] == 1 and plant.currents[-1][1][2] == 10.0
+    sim.board._proc.kill()  # the emulator dies mid-run
+    sim.board._proc.wait()
+    with pytest.raises(EmulatorError, match="exited"):
+        sim.advance_to(2e-3)
+    assert plant.currents[-1][1] == [0.0] * 8
+    assert sim.coils_on == 0
+    sim.board.close()
