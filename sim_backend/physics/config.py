@@ -123,6 +123,17 @@ class Simulation:
 
 
 @dataclass(frozen=True, slots=True)
+class Forces:
+    """Where f(z) and F_r(d) come from: empty = the filament model of forces.py; else a CSV file (e.g.
+    exported from an FEM tool, as the paper did with COMSOL), relative paths from the config file's folder.
+    Coil profile columns: z_m, f_n_per_a (force on a +1 magnet per ampere, z = magnet minus coil centre);
+    repulsion columns: d_m, force_n (centre distance, positive = apart)."""
+
+    coil_profile_csv: str = ""
+    repulsion_csv: str = ""
+
+
+@dataclass(frozen=True, slots=True)
 class MechanismConfig:
     """All parameters of the mechanism model; build with :func:`load_config` or :meth:`replace`."""
 
@@ -134,6 +145,7 @@ class MechanismConfig:
     thermal: Thermal = Thermal()
     sensors: Sensors = Sensors()
     simulation: Simulation = Simulation()
+    forces: Forces = Forces()
 
     @property
     def total_mass_kg(self) -> float:
@@ -159,7 +171,7 @@ class MechanismConfig:
 
 
 _SECTION_TYPES = {"geometry": Geometry, "masses": Masses, "mechanics": Mechanics, "drive": Drive,
-                  "thermal": Thermal, "sensors": Sensors, "simulation": Simulation}
+                  "thermal": Thermal, "sensors": Sensors, "simulation": Simulation, "forces": Forces}
 
 
 def _check_value(name: str, f: dataclasses.Field, value: Any, default: Any) -> Any:
@@ -173,6 +185,10 @@ def _check_value(name: str, f: dataclasses.Field, value: Any, default: Any) -> A
                 raise ConfigError(f"config key {name}: {v!r} is not a finite number")
             out.append(float(v))
         return tuple(out)
+    if isinstance(default, str) and "choices" not in meta:
+        if not isinstance(value, str):
+            raise ConfigError(f"config key {name}: expected a string, got {value!r}")
+        return value
     if "choices" in meta:
         if value not in meta["choices"]:
             raise ConfigError(f"config key {name}: {value!r} is not one of {', '.join(meta['choices'])}")
@@ -261,7 +277,17 @@ def load_config(path: str | Path | None = None) -> MechanismConfig:
         raise ConfigError(f"config file {p} does not exist") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {p} is not valid TOML: {exc}") from exc
-    return from_dict(data, source=str(p))
+    cfg = from_dict(data, source=str(p))
+    # CSV tables named relative to the config file
+    changes = {}
+    for key in ("coil_profile_csv", "repulsion_csv"):
+        name = getattr(cfg.forces, key)
+        if name:
+            path = (p.parent / name).resolve()
+            if not path.is_file():
+                raise ConfigError(f"{p}: config key forces.{key}: file {path} does not exist")
+            changes[f"forces.{key}"] = str(path)
+    return cfg.replace(**changes) if changes else cfg
 
 
 # ---------------------------------------------------------------- geometry helpers

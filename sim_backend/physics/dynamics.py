@@ -18,7 +18,7 @@ from emass.protocol.errors import ConfigError
 
 from . import kernel as K
 from .config import POLARITY, MechanismConfig, wrap_deg
-from .forces import coil_resistance_ohm, coil_self_inductance_h, force_tables
+from .forces import coil_resistance_ohm, coil_self_inductance_h, tables_for_config
 
 LAW_CODES = {"external": K.LAW_EXTERNAL, "eq11": K.LAW_EQ11, "eq12": K.LAW_EQ12, "eq13": K.LAW_EQ13,
              "stepping": K.LAW_STEPPING, "improved": K.LAW_IMPROVED}
@@ -93,7 +93,7 @@ class Model:
     def __init__(self, cfg: MechanismConfig) -> None:
         self.cfg = cfg
         g = cfg.geometry
-        self.tables = force_tables(g)
+        self.tables = tables_for_config(cfg)
         t = self.tables
         self.handle = K.TablesHandle(t.f_n_per_a, t.z0_m, t.dz_m, t.repulsion_n, t.d0_m, t.dd_m, t.support_m,
                                      g.n_coils, g.radius_m)

@@ -28,7 +28,7 @@ import numpy as np
 from emass.protocol.errors import ConfigError
 from scipy.special import ellipe, ellipk
 
-from .config import MU0, Geometry
+from .config import MU0, Geometry, MechanismConfig
 
 FORCE_TABLE_STEP_M = 0.00025
 REPULSION_TABLE_STEP_M = 0.0005
@@ -168,6 +168,67 @@ def _build_tables(key: tuple[float, ...], g: Geometry) -> ForceTables:
     d = np.linspace(g.magnet_length_m, d_max, nd)
     fr = repulsion_force(g, d)
     return ForceTables(float(z[0]), float(z[1] - z[0]), f, float(d[0]), float(d[1] - d[0]), fr, support)
+
+
+def _read_csv(path: str, columns: tuple[str, str]) -> tuple[np.ndarray, np.ndarray]:
+    """Two named columns of a CSV file with a header row, sorted and checked."""
+    import csv
+
+    try:
+        with open(path, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    except OSError as exc:
+        raise ConfigError(f"force table {path}: {exc}") from exc
+    if not rows or any(c not in rows[0] for c in columns):
+        raise ConfigError(f"force table {path}: needs a header with columns {', '.join(columns)}")
+    try:
+        x = np.array([float(r[columns[0]]) for r in rows])
+        y = np.array([float(r[columns[1]]) for r in rows])
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"force table {path}: non-numeric value ({exc})") from exc
+    if len(x) < 4 or not np.all(np.isfinite(x)) or not np.all(np.isfinite(y)):
+        raise ConfigError(f"force table {path}: needs at least 4 finite rows")
+    order = np.argsort(x)
+    x, y = x[order], y[order]
+    if np.any(np.diff(x) <= 0):
+        raise ConfigError(f"force table {path}: repeated {columns[0]} values")
+    return x, y
+
+
+def tables_from_csv(g: Geometry, coil_profile_csv: str = "", repulsion_csv: str = "") -> ForceTables:
+    """Tables with f(z) and/or F_r(d) taken from CSV files (the others from the filament model), resampled
+    onto the uniform grids the integrator needs. A profile given for z >= 0 only is mirrored (f is odd)."""
+    base = force_tables(g)
+    z0, dz, f, support = base.z0_m, base.dz_m, base.f_n_per_a, base.support_m
+    if coil_profile_csv:
+        z, fz = _read_csv(coil_profile_csv, ("z_m", "f_n_per_a"))
+        if z[0] >= 0:
+            z, fz = np.concatenate([-z[::-1], z]), np.concatenate([-fz[::-1], fz])
+            z, idx = np.unique(z, return_index=True)
+            fz = fz[idx]
+        z_max = min(abs(z[0]), abs(z[-1]))
+        n = 2 * int(round(z_max / FORCE_TABLE_STEP_M)) + 1
+        grid = np.linspace(-z_max, z_max, n)
+        f = np.interp(grid, z, fz)
+        above = np.nonzero(np.abs(f) > 1e-3 * np.max(np.abs(f)))[0]
+        support = float(max(abs(grid[above[0]]), abs(grid[above[-1]])))
+        z0, dz = float(grid[0]), float(grid[1] - grid[0])
+    d0, dd, fr = base.d0_m, base.dd_m, base.repulsion_n
+    if repulsion_csv:
+        d, fd = _read_csv(repulsion_csv, ("d_m", "force_n"))
+        nd = int(round((d[-1] - d[0]) / REPULSION_TABLE_STEP_M)) + 1
+        grid = np.linspace(d[0], d[-1], nd)
+        fr = np.interp(grid, d, fd)
+        d0, dd = float(grid[0]), float(grid[1] - grid[0])
+    return ForceTables(z0, dz, f, d0, dd, fr, support)
+
+
+def tables_for_config(cfg: MechanismConfig) -> ForceTables:
+    """The force tables a config asks for: the filament model, or its ``[forces]`` CSV files."""
+    fc = cfg.forces
+    if fc.coil_profile_csv or fc.repulsion_csv:
+        return tables_from_csv(cfg.geometry, fc.coil_profile_csv, fc.repulsion_csv)
+    return force_tables(cfg.geometry)
 
 
 def force_tables(g: Geometry) -> ForceTables:

@@ -21,7 +21,7 @@ from scipy.integrate import solve_ivp
 
 from .config import MechanismConfig
 from .dynamics import SETTLE_WINDOW_S, LawSpec
-from .forces import force_tables
+from .forces import tables_for_config
 
 
 @dataclass
@@ -45,7 +45,7 @@ def simulate_reference(cfg: MechanismConfig, law: LawSpec, duration_s: float, *,
     if law.kind not in ("eq11", "eq12", "eq13"):
         raise ConfigError(f"reference model implements eq11/eq12/eq13, not {law.kind!r}")
     g = cfg.geometry
-    tab = force_tables(g)
+    tab = tables_for_config(cfg)
     r = g.radius_m
     circ = g.circumference_m
     pitch = circ / g.n_coils

@@ -82,3 +82,32 @@ def test_coil_electrical_constants() -> None:
     # long-solenoid estimate times Nagaoka's coefficient (about 0.8 for length/diameter ~ 1.9)
     sol = 4e-7 * np.pi * 46**2 * np.pi * 0.010425**2 / (46 * 0.00085)
     assert 0.7 * sol < ind < 0.95 * sol
+
+
+def test_fem_style_csv_tables(tmp_path) -> None:
+    """f(z) and F_r(d) can come from CSV files (as exported from an FEM tool), named in the config."""
+    from emass.protocol.errors import ConfigError
+    from emass.sim_backend.physics.config import load_config
+    from emass.sim_backend.physics.dynamics import Model
+
+    base = force_tables(G)
+    z = np.linspace(0.0, 0.12, 241)                     # half profile: mirrored by the loader
+    rows = "".join(f"{a},{0.5 * float(base.f(a))}\n" for a in z)
+    (tmp_path / "coil.csv").write_text("z_m,f_n_per_a\n" + rows)
+    d = np.linspace(0.03, 0.66, 500)
+    rows = "".join(f"{a},{2 * float(base.repulsion(a))}\n" for a in d)
+    (tmp_path / "rep.csv").write_text("d_m,force_n\n" + rows)
+    (tmp_path / "mech.toml").write_text('version = 1\n[forces]\ncoil_profile_csv = "coil.csv"\n'
+                                        'repulsion_csv = "rep.csv"\n')
+    model = Model(load_config(tmp_path / "mech.toml"))
+    probe = np.array([-0.03, -0.01, 0.005, 0.02, 0.05])
+    np.testing.assert_allclose(model.tables.f(probe), 0.5 * base.f(probe), rtol=1e-3, atol=1e-6)
+    np.testing.assert_allclose(model.tables.repulsion(np.array([0.04, 0.1])), 2 * base.repulsion(np.array(
+        [0.04, 0.1])), rtol=5e-3)  # linear resampling of a 1.3 mm CSV grid near contact
+    (tmp_path / "bad.toml").write_text('version = 1\n[forces]\ncoil_profile_csv = "nope.csv"\n')
+    with pytest.raises(ConfigError, match=r"forces\.coil_profile_csv"):
+        load_config(tmp_path / "bad.toml")
+    (tmp_path / "cols.csv").write_text("z,f\n0,0\n1,1\n2,2\n3,3\n")
+    (tmp_path / "cols.toml").write_text('version = 1\n[forces]\ncoil_profile_csv = "cols.csv"\n')
+    with pytest.raises(ConfigError, match="z_m, f_n_per_a"):
+        Model(load_config(tmp_path / "cols.toml"))
