@@ -66,11 +66,15 @@ emulator: apt firmware
 	@if [ -f firmware_arduino/emulator/Makefile ]; then $(MAKE) -s -C firmware_arduino/emulator; fi
 
 # ---------------------------------------------------------------- tests
+# Every step runs even if an earlier one failed, so one run shows every failure; the exit status is
+# non-zero if any failed.
 test: deps cpp firmware emulator
-	@echo "== ruff"; $(VENV)/bin/ruff check .
-	@echo "== C++ tests"; cd $(CPP_BUILD) && ctest --output-on-failure -j $(JOBS)
-	@$(MAKE) -s fuzz-short
-	@echo "== pytest"; $(VENV)/bin/pytest -q -m "not slow" -p no:cacheprovider
+	@fail=""; \
+	echo "== C++ tests (ctest)"; (cd $(CPP_BUILD) && ctest --output-on-failure -j $(JOBS)) || fail="$$fail ctest"; \
+	$(MAKE) -s fuzz-short || fail="$$fail fuzz"; \
+	echo "== pytest"; $(VENV)/bin/pytest -q -m "not slow" -p no:cacheprovider || fail="$$fail pytest"; \
+	echo "== ruff"; $(VENV)/bin/ruff check . || fail="$$fail ruff"; \
+	if [ -n "$$fail" ]; then echo "FAILED:$$fail"; exit 1; fi; echo "make test: all passed"
 
 test-slow: deps cpp firmware emulator
 	$(VENV)/bin/pytest -q -m slow -p no:cacheprovider

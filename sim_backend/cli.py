@@ -10,8 +10,11 @@ _SIM_COMMAND_MODULES = ["emass.sim_backend.physics.cli", "emass.sim_backend.serv
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    sim = subparsers.add_parser("sim", help="physics simulation and the simulated coil driver",
-                                description="Physics simulation of the mechanism and the simulated coil driver.")
+    sim = subparsers.add_parser(
+        "sim",
+        help="physics simulation and the simulated coil driver",
+        description="Physics simulation of the mechanism and the simulated coil driver.",
+    )
     sim_sub = sim.add_subparsers(dest="sim_command", metavar="SIM_COMMAND")
     sim.set_defaults(func=lambda args: sim.print_help() or 0)
     for name in _SIM_COMMAND_MODULES:
