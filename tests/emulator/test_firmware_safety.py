@@ -89,7 +89,8 @@ def test_heartbeat_stop_switches_every_coil_off_within_watchdog_plus_one_loop(
 
 def test_random_flood_on_uart0_neither_resets_nor_leaves_a_coil_on(firmware: tuple[Path, Path]) -> None:
     rng = np.random.default_rng(6)
-    with _open(firmware, step_us="1000") as link:
+    # no physics: this is about the firmware's input path, and 10 s of plant would only cost time
+    with _open(firmware, step_us="1000", physics="0") as link:
         host = ProtocolHost(link)
         _armed_with_coil_on(host, coil=9)
         host.heartbeats = False
@@ -137,7 +138,7 @@ def test_two_runs_give_identical_logs(firmware: tuple[Path, Path]) -> None:
 @pytest.mark.slow
 def test_long_flood_on_uart1_too(firmware: tuple[Path, Path]) -> None:
     rng = np.random.default_rng(7)
-    with _open(firmware, step_us="1000", uart="1") as link:
+    with _open(firmware, step_us="1000", uart="1", physics="0") as link:
         host = ProtocolHost(link)
         host.run_for(0.05)
         for _ in range(100):
