@@ -22,6 +22,8 @@ AR := avr-gcc-ar
 OBJCOPY := avr-objcopy
 SIZE := avr-size
 
+# LTO= (empty) builds without link-time optimisation, keeping line numbers for cycle profiles.
+LTO ?= -flto
 MCU := atmega2560
 F_CPU := 16000000L
 # ATmega2560: 256 KiB flash of which the stk500v2 bootloader takes 8 KiB (262144 - 8192 = 253952 usable),
@@ -34,8 +36,8 @@ RAM_BUDGET := $(shell echo $$(( $(RAM_TOTAL) / 2 )))
 GIT_HASH := $(shell git -C .. rev-parse HEAD 2>/dev/null || echo 0000000000000000)
 
 COMMON := -mmcu=$(MCU) -DF_CPU=$(F_CPU) -DARDUINO=10819 -DARDUINO_AVR_MEGA2560 -DARDUINO_ARCH_AVR \
-          -DSERIAL_TX_BUFFER_SIZE=256 -DSERIAL_RX_BUFFER_SIZE=128 \
-          -Os -g -flto -ffunction-sections -fdata-sections -Wall \
+          \
+          -Os -g $(LTO) -ffunction-sections -fdata-sections -Wall \
           -I$(CORE_DIR) -I$(VARIANT_DIR)
 CFLAGS := $(COMMON) -std=gnu11
 # DECIMAL_DIG: gcc-avr 5.4's <float.h> hides it in C++ mode, which Debian's WString.cpp needs.
@@ -43,7 +45,7 @@ CXXFLAGS := $(COMMON) -std=gnu++11 -fno-exceptions -fno-rtti -fno-threadsafe-sta
 ASFLAGS := $(COMMON) -x assembler-with-cpp
 OUR_FLAGS := -Wextra -Werror -Wno-missing-field-initializers -Icore -Iarduino -I$(PROTO_DIR) \
              -DEMASS_BUILD_HASH=\"$(GIT_HASH)\"
-LDFLAGS := -mmcu=$(MCU) -Os -flto -fuse-linker-plugin -Wl,--gc-sections
+LDFLAGS := -mmcu=$(MCU) -Os $(LTO) $(if $(LTO),-fuse-linker-plugin) -Wl,--gc-sections
 
 CORE_SRC := $(wildcard $(CORE_DIR)/*.c $(CORE_DIR)/*.cpp $(CORE_DIR)/*.S)
 CORE_OBJ := $(patsubst $(CORE_DIR)/%,$(BUILD)/core/%.o,$(CORE_SRC))

@@ -6,6 +6,7 @@
 #include <avr/wdt.h>
 
 #include "pins_mega.h"
+#include "uart.h"
 
 #ifndef EMASS_USB_BAUD
 #define EMASS_USB_BAUD 115200
@@ -172,9 +173,12 @@ uint32_t board_now_us(void) {
 
 uint16_t board_ticks(void) { return TCNT5; }
 
-bool board_gate_pop(uint32_t* blocked, uint32_t* time_us, uint32_t now_us) {
+bool board_gate_pop(uint32_t* blocked, uint32_t* time_us) {
   uint8_t i = g_gate_tail;
   if (i == g_gate_head) return false;
+  // the time now, read after the sample was queued: a sample is never younger than it (a time read before
+  // the ISR queued it would make the age wrap to 32.8 ms)
+  uint32_t now_us = board_now_us();
   const volatile GateSample& s = g_gate_ring[i];
   uint16_t tick = static_cast<uint16_t>(s.tick_lo | (s.tick_hi << 8));
   uint32_t v = gate_bits(s.port[0], s.port[1], s.port[2], s.port[3]);
@@ -228,8 +232,8 @@ void board_begin(void) {
   TIMSK2 = _BV(OCIE2A);
   TCCR2B = _BV(CS21);
   SREG = s;
-  Serial.begin(EMASS_USB_BAUD);
-  Serial1.begin(EMASS_BT_BAUD);
+  uart::begin(0, EMASS_USB_BAUD);
+  uart::begin(1, EMASS_BT_BAUD);
   // Hardware watchdog: petted only by the main loop (emass_fw.ino); a loop stuck for 120 ms resets the MCU,
   // and .init3 switches the coils off again before anything else.
   wdt_enable(WDTO_120MS);
@@ -272,16 +276,11 @@ void MegaHal::write_coils(uint32_t energised, uint32_t negative) {
   SREG = s;
 }
 
-// ---------------------------------------------------------------- serial links (never blocking)
+// ---------------------------------------------------------------- serial links (never blocking, uart.cpp)
 
-static HardwareSerial& port_of(uint8_t link) { return link == emass::fw::kLinkBluetooth ? Serial1 : Serial; }
-
-uint16_t MegaHal::tx_free(uint8_t link) {
-  int n = port_of(link).availableForWrite();
-  return n > 0 ? static_cast<uint16_t>(n) : 0;
-}
+uint16_t MegaHal::tx_free(uint8_t link) { return uart::tx_free(link == emass::fw::kLinkBluetooth ? 1 : 0); }
 
 void MegaHal::tx_write(uint8_t link, const uint8_t* data, uint8_t len) {
-  // only called with len <= tx_free(link): HardwareSerial::write then never waits
-  port_of(link).write(data, len);
+  // only called with len <= tx_free(link): never waits
+  uart::write(link == emass::fw::kLinkBluetooth ? 1 : 0, data, len);
 }

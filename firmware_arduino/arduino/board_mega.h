@@ -23,7 +23,7 @@ uint16_t board_ticks(void);
 // Current levels of all gates (bit g = gate g blocked).
 uint32_t board_gate_levels(void);
 // Oldest gate change sampled by the ISR: returns false if none is waiting.
-bool board_gate_pop(uint32_t* blocked, uint32_t* time_us, uint32_t now_us);
+bool board_gate_pop(uint32_t* blocked, uint32_t* time_us);
 // Samples the ISR could not queue (its ring was full): the change is taken again at the next sample.
 uint16_t board_gate_overflows(void);
 

@@ -8,6 +8,7 @@
 #include "board_mega.h"
 #include "fw_device.h"
 #include "twi_imu.h"
+#include "uart.h"
 
 #ifndef EMASS_BUILD_HASH
 #define EMASS_BUILD_HASH "0000000000000000"
@@ -23,7 +24,7 @@ volatile uint16_t emass_loop_ticks_max = 0;
 volatile uint32_t emass_loop_count = 0;
 }
 
-static const uint8_t kMaxBytesPerLoop = 32;  // per link; 115200 baud brings ~3 bytes per 250 us
+static const uint8_t kMaxBytesPerLoop = 8;  // per link; 115200 baud brings ~3 bytes per 250 us
 static const uint8_t kMaxGateSamplesPerLoop = 8;
 
 void setup() {
@@ -40,25 +41,30 @@ void setup() {
   g_imu.begin(now);
 }
 
-static void feed_link(uint8_t link, HardwareSerial& port, uint32_t now) {
-  for (uint8_t n = 0; n < kMaxBytesPerLoop && port.available() > 0; ++n) {
+// Returns true if a frame was completed (and its command executed) in this pass.
+static bool feed_link(uint8_t link, uint32_t now) {
+  for (uint8_t n = 0; n < kMaxBytesPerLoop; ++n) {
+    int16_t b = uart::read(link);
+    if (b < 0) break;
     // at most one frame per link and iteration: a command's work stays inside this iteration's budget
-    if (g_device.on_byte(link, static_cast<uint8_t>(port.read()), now)) break;
+    if (g_device.on_byte(link, static_cast<uint8_t>(b), now)) return true;
   }
+  return false;
 }
 
 void loop() {
   uint16_t t0 = board_ticks();
   wdt_reset();
   uint32_t now = board_now_us();
-  feed_link(emass::fw::kLinkUsb, Serial, now);
-  feed_link(emass::fw::kLinkBluetooth, Serial1, now);
+  bool busy = feed_link(emass::fw::kLinkUsb, now);
+  if (!busy) busy = feed_link(emass::fw::kLinkBluetooth, now);
   uint32_t blocked, t;
-  for (uint8_t n = 0; n < kMaxGateSamplesPerLoop && board_gate_pop(&blocked, &t, now); ++n) {
+  for (uint8_t n = 0; n < kMaxGateSamplesPerLoop && board_gate_pop(&blocked, &t); ++n) {
     g_device.on_gate_sample(blocked, t);
   }
   g_imu.poll(now, g_device);
-  g_device.poll(board_now_us());
+  // a pass that executed a command only does the cheap checks (the watchdog), not another job
+  g_device.poll(board_now_us(), busy);
   uint16_t dt = static_cast<uint16_t>(board_ticks() - t0);
   if (dt > emass_loop_ticks_max) emass_loop_ticks_max = dt;
   ++emass_loop_count;

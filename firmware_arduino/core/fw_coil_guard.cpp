@@ -5,6 +5,7 @@ namespace fw {
 
 void CoilGuard::reset(uint32_t now_us) {
   energised_ = 0;
+  warm_ = 0;
   last_tick_us_ = now_us;
   for (uint8_t i = 0; i < kCoils; ++i) {
     on_since_us_[i] = now_us;
@@ -13,17 +14,14 @@ void CoilGuard::reset(uint32_t now_us) {
   }
 }
 
-uint32_t CoilGuard::capacity_us(const Params& p) {
-  // D * (1 - D) * W with D in Q16
-  uint64_t d = p.duty_limit_q16;
-  return static_cast<uint32_t>((static_cast<uint64_t>(p.duty_window_us) * d * (65536u - d)) >> 32);
-}
+uint32_t CoilGuard::capacity_us(const Params& p) { return p.duty_capacity_us; }
 
 void CoilGuard::set_energised(uint32_t energised, uint32_t now_us, const uint32_t* max_on_us) {
   uint32_t newly = energised & ~energised_;
   uint32_t bit = 1;
-  for (uint8_t i = 0; i < kCoils; ++i, bit <<= 1) {
+  for (uint8_t i = 0; i < kCoils && newly; ++i, bit <<= 1) {  // stops after the last newly energised coil
     if (newly & bit) {
+      newly &= ~bit;
       on_since_us_[i] = now_us;
       max_on_us_[i] = max_on_us ? max_on_us[i] : 0;
     }
@@ -41,16 +39,22 @@ uint8_t CoilGuard::tick(uint32_t now_us, const Params& p, uint8_t* coil) {
   if (dt <= 0) return 0;
   last_tick_us_ = now_us;
   bool limited = p.duty_limit_q16 < 65536u;
-  uint32_t drain = static_cast<uint32_t>((static_cast<uint64_t>(dt) * p.duty_limit_q16) >> 16);
-  uint32_t fill = static_cast<uint32_t>(dt) - drain;
+  // dt <= a few ms in practice; clamp so that dt * D (Q16) fits 32 bits
+  uint32_t dtu = dt > 60000 ? 60000u : static_cast<uint32_t>(dt);
+  uint32_t drain = (dtu * (p.duty_limit_q16 >> 1)) >> 15;
+  uint32_t fill = dtu - drain;
   uint32_t cap = limited ? capacity_us(p) : 0;
   uint8_t fault = 0;
+  uint32_t todo = energised_ | warm_;  // only these have anything to account: typically a handful
   uint32_t bit = 1;
-  for (uint8_t i = 0; i < kCoils; ++i, bit <<= 1) {
+  for (uint8_t i = 0; i < kCoils && todo; ++i, bit <<= 1) {
+    if (!(todo & bit)) continue;
+    todo &= ~bit;
     if (energised_ & bit) {
+      warm_ |= bit;
       heat_us_[i] += fill;
       uint32_t max_on = max_on_us_[i] ? max_on_us_[i] : p.coil_max_on_us;
-      if (!fault && static_cast<uint32_t>(dt_us(now_us, on_since_us_[i])) >= max_on) {
+      if (!fault && static_cast<uint32_t>(dt_us(now_us, on_since_us_[i])) >= max_on) {  // NOLINT
         fault = kFaultCoilOnTime;
         *coil = i;
       } else if (!fault && limited && heat_us_[i] > cap) {
@@ -59,6 +63,7 @@ uint8_t CoilGuard::tick(uint32_t now_us, const Params& p, uint8_t* coil) {
       }
     } else {
       heat_us_[i] = heat_us_[i] > drain ? heat_us_[i] - drain : 0;
+      if (!heat_us_[i]) warm_ &= ~bit;
     }
   }
   return fault;

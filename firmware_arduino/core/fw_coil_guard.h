@@ -41,6 +41,7 @@ class CoilGuard {
   uint32_t on_since_us_[kCoils];
   uint32_t max_on_us_[kCoils];
   uint32_t heat_us_[kCoils];
+  uint32_t warm_;  // coils with heat left in their bucket
 };
 
 }  // namespace fw

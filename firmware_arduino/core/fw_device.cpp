@@ -31,6 +31,14 @@ uint8_t hex_value(char c) {
 
 int8_t sign_of(int32_t v) { return v < 0 ? -1 : 1; }
 
+// mdeg/s -> decidegrees/s (MAGNET_STATE), |v| <= 600,000 mdeg/s by the estimator's clamp
+int16_t ddeg_s(int32_t v_mdeg_s) {
+  uint32_t a = static_cast<uint32_t>(v_mdeg_s < 0 ? -v_mdeg_s : v_mdeg_s);
+  if (a > 3000000u) a = 3000000u;
+  int32_t d = static_cast<int32_t>(div100_round(a));
+  return static_cast<int16_t>(v_mdeg_s < 0 ? -d : d);
+}
+
 }  // namespace
 
 void parse_build_hash(const char* hex, uint8_t out[8]) {
@@ -75,6 +83,7 @@ void Device::reset_state(const DeviceConfig& config, uint32_t now) {
   board_ = config.board;
   memcpy(build_hash_, config.build_hash, 8);
   link_ = kLinkUsb;
+  for (uint8_t l = 0; l < kLinks; ++l) tx_capacity_[l] = hal_.tx_free(l);
   last_rx_us_ = now;
   memset(replies_, 0, sizeof replies_);  // type 0 never matches a command
   reply_next_ = 0;
@@ -95,6 +104,7 @@ void Device::reset_state(const DeviceConfig& config, uint32_t now) {
   in_tol_since_us_ = now;
   status_dirty_ = false;
   last_tick_us_ = now;
+  control_phase_ = 0;
   last_hb_us_ = last_status_us_ = last_coil_us_ = last_magnet_us_ = last_tilt_us_ = now;
   gate_counter_ = tilt_counter_ = coil_counter_ = magnet_counter_ = 0;
   tilt_new_ = false;
@@ -154,7 +164,7 @@ void Device::handle_frame(uint8_t link, const FrameDecoder& rx, uint32_t now) {
   replies_[reply_next_].seq = seq;
   replies_[reply_next_].type = type;
   replies_[reply_next_].error = err;
-  reply_next_ = static_cast<uint8_t>((reply_next_ + 1) % 8);
+  reply_next_ = static_cast<uint8_t>((reply_next_ + 1) & 7);
   if (err) post_ = kPostNone;
   send_reply(seq, type, err);
   if (err) note_nack(now);
@@ -250,7 +260,7 @@ uint8_t Device::cmd_set_param(const uint8_t* p, uint8_t len) {
   uint8_t err = params_.set(m.param, m.value);
   if (err) return err;
   post_ = kPostParam;
-  post_params_ = 1ul << m.param;
+  post_params_ = bit32(m.param);
   return 0;
 }
 
@@ -259,10 +269,10 @@ uint8_t Device::cmd_get_param(const uint8_t* p, uint8_t len) {
   if (!m.decode(p, len)) return kErrBadLength;
   if (m.param == kParamAll) {
     post_params_ = 0;
-    for (uint8_t id = 1; id <= kParamCount; ++id) post_params_ |= 1ul << id;
+    for (uint8_t id = 1; id <= kParamCount; ++id) post_params_ |= bit32(id);
   } else {
     if (!Params::known(m.param)) return kErrBadParam;
-    post_params_ = 1ul << m.param;
+    post_params_ = bit32(m.param);
   }
   post_ = kPostParam;
   return 0;
@@ -349,6 +359,7 @@ uint8_t Device::cmd_run_scenario(const uint8_t* p, uint8_t len, uint32_t now) {
       }
       pl.n_steps = pl.n;
       pl.coils[pl.n++] = static_cast<uint8_t>((last + kCoils + pl.dir) % kCoils);
+      finish_plan(pl);
     }
   }
   return 0;
@@ -418,6 +429,7 @@ void Device::plan_magnet(uint8_t mg, int32_t target_e4, const uint8_t* coils, ui
     for (uint8_t j = 0; j < n && j < kMaxSequence; ++j) pl.coils[j] = coils[j];
     pl.n = n < kMaxSequence ? n : kMaxSequence;
     pl.n_steps = pl.n;
+    finish_plan(pl);
   }
   pl.step_index = 0;
   pl.step_started_us = now;
@@ -431,6 +443,12 @@ uint8_t Device::start_scenario(uint8_t scenario, uint8_t law, const int32_t targ
   all_coils_off(now);  // manual coils never carry over into a scenario
   plan_magnet(0, target_e4[0], coils1, n1, active[0], now);
   plan_magnet(1, target_e4[1], coils2, n2, active[1], now);
+  for (uint8_t i = 0; i < kMagnets; ++i) {
+    // 100 * 2^16 / (total / 64): progress_pct() multiplies (done / 64) by it; 0 = no travel
+    int32_t total = path_of(plan_[i], plan_[i].target_e4) >> 6;
+    pct_total64_[i] = total;
+    pct_recip_[i] = total > 0 ? static_cast<uint32_t>(6553600u / static_cast<uint32_t>(total)) : 0;
+  }
   running_ = true;
   sc_id_ = scenario;
   sc_law_ = law;
@@ -445,6 +463,31 @@ uint8_t Device::start_scenario(uint8_t scenario, uint8_t law, const int32_t targ
   return 0;
 }
 
+void Device::run_law(uint8_t i, uint32_t now) {
+  MagnetPlan& pl = plan_[i];
+  want_[i] = 0;
+  if (!pl.active) return;
+  int32_t phi = est_.magnet(i).angle_e4;
+  switch (sc_law_) {
+    case kLawEq11:
+      want_[i] = law_eq11(pl, phi);
+      break;
+    case kLawEq12:
+      want_[i] = law_eq12(pl, phi, params_.dead_band_e4);
+      break;
+    case kLawStepping:
+      want_[i] = law_stepping(pl, now, params_.step_dwell_us);
+      break;
+    case kLawImproved:
+      want_[i] = law_improved(pl, phi, est_.magnet(i).velocity_mdeg_s, kImprovedDefault);
+      break;
+    default:
+      want_[i] = law_eq13(pl, phi, params_.dead_band_e4);
+      break;
+  }
+  pl.law_done_tick = true;
+}
+
 void Device::end_scenario(uint8_t state, uint8_t result, uint32_t now) {
   running_ = false;
   sc_state_ = state;
@@ -455,29 +498,39 @@ void Device::end_scenario(uint8_t state, uint8_t result, uint32_t now) {
 }
 
 uint8_t Device::progress_pct() const {
+  if (sc_state_ == kScenarioSettled) return 100;
   int32_t sum = 0;
   uint8_t k = 0;
   for (uint8_t i = 0; i < kMagnets; ++i) {
     const MagnetPlan& pl = plan_[i];
     if (!pl.active) continue;
-    int32_t total = path_of(pl, pl.target_e4);
-    int32_t done = path_of(pl, est_.magnet(i).angle_e4);
-    int32_t pct = total <= 0 ? 100 : clamp32(static_cast<int32_t>((static_cast<int64_t>(done) * 100) / total), 0, 100);
-    sum += pct;
+    // done / total in percent with the reciprocal taken at the start (no division at the status rate)
+    // done / 64 is clamped to twice the total / 64, so the product stays below 2 * 100 * 2^16
+    int32_t done64 = clamp32(path_of(pl, est_.magnet(i).angle_e4) >> 6, 0, 2 * pct_total64_[i]);
+    int32_t pct = pct_recip_[i] ? static_cast<int32_t>((static_cast<uint32_t>(done64) * pct_recip_[i]) >> 16)
+                                : 100;
+    sum += pct > 100 ? 100 : pct;
     ++k;
   }
-  if (sc_state_ == kScenarioSettled) return 100;
-  return static_cast<uint8_t>(k ? sum / k : 0);
+  return static_cast<uint8_t>(k == 2 ? sum >> 1 : sum);
 }
 
 void Device::control_tick(uint32_t now) {
-  est_.predict(now);
-  uint32_t want[kMagnets] = {0, 0};
+  uint32_t* want = want_;
   bool settled = true;
   for (uint8_t i = 0; i < kMagnets; ++i) {
     MagnetPlan& pl = plan_[i];
-    if (!pl.active) continue;
+    if (!pl.active) {
+      want[i] = 0;
+      continue;
+    }
     int32_t phi = est_.magnet(i).angle_e4;
+    if (abs32(diff(phi, pl.target_e4)) > params_.settle_tol_e4) settled = false;
+    if (pl.law_done_tick) {  // this magnet's law already ran in the previous pass (run_law)
+      pl.law_done_tick = false;
+      if (sc_law_ == kLawStepping && !pl.done) settled = false;
+      continue;
+    }
     switch (sc_law_) {
       case kLawEq11:
         want[i] = law_eq11(pl, phi);
@@ -496,7 +549,6 @@ void Device::control_tick(uint32_t now) {
         want[i] = law_eq13(pl, phi, params_.dead_band_e4);
         break;
     }
-    if (abs32(diff(phi, pl.target_e4)) > params_.settle_tol_e4) settled = false;
   }
   if (settled) {
     if (!in_tol_) {
@@ -513,7 +565,8 @@ void Device::control_tick(uint32_t now) {
         }
         uint32_t neg = (caps_ & kCapBidirectional) ? hold & hold_mask(true, slot_of(plan_[1].target_e4)) : 0;
         hold = limit_coils(hold);
-        for (uint8_t i = 0; i < kCoils; ++i) current_ma_[i] = (hold & coil_bit(i)) ? params_.hold_ma : 0;
+        uint32_t bit = 1;
+        for (uint8_t i = 0; i < kCoils; ++i, bit <<= 1) current_ma_[i] = (hold & bit) ? params_.hold_ma : 0;
         set_outputs(hold, plan_[1].active ? neg : 0, now);
       }
       return;
@@ -530,11 +583,10 @@ void Device::control_tick(uint32_t now) {
   // ask for keeps magnet 1's sign (their requests cannot both be met).
   uint32_t neg = (caps_ & kCapBidirectional) ? want[1] & ~want[0] : 0;
   uint32_t mask = limit_coils(want[0] | want[1]);
-  for (uint8_t i = 0; i < kCoils; ++i) {
-    int16_t v = (mask & coil_bit(i)) ? params_.i_max_ma : 0;
-    if (current_ma_[i] != v) coils_dirty_ = true;
-    current_ma_[i] = v;
-  }
+  if (mask == energised_ && (neg & mask) == negative_) return;  // nothing changes (the common case)
+  uint32_t bit = 1;
+  for (uint8_t i = 0; i < kCoils; ++i, bit <<= 1) current_ma_[i] = (mask & bit) ? params_.i_max_ma : 0;
+  coils_dirty_ = true;
   set_outputs(mask, neg & mask, now);
 }
 
@@ -545,8 +597,9 @@ uint32_t Device::limit_coils(uint32_t mask) const {
   while (popcount32(mask) > params_.max_coils_on) {
     int8_t worst = -1;
     int32_t worst_dist = -1;
-    for (uint8_t i = 0; i < kCoils; ++i) {
-      if (!(mask & coil_bit(i))) continue;
+    uint32_t bit = 1;
+    for (uint8_t i = 0; i < kCoils; ++i, bit <<= 1) {
+      if (!(mask & bit)) continue;
       int32_t d0 = abs32(diff(coil_angle(i), est_.magnet(0).angle_e4));
       int32_t d1 = abs32(diff(coil_angle(i), est_.magnet(1).angle_e4));
       int32_t d = d0 < d1 ? d0 : d1;
@@ -568,16 +621,20 @@ void Device::set_outputs(uint32_t mask, uint32_t negative, uint32_t now) {
     return;
   }
   negative &= mask;
-  if (mask != energised_ || negative != negative_) {
-    hal_.write_coils(mask, negative);
-    est_.set_drive(mask, (caps_ & kCapBidirectional) ? 0x03 : 0x01);
-    guard_.set_energised(mask, now, max_on_us_);
-    energised_ = mask;
-    negative_ = negative;
-    coils_dirty_ = true;
-  }
-  for (uint8_t i = 0; i < kCoils; ++i) {
-    if (!(mask & coil_bit(i))) current_ma_[i] = 0;
+  if (mask == energised_ && negative == negative_) return;
+  hal_.write_coils(mask, negative);
+  est_.set_drive(mask, (caps_ & kCapBidirectional) ? 0x03 : 0x01);
+  guard_.set_energised(mask, now, max_on_us_);
+  uint32_t off = energised_ & ~mask;  // their set-points go to 0
+  energised_ = mask;
+  negative_ = negative;
+  coils_dirty_ = true;
+  uint32_t bit = 1;
+  for (uint8_t i = 0; i < kCoils && off; ++i, bit <<= 1) {
+    if (off & bit) {
+      off &= ~bit;
+      current_ma_[i] = 0;
+    }
   }
 }
 
@@ -614,21 +671,32 @@ void Device::safety_tick(uint32_t now) {
 
 // ---------------------------------------------------------------- the loop
 
-void Device::poll(uint32_t now) {
+void Device::poll(uint32_t now, bool light) {
   // Cheap checks on every call.
   if ((state_ == kDeviceArmed || state_ == kDeviceRunning) &&
       dt_us(now, last_rx_us_) > static_cast<int32_t>(params_.watchdog_us)) {
     raise_fault(kFaultWatchdog, 0, now);
     return;
   }
-  // 1. the 1 ms tick: safety limits, estimator, control law
+  if (light) return;
+  // 1. the 1 ms tick: safety limits in one poll, estimator and control law in the next
   if (dt_us(now, last_tick_us_) >= static_cast<int32_t>(kTickUs)) {
     last_tick_us_ = now;
     safety_tick(now);
-    if (running_) {
+    control_phase_ = 1;
+    return;
+  }
+  // the control tick in four passes, each well inside the loop's budget: predict magnet 1, predict magnet
+  // 2, magnet 1's law, magnet 2's law with the settle check and the outputs
+  if (control_phase_) {
+    uint8_t phase = control_phase_;
+    control_phase_ = static_cast<uint8_t>(phase == 4 ? 0 : phase + 1);
+    if (phase < 3) {
+      est_.predict_one(static_cast<uint8_t>(phase - 1), now);
+    } else if (running_ && phase == 3) {
+      run_law(0, now);
+    } else if (running_) {
       control_tick(now);
-    } else {
-      est_.predict(now);
     }
     return;
   }
@@ -647,7 +715,18 @@ void Device::poll(uint32_t now) {
     }
     return;
   }
-  // 3. the data a command produced, after its ACK
+  // 3. one step of the tilt computation (the tilt interlock does not wait for the transmitter)
+  if (tilt_.work()) {
+    tilt_new_ = true;
+    int32_t r = tilt_.roll_cdeg(), pt = tilt_.pitch_cdeg();
+    if ((state_ == kDeviceArmed || state_ == kDeviceRunning) &&
+        (abs32(r) > params_.tilt_limit_cdeg || abs32(pt) > params_.tilt_limit_cdeg)) {
+      raise_fault(kFaultTiltLimit, 0, now);
+    }
+    return;
+  }
+  // 4. the data a command produced, after its ACK (when the transmit buffer is nearly empty)
+  if ((post_ != kPostNone || post_params_) && !quiet()) return;
   if (post_ == kPostHelloReply) {
     if (send_hello_reply(now)) post_ = kPostNone;
     return;
@@ -658,26 +737,22 @@ void Device::poll(uint32_t now) {
   }
   if (post_ == kPostParam || post_params_) {
     for (uint8_t id = 1; id <= kParamCount; ++id) {
-      if (post_params_ & (1ul << id)) {
-        if (send_param(id)) post_params_ &= ~(1ul << id);  // else: retry when the transmit buffer drained
+      if (post_params_ & bit32(id)) {
+        if (send_param(id)) post_params_ &= ~bit32(id);  // else: retry when the transmit buffer drained
         break;
       }
     }
     if (!post_params_) post_ = kPostNone;
     return;
   }
-  // 4. one step of the tilt computation
-  if (tilt_.work()) {
-    tilt_new_ = true;
-    int32_t r = tilt_.roll_cdeg(), pt = tilt_.pitch_cdeg();
-    if ((state_ == kDeviceArmed || state_ == kDeviceRunning) &&
-        (abs32(r) > params_.tilt_limit_cdeg || abs32(pt) > params_.tilt_limit_cdeg)) {
-      raise_fault(kFaultTiltLimit, 0, now);
-    }
-    return;
-  }
   // 5. one periodic stream frame
   stream_job(now);
+}
+
+bool Device::quiet() {
+  uint16_t cap = tx_capacity_[link_];
+  uint16_t free_now = hal_.tx_free(link_);
+  return free_now >= cap || cap - free_now <= kQuietBytes;
 }
 
 bool Device::stream_job(uint32_t now) {
@@ -691,9 +766,10 @@ bool Device::stream_job(uint32_t now) {
     last_coil_us_ = now;
     return send_coil_state(now);
   }
-  // the periodic streams take turns so that none starves the others
-  for (uint8_t k = 0; k < 5; ++k) {
-    uint8_t s = static_cast<uint8_t>((stream_rr_ + k) % 5);
+  // the periodic streams take turns so that none starves the others; they wait for a quiet transmitter
+  if (!quiet()) return false;
+  uint8_t s = stream_rr_;
+  for (uint8_t k = 0; k < 5; ++k, s = static_cast<uint8_t>(s == 4 ? 0 : s + 1)) {
     bool due = false;
     switch (s) {
       case 0:
@@ -742,7 +818,7 @@ bool Device::stream_job(uint32_t now) {
         break;
     }
     if (due) {
-      stream_rr_ = static_cast<uint8_t>((s + 1) % 5);
+      stream_rr_ = static_cast<uint8_t>(s == 4 ? 0 : s + 1);
       return true;
     }
   }
@@ -797,9 +873,12 @@ bool Device::send_coil_state(uint32_t now) {
   c.device_time_us = now;
   c.energised = energised_;
   uint8_t k = 0;
-  for (uint8_t i = 0; i < kCoils; ++i) {
-    if (energised_ & coil_bit(i)) {
-      c.current_ma[k++] = (negative_ & coil_bit(i)) ? static_cast<int16_t>(-current_ma_[i]) : current_ma_[i];
+  uint32_t left = energised_;
+  uint32_t bit = 1;
+  for (uint8_t i = 0; i < kCoils && left; ++i, bit <<= 1) {
+    if (left & bit) {
+      left &= ~bit;
+      c.current_ma[k++] = (negative_ & bit) ? static_cast<int16_t>(-current_ma_[i]) : current_ma_[i];
     }
   }
   return send_msg(c);
@@ -810,9 +889,9 @@ bool Device::send_magnet_state(uint32_t now) {
   m.counter = magnet_counter_++;
   m.device_time_us = now;
   m.angle1_cdeg = to_cdeg(est_.magnet(0).angle_e4);
-  m.velocity1_ddeg_s = static_cast<int16_t>(clamp32(est_.magnet(0).velocity_mdeg_s / 100, -32768, 32767));
+  m.velocity1_ddeg_s = ddeg_s(est_.magnet(0).velocity_mdeg_s);
   m.angle2_cdeg = to_cdeg(est_.magnet(1).angle_e4);
-  m.velocity2_ddeg_s = static_cast<int16_t>(clamp32(est_.magnet(1).velocity_mdeg_s / 100, -32768, 32767));
+  m.velocity2_ddeg_s = ddeg_s(est_.magnet(1).velocity_mdeg_s);
   m.flags = est_.flags();
   return send_msg(m);
 }

@@ -49,6 +49,9 @@ class Device {
  public:
   static const uint32_t kTickUs = 1000;        // control and safety tick
   static const uint32_t kHeartbeatUs = 200000; // device HEARTBEAT at 5 Hz (SPEC section 4)
+  // Periodic and bulk frames are queued only while at most this many bytes wait in the transmit buffer, so
+  // that an urgent frame (ACK/NACK, FAULT, GATE_EVENT) never queues behind more than ~2 ms at 115200 baud.
+  static const uint16_t kQuietBytes = 24;
 
   explicit Device(Hal& hal);
 
@@ -68,8 +71,9 @@ class Device {
   // The IMU stopped answering: FAULT IMU (informational), capability cleared.
   void on_imu_failed(uint32_t now_us);
 
-  // Runs at most one job; call as often as possible.
-  void poll(uint32_t now_us);
+  // Runs at most one job; call as often as possible. With light = true only the cheap checks (the heartbeat
+  // watchdog) run: the main loop passes it when this pass already executed a command.
+  void poll(uint32_t now_us, bool light = false);
 
   // ---- state, for the Arduino layer and the tests
   uint8_t state() const { return state_; }
@@ -113,6 +117,7 @@ class Device {
                          uint8_t n1, const uint8_t* coils2, uint8_t n2, const bool active[2], uint32_t now);
   void plan_magnet(uint8_t m, int32_t target_e4, const uint8_t* coils, uint8_t n, bool active, uint32_t now);
   void control_tick(uint32_t now);
+  void run_law(uint8_t magnet, uint32_t now);
   void end_scenario(uint8_t state, uint8_t result, uint32_t now);
   uint8_t progress_pct() const;
 
@@ -139,6 +144,7 @@ class Device {
   bool send_hello_reply(uint32_t now);
   bool send_param(uint8_t id);
   bool stream_job(uint32_t now);
+  bool quiet();  // the transmit buffer holds at most kQuietBytes
 
   Hal& hal_;
   Params params_;
@@ -154,6 +160,7 @@ class Device {
   uint8_t board_;
   uint8_t build_hash_[8];
   uint8_t link_;  // link of the last valid host frame: replies and streams go there
+  uint16_t tx_capacity_[kLinks];  // tx_free() of each link when empty (read at begin)
   uint32_t last_rx_us_;
 
   Reply replies_[8];
@@ -177,6 +184,9 @@ class Device {
   bool running_;
   uint8_t sc_id_, sc_law_, sc_state_, sc_result_;
   MagnetPlan plan_[kMagnets];
+  uint32_t want_[kMagnets];  // coils each magnet's law asks for in the current control tick
+  uint32_t pct_recip_[kMagnets];  // progress_pct(): 100 * 2^16 / (total travel / 64), from the start
+  int32_t pct_total64_[kMagnets];
   uint32_t sc_start_us_;
   uint32_t sc_end_us_;
   bool in_tol_;
@@ -185,6 +195,7 @@ class Device {
 
   // timers and stream counters
   uint32_t last_tick_us_;
+  uint8_t control_phase_;  // 1, 2: predict magnet 1, 2; 3: laws and outputs; 0: done
   uint32_t last_hb_us_, last_status_us_, last_coil_us_, last_magnet_us_, last_tilt_us_;
   uint16_t gate_counter_, tilt_counter_, coil_counter_, magnet_counter_;
   bool tilt_new_;

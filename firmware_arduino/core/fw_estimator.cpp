@@ -9,14 +9,15 @@ namespace {
 // position relaxation dt / 200 ms. A 1 ms step is short against both time constants, so the Euler form of
 // the exponentials in estimator.py differs from them by under 0.4%.
 const uint32_t kStepUs = 1000;
-const int32_t kTravelQ16 = 655;  // 65536 * 1000 / 100000
-const int32_t kDecayQ16 = 437;   // 65536 * 1000 / 150000
-const int32_t kRelaxQ16 = 328;   // 65536 * 1000 / 200000
+const uint8_t kMaxStepsPerCall = 3;
+const int16_t kTravelQ16 = 655;  // 65536 * 1000 / 100000
+const int16_t kDecayQ16 = 437;   // 65536 * 1000 / 150000
+const int16_t kRelaxQ16 = 328;   // 65536 * 1000 / 200000
 
 const int32_t kBodyE4 = 2 * kHalfBody;
 const uint32_t kBodyMdeg = 8594;  // kBodyE4 / 10
 
-int32_t mul_q16(int32_t v, int32_t q16) {
+int32_t mul_q16(int32_t v, int16_t q16) {
   // |v| <= 6e5 and q16 < 1000 for the 1 ms constants: the product fits in 32 bits
   int32_t p = v * q16;
   return p >= 0 ? (p + 32768) >> 16 : -((-p + 32768) >> 16);
@@ -31,11 +32,12 @@ int32_t towards_zero(int32_t v, int32_t step) {
 
 int32_t clamp_speed(int32_t v) { return clamp32(v, -Estimator::kMaxSpeedMdegS, Estimator::kMaxSpeedMdegS); }
 
-// distance / time in mdeg/s for a distance in mdeg and a time in us, without overflowing 32 bits
+// distance / time in mdeg/s for a distance in mdeg and a time in us. In float: one soft-float division
+// (~500 cycles) at an edge, where a 64-bit integer division would cost several thousand.
 int32_t speed_of(uint32_t distance_mdeg, uint32_t time_us) {
   if (time_us < 20) time_us = 20;
-  uint64_t s = static_cast<uint64_t>(distance_mdeg) * 1000000u / time_us;
-  return s > static_cast<uint64_t>(Estimator::kMaxSpeedMdegS) ? Estimator::kMaxSpeedMdegS : static_cast<int32_t>(s);
+  float s = static_cast<float>(distance_mdeg) * 1e6f / static_cast<float>(time_us);
+  return s > static_cast<float>(Estimator::kMaxSpeedMdegS) ? Estimator::kMaxSpeedMdegS : static_cast<int32_t>(s);
 }
 
 }  // namespace
@@ -69,8 +71,8 @@ void Estimator::reset(int32_t angle1_e4, int32_t angle2_e4, uint32_t now_us) {
 uint8_t Estimator::flags() const {
   uint8_t f = 0;
   for (uint8_t i = 0; i < kMagnets; ++i) {
-    if (m_[i].valid && !m_[i].lost) f |= static_cast<uint8_t>(1u << i);
-    if (m_[i].lost) f |= static_cast<uint8_t>(1u << (2 + i));
+    if (m_[i].valid && !m_[i].lost) f |= static_cast<uint8_t>(i ? emass::kMagnet2Valid : emass::kMagnet1Valid);
+    if (m_[i].lost) f |= static_cast<uint8_t>(i ? emass::kMagnet2Lost : emass::kMagnet1Lost);
   }
   return f;
 }
@@ -81,26 +83,18 @@ int8_t Estimator::drive_sign(uint8_t i) const {
   const MagnetEstimate& m = m_[i];
   if (m.in_gate < 0 || !drive_coils_) return 0;
   uint8_t g = static_cast<uint8_t>(m.in_gate);
-  bool below = (drive_coils_ >> g) & 1u;                   // coil g, at lower angle
-  bool above = (drive_coils_ >> ((g + 1) % kCoils)) & 1u;  // coil g+1
+  bool below = test32(drive_coils_, g);                                  // coil g, at lower angle
+  bool above = test32(drive_coils_, static_cast<uint8_t>((g + 1) % kCoils));  // coil g+1
   int8_t f = static_cast<int8_t>((above ? 1 : 0) - (below ? 1 : 0));  // towards increasing angle if attracted
-  if (!((attracted_ >> i) & 1u)) f = static_cast<int8_t>(-f);
-  return static_cast<int8_t>(f * m.entry_dir);
+  if (!(attracted_ & (i ? 2 : 1))) f = static_cast<int8_t>(-f);
+  return m.entry_dir < 0 ? static_cast<int8_t>(-f) : f;
 }
 
 void Estimator::step(MagnetEstimate& m, uint32_t dt) {
-  int32_t travel, decay, relax_q16;
-  if (dt == kStepUs) {
-    travel = mul_q16(m.velocity_mdeg_s, kTravelQ16);
-    decay = mul_q16(m.velocity_mdeg_s, kDecayQ16);
-    relax_q16 = kRelaxQ16;
-  } else {
-    // partial step (up to an edge's time): the general form, one division each
-    travel = static_cast<int32_t>(static_cast<int64_t>(m.velocity_mdeg_s) * static_cast<int32_t>(dt) / 100000);
-    decay = static_cast<int32_t>(static_cast<int64_t>(m.velocity_mdeg_s) * static_cast<int32_t>(dt) /
-                                 static_cast<int32_t>(kVelocityDecayUs));
-    relax_q16 = static_cast<int32_t>((static_cast<uint32_t>(dt) << 16) / kRestRelaxUs);
-  }
+  (void)dt;  // always kStepUs: predict() advances in whole steps
+  int32_t travel = mul_q16(m.velocity_mdeg_s, kTravelQ16);
+  int32_t decay = mul_q16(m.velocity_mdeg_s, kDecayQ16);
+  int16_t relax_q16 = kRelaxQ16;
   m.velocity_mdeg_s = towards_zero(m.velocity_mdeg_s, decay);
   int32_t angle = m.angle_e4 + travel;
   if (m.in_gate >= 0) {
@@ -116,24 +110,32 @@ void Estimator::step(MagnetEstimate& m, uint32_t dt) {
   }
 }
 
-void Estimator::predict(uint32_t now_us) {
-  for (uint8_t i = 0; i < kMagnets; ++i) {
-    MagnetEstimate& m = m_[i];
+void Estimator::predict_one(uint8_t i, uint32_t now_us) {
+  // Whole 1 ms steps only (the remainder waits for the next call): the per-step constants then need no
+  // division. An edge sets its magnet's position exactly, so nothing is lost at edges.
+  {
+    MagnetEstimate& m = m_[i & 1];
     int32_t dt = dt_us(now_us, m.last_update_us);
-    if (dt <= 0) continue;
-    m.last_update_us = now_us;
-    if (m.lost || !m.valid) continue;
-    if (m.in_gate >= 0) m.drive_us += drive_sign(i) * dt;
+    if (dt < static_cast<int32_t>(kStepUs)) return;
+    if (m.lost || !m.valid) {
+      m.last_update_us = now_us;
+      return;
+    }
     // After a long gap (a stalled loop, a reset estimate) the speed has long decayed: do not replay it.
     if (dt > 20 * static_cast<int32_t>(kStepUs)) {
+      if (m.in_gate >= 0) m.drive_us += drive_sign(i) * dt;
       m.velocity_mdeg_s = 0;
+      m.last_update_us = now_us - kStepUs;
       dt = static_cast<int32_t>(kStepUs);
     }
-    while (dt >= static_cast<int32_t>(kStepUs)) {
+    // at most kMaxStepsPerCall steps: a late call catches up over the next ones instead of stretching one
+    // main-loop pass (each step costs a few hundred AVR cycles)
+    for (uint8_t n = 0; n < kMaxStepsPerCall && dt >= static_cast<int32_t>(kStepUs); ++n) {
+      if (m.in_gate >= 0) m.drive_us += drive_sign(i) * static_cast<int32_t>(kStepUs);
       step(m, kStepUs);
+      m.last_update_us += kStepUs;
       dt -= static_cast<int32_t>(kStepUs);
     }
-    if (dt > 0) step(m, static_cast<uint32_t>(dt));
   }
 }
 

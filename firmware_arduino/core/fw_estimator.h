@@ -27,6 +27,7 @@
 
 #include <stdint.h>
 
+#include "emass_messages.h"
 #include "fw_geometry.h"
 
 namespace emass {
@@ -75,7 +76,12 @@ class Estimator {
   void reset(int32_t angle1_e4, int32_t angle2_e4, uint32_t now_us);
 
   // Dead-reckons both magnets to now_us (no-op for a time not after the last update).
-  void predict(uint32_t now_us);
+  void predict(uint32_t now_us) {
+    predict_one(0, now_us);
+    predict_one(1, now_us);
+  }
+  // The same for one magnet (the firmware spreads the two over two main-loop passes).
+  void predict_one(uint8_t magnet, uint32_t now_us);
 
   // The coil outputs now and which magnets a positive current attracts (bit m); used while a magnet is in a
   // beam to tell a pass from a reversal. Call on every change of the outputs.

@@ -35,7 +35,7 @@ uint8_t GateDebouncer::poll(uint32_t now_us, uint32_t debounce_us, GateEdge* out
       if (best < 0 || dt_us(since_us_[g], since_us_[best]) < 0) best = static_cast<int8_t>(g);
     }
     if (best < 0) break;
-    uint32_t b = 1ul << best;
+    uint32_t b = bit32(static_cast<uint8_t>(best));
     stable_ ^= b;
     pending_ &= ~b;
     out[n].time_us = since_us_[best];

@@ -29,10 +29,12 @@ const int32_t kSlotHalfWidth = kHalfPitch - kHalfBody;
 // current attracts magnet 1 (+1) to the coil centre and pushes magnet 2 (-1) away from it.
 const int8_t kPolarity[kMagnets] = {+1, -1};
 
-// Angle in [0, kTurn).
+// Angle in [0, kTurn). Subtraction instead of %: a 32-bit division costs ~600 cycles on the AVR, and every
+// angle passes through here; the inputs are within a few turns, so the loops run at most a few times.
 inline int32_t wrap(int32_t a) {
-  a %= kTurn;
-  return a < 0 ? a + kTurn : a;
+  while (a >= kTurn) a -= kTurn;
+  while (a < 0) a += kTurn;
+  return a;
 }
 
 // Shortest signed arc a - b in (-180, 180] degrees; a and b may be any int32 angles within +-2 turns.
@@ -41,19 +43,63 @@ inline int32_t diff(int32_t a, int32_t b) {
   return d > kHalfTurn ? d - kTurn : d;
 }
 
-inline int32_t coil_angle(uint8_t coil) { return static_cast<int32_t>(coil % kCoils) * kPitch; }
-inline int32_t gate_angle(uint8_t gate) { return static_cast<int32_t>(gate % kGates) * kPitch + kHalfPitch; }
+// Centre of coil `coil`: a table instead of c * 112500, which is a libgcc call on the AVR.
+int32_t coil_angle(uint8_t coil);
+inline int32_t gate_angle(uint8_t gate) { return static_cast<int32_t>(gate & (kGates - 1)) * kPitch + kHalfPitch; }
+
+// floor(a / kPitch) for a in [0, 64 pitches), by binary search with additions only: a 32-bit division
+// (~600 cycles) or multiplication (a libgcc call) on the AVR would cost far more.
+inline uint8_t pitches_in(int32_t a) {
+  uint8_t k = 0;
+  int32_t base = 0;
+  if (a >= base + 32 * kPitch) { base += 32 * kPitch; k = static_cast<uint8_t>(k + 32); }
+  if (a >= base + 16 * kPitch) { base += 16 * kPitch; k = static_cast<uint8_t>(k + 16); }
+  if (a >= base + 8 * kPitch) { base += 8 * kPitch; k = static_cast<uint8_t>(k + 8); }
+  if (a >= base + 4 * kPitch) { base += 4 * kPitch; k = static_cast<uint8_t>(k + 4); }
+  if (a >= base + 2 * kPitch) { base += 2 * kPitch; k = static_cast<uint8_t>(k + 2); }
+  if (a >= base + kPitch) k = static_cast<uint8_t>(k + 1);
+  return k;
+}
+
+// Bit i of a 32-bit mask without a variable-count 32-bit shift (the AVR shifts one bit per instruction).
+__attribute__((always_inline)) inline uint32_t bit32(uint8_t i) {
+  uint8_t b = static_cast<uint8_t>(1u << (i & 7));
+  switch ((i >> 3) & 3) {
+    case 0: return b;
+    case 1: return static_cast<uint32_t>(b) << 8;
+    case 2: return static_cast<uint32_t>(b) << 16;
+    default: return static_cast<uint32_t>(b) << 24;
+  }
+}
+inline bool test32(uint32_t mask, uint8_t i) { return (mask & bit32(i)) != 0; }
 
 // Coil whose slot (between gates coil-1 and coil) contains angle a.
-inline uint8_t slot_of(int32_t a) {
-  return static_cast<uint8_t>(((wrap(a) + kHalfPitch) / kPitch) % kCoils);
-}
+inline uint8_t slot_of(int32_t a) { return static_cast<uint8_t>(pitches_in(wrap(a) + kHalfPitch) & (kCoils - 1)); }
 
 inline int32_t abs32(int32_t v) { return v < 0 ? -v : v; }
 inline int32_t clamp32(int32_t v, int32_t lo, int32_t hi) { return v < lo ? lo : (v > hi ? hi : v); }
 
+// x / 100 rounded to nearest, for 0 <= x < 2^22, without a division (~600 cycles on the AVR): an estimate
+// by multiply-shift, corrected by at most a few steps of 100.
+inline uint32_t div100_round(uint32_t x) {
+  uint32_t q = ((x >> 4) * 5243u) >> 15;  // (x / 16) * 0.16, within a few units of x / 100
+  int32_t r = static_cast<int32_t>(x) - static_cast<int32_t>((q << 6) + (q << 5) + (q << 2));  // x - 100 q
+  while (r >= 100) {
+    ++q;
+    r -= 100;
+  }
+  while (r < 0) {
+    --q;
+    r += 100;
+  }
+  return r >= 50 ? q + 1 : q;
+}
+
 // Centidegrees on the wire (u16, 0..35999) <-> e4.
-inline uint16_t to_cdeg(int32_t a) { return static_cast<uint16_t>(((wrap(a) + 50) / 100) % 36000); }
+inline uint16_t to_cdeg(int32_t a) {
+  uint32_t c = div100_round(static_cast<uint32_t>(wrap(a)));
+  return static_cast<uint16_t>(c >= 36000 ? c - 36000 : c);
+}
 inline int32_t from_cdeg(uint16_t cdeg) { return static_cast<int32_t>(cdeg) * 100; }
 
 // Wrap-safe time difference a - b (SPEC section 5).

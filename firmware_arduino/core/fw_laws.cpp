@@ -1,7 +1,33 @@
 #include "fw_laws.h"
 
+#ifdef __AVR__
+#include <avr/pgmspace.h>
+#endif
+
 namespace emass {
 namespace fw {
+
+namespace {
+#define EMASS_C(i) (static_cast<int32_t>(i) * kPitch)
+#ifdef __AVR__
+const int32_t kCoilAngle[kCoils] PROGMEM = {
+#else
+const int32_t kCoilAngle[kCoils] = {
+#endif
+    EMASS_C(0),  EMASS_C(1),  EMASS_C(2),  EMASS_C(3),  EMASS_C(4),  EMASS_C(5),  EMASS_C(6),  EMASS_C(7),
+    EMASS_C(8),  EMASS_C(9),  EMASS_C(10), EMASS_C(11), EMASS_C(12), EMASS_C(13), EMASS_C(14), EMASS_C(15),
+    EMASS_C(16), EMASS_C(17), EMASS_C(18), EMASS_C(19), EMASS_C(20), EMASS_C(21), EMASS_C(22), EMASS_C(23),
+    EMASS_C(24), EMASS_C(25), EMASS_C(26), EMASS_C(27), EMASS_C(28), EMASS_C(29), EMASS_C(30), EMASS_C(31)};
+#undef EMASS_C
+}  // namespace
+
+int32_t coil_angle(uint8_t coil) {
+#ifdef __AVR__
+  return static_cast<int32_t>(pgm_read_dword(&kCoilAngle[coil & (kCoils - 1)]));
+#else
+  return kCoilAngle[coil & (kCoils - 1)];
+#endif
+}
 
 namespace {
 
@@ -17,13 +43,14 @@ uint8_t target_coil(const MagnetPlan& plan) {
   return best;
 }
 
-uint8_t neighbour(uint8_t coil, int8_t step) { return static_cast<uint8_t>((coil + kCoils + step) % kCoils); }
+uint8_t neighbour(uint8_t coil, int8_t step) { return static_cast<uint8_t>((coil + kCoils + step) & (kCoils - 1)); }
 
 }  // namespace
 
 int32_t path_of(const MagnetPlan& plan, int32_t a_e4) {
-  int32_t p = wrap(plan.dir * (a_e4 - plan.start_e4) + kQuarterTurn) - kQuarterTurn;
-  return p;
+  int32_t d = a_e4 - plan.start_e4;
+  if (plan.dir < 0) d = -d;  // not a multiplication: that is a libgcc call on the AVR
+  return wrap(d + kQuarterTurn) - kQuarterTurn;
 }
 
 void fill_sequence(MagnetPlan& plan, int32_t from_e4) {
@@ -38,6 +65,21 @@ void fill_sequence(MagnetPlan& plan, int32_t from_e4) {
   }
   plan.n_steps = plan.n;
   plan.coils[plan.n++] = neighbour(last, plan.dir);
+  finish_plan(plan);
+}
+
+void finish_plan(MagnetPlan& plan) {
+  uint32_t m = 0;
+  for (uint8_t j = 0; j < plan.n; ++j) m |= coil_bit(plan.coils[j]);
+  if (!plan.attract && plan.n) {
+    // A pushed magnet is moved by the coils behind it and braked by the ones ahead of it: the two before
+    // the sequence's first coil (its start slot and the one behind) and the two after its last take part.
+    m |= coil_bit(neighbour(plan.coils[0], static_cast<int8_t>(-plan.dir)));
+    m |= coil_bit(neighbour(plan.coils[0], static_cast<int8_t>(-2 * plan.dir)));
+    m |= coil_bit(neighbour(plan.coils[plan.n - 1], plan.dir));
+    m |= coil_bit(neighbour(plan.coils[plan.n - 1], static_cast<int8_t>(2 * plan.dir)));
+  }
+  plan.members = m;
 }
 
 uint32_t law_eq11(const MagnetPlan& plan, int32_t phi_m_e4) {
@@ -68,21 +110,15 @@ uint32_t law_eq13(const MagnetPlan& plan, int32_t phi_m_e4, int32_t dead_band_e4
   bool before_target = pm < pd - dead_band_e4;
   bool past_target = pm > pd + dead_band_e4;
   if (!before_target && !past_target) return 0;
+  // Only coils within one pitch of the magnet can be on (farther ones exert no useful force): the slot's
+  // coil and its two neighbours, if they take part (plan.members). Three evaluations instead of a loop over
+  // the sequence: this runs every millisecond on the AVR.
   uint32_t mask = 0;
-  // A pushed magnet is moved by the coils behind it and braked by the ones ahead of it: the two before the
-  // sequence's first coil (its start slot and the one behind) and the two after its last take part too.
-  // An attracted one is pulled by the coils ahead and braked by the one past the target, both in the sequence.
-  uint8_t extra[4];
-  uint8_t n_extra = 0;
-  if (!plan.attract && plan.n) {
-    extra[0] = neighbour(plan.coils[0], static_cast<int8_t>(-plan.dir));
-    extra[1] = neighbour(plan.coils[0], static_cast<int8_t>(-2 * plan.dir));
-    extra[2] = neighbour(plan.coils[plan.n - 1], plan.dir);
-    extra[3] = neighbour(plan.coils[plan.n - 1], static_cast<int8_t>(2 * plan.dir));
-    n_extra = 4;
-  }
-  for (uint8_t j = 0; j < plan.n + n_extra; ++j) {
-    uint8_t coil = j < plan.n ? plan.coils[j] : extra[j - plan.n];
+  uint8_t slot = slot_of(phi_m_e4);
+  for (int8_t k = -1; k <= 1; ++k) {
+    uint8_t coil = neighbour(slot, k);
+    uint32_t bit = coil_bit(coil);
+    if (!(plan.members & bit)) continue;
     int32_t pc = path_of(plan, coil_angle(coil));
     if (abs32(pm - pc) > kPitch) continue;  // out of reach
     bool on;
@@ -92,7 +128,7 @@ uint32_t law_eq13(const MagnetPlan& plan, int32_t phi_m_e4, int32_t dead_band_e4
       // a pushed magnet moves away from the coil centre: forward from a coil behind it, back from one ahead
       on = (pm > pc && before_target) || (pm < pc && past_target);
     }
-    if (on) mask |= coil_bit(coil);
+    if (on) mask |= bit;
   }
   return mask;
 }
@@ -113,10 +149,6 @@ uint32_t law_stepping(MagnetPlan& plan, uint32_t now_us, uint32_t dwell_us) {
 
 const ImprovedTuning kImprovedDefault = {515662, 8594, 2865, 11459, 14324};
 
-namespace {
-// floor(a / b) for b > 0 and any a
-int32_t floor_div(int32_t a, int32_t b) { return a >= 0 ? a / b : -((-a + b - 1) / b); }
-}  // namespace
 
 uint32_t law_improved(MagnetPlan& plan, int32_t phi_m_e4, int32_t v_mdeg_s, const ImprovedTuning& k) {
   int32_t e = diff(plan.target_e4, phi_m_e4);  // step 1: shortest way to the target
@@ -135,11 +167,17 @@ uint32_t law_improved(MagnetPlan& plan, int32_t phi_m_e4, int32_t v_mdeg_s, cons
   int8_t sigma = (away || v * v < k.brake_k * ae) ? u : static_cast<int8_t>(-u);
   // step 4: a pulled magnet needs the coils ahead in direction sigma, a pushed one the coils behind it
   int8_t side = plan.attract ? sigma : static_cast<int8_t>(-sigma);
+  // x = phi / P; sigma > 0: k = floor(x + w/P) + 1; sigma < 0: k = ceil(x - w/P) - 1 (indices mod 32),
+  // with pitches_in() (no division); the negative case is shifted up by one turn (32 pitches).
+  int32_t phi = wrap(phi_m_e4);
   int32_t base;
   if (side > 0) {
-    base = floor_div(phi_m_e4 + k.switch_ahead_e4, kPitch) + 1;
+    base = static_cast<int32_t>(pitches_in(phi + k.switch_ahead_e4)) + 1;
   } else {
-    base = -floor_div(-(phi_m_e4 - k.switch_ahead_e4), kPitch) - 1;  // ceil(x - w) - 1
+    int32_t a = phi - k.switch_ahead_e4 + kTurn;  // in [kTurn - w, 2 kTurn)
+    int32_t f = pitches_in(a);
+    int32_t ceil_a = f * kPitch == a ? f : f + 1;
+    base = ceil_a - kCoils - 1;
   }
   uint8_t c0 = static_cast<uint8_t>(((base % kCoils) + kCoils) % kCoils);
   return coil_bit(c0) | coil_bit(neighbour(c0, side));

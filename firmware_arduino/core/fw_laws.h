@@ -31,12 +31,14 @@ struct MagnetPlan {
   int32_t target_e4;   // phi_d
   uint8_t n;           // coils[0..n) in the order they are to be used
   uint8_t n_steps;     // coils[0..n_steps) are the stepping law's stops (n minus an appended braking coil)
+  uint32_t members;    // bit c: coil c takes part in eq. 13 (the sequence, plus a pushed magnet's extras)
   uint8_t coils[kMaxSequence];
   // stepping state
   uint8_t step_index;
   uint32_t step_started_us;
   bool done;     // stepping: the last coil's dwell is over (it stays on, holding, as on the prototype)
   bool holding;  // improved law: in its holding mode
+  bool law_done_tick;  // Device: the law already ran for this control tick
 };
 
 // Tuning of the improved law (sim_backend/physics/dynamics.py ImprovedParams), in firmware units.
@@ -58,6 +60,9 @@ int32_t path_of(const MagnetPlan& plan, int32_t a_e4);
 // the magnet's slot up to the target's slot) and one coil past the target, as the paper's Section 3.3.3
 // lets it help braking.
 void fill_sequence(MagnetPlan& plan, int32_t from_e4);
+
+// Computes plan.members from plan.coils (call after filling the sequence).
+void finish_plan(MagnetPlan& plan);
 
 // Coils a law energises for one magnet at estimate phi_m (bit i = coil i).
 // eq11 / eq12 act on the target coil (the paper's single-coil tests); eq13 on every coil of the sequence
@@ -82,7 +87,7 @@ uint32_t law_improved(MagnetPlan& plan, int32_t phi_m_e4, int32_t v_mdeg_s, cons
 // The coils that hold a magnet at coil `coil` (the coil itself if attracted, its two neighbours if pushed).
 uint32_t hold_mask(bool attract, uint8_t coil);
 
-inline uint32_t coil_bit(uint8_t coil) { return 1ul << (coil % kCoils); }
+inline uint32_t coil_bit(uint8_t coil) { return bit32(coil % kCoils); }
 
 }  // namespace fw
 }  // namespace emass

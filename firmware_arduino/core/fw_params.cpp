@@ -81,6 +81,10 @@ void Params::derive() {
   scenario_timeout_us = seconds_to_us(value_[kParamScenarioTimeoutS]);
   coil_state_period_us = rate_to_period_us(value_[kParamCoilStateRateHz]);
   duty_window_us = seconds_to_us(value_[kParamDutyWindowS]);
+  {
+    float d = value_[kParamCoilDutyLimit];
+    duty_capacity_us = static_cast<uint32_t>(d * (1.0f - d) * value_[kParamDutyWindowS] * 1e6f + 0.5f);
+  }
   tilt_limit_cdeg = static_cast<int32_t>(value_[kParamTiltLimitDeg] * 100.0f + 0.5f);
   hold_ma = static_cast<int16_t>(value_[kParamHoldCurrentA] * 1000.0f + 0.5f);
 }

@@ -43,6 +43,7 @@ class Params {
   uint32_t scenario_timeout_us;
   uint32_t coil_state_period_us;  // 1 / COIL_STATE_RATE_HZ, 0 = only on change
   uint32_t duty_window_us;        // DUTY_WINDOW_S
+  uint32_t duty_capacity_us;      // D * (1 - D) * W: the duty token bucket's size (fw_coil_guard.h)
   int32_t tilt_limit_cdeg;        // TILT_LIMIT_DEG
   int16_t hold_ma;                // HOLD_CURRENT_A
 

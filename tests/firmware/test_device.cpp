@@ -283,6 +283,8 @@ TEST_F(DeviceTest, SetParamAnswersWithTheAppliedValue) {
 TEST_F(DeviceTest, GetParamAllDeliversEveryParameterThroughASmallTransmitBuffer) {
   hal.capacity = 40;  // room for two PARAM_VALUE frames at a time
   hal.auto_drain = false;
+  dev.begin(fwtest::default_config(), now);  // the device learns the transmit buffer's size at begin
+  hal.take_frames();
   GetParam g;
   g.param = kParamAll;
   fwtest::feed(dev, fwtest::msg_frame(g, 4242), now);
@@ -307,6 +309,7 @@ TEST_F(DeviceTest, GetParamAllDeliversEveryParameterThroughASmallTransmitBuffer)
 TEST_F(DeviceTest, TheTransmitterNeverBlocksAndCountsWhatItDropped) {
   hal.capacity = 20;  // less than most frames: RecordingHal throws if the firmware writes beyond tx_free
   hal.auto_drain = false;
+  dev.begin(fwtest::default_config(), now);
   ASSERT_NO_THROW(run_for(1000000, false));
   EXPECT_GT(dev.tx_dropped(), 0);
 }

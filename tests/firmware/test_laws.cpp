@@ -64,6 +64,7 @@ TEST(Laws, Eq13FollowsThePaperOnTheCoilSequenceTest) {
   p.target_e4 = e4(22.5);
   p.n = p.n_steps = 4;
   for (uint8_t j = 0; j < 4; ++j) p.coils[j] = static_cast<uint8_t>(1 + j);
+  finish_plan(p);
   int32_t db = e4(0.1125);
   EXPECT_EQ(law_eq13(p, e4(0.0), db), coil_bit(1));                 // coil 2 ahead
   EXPECT_EQ(law_eq13(p, e4(5.0), db), coil_bit(1));                 // coil 3 is more than a pitch away

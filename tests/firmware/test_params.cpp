@@ -79,3 +79,16 @@ TEST(Params, RatesOfZeroSwitchStreamsOff) {
   EXPECT_EQ(p.set(emass::kParamParkDeg1, 360.0f), 0);
   EXPECT_EQ(p.park_e4[0], 0);  // 360 degrees is 0
 }
+
+#include "fw_geometry.h"
+
+TEST(Geometry, DivisionFreeHundredthsRoundLikeDivision) {
+  for (uint32_t x = 0; x < (1u << 22); x += 7) {
+    ASSERT_EQ(emass::fw::div100_round(x), (x + 50) / 100) << x;
+  }
+  EXPECT_EQ(emass::fw::to_cdeg(3599960), 0);  // 359.996 degrees rounds to 360 = 0
+  EXPECT_EQ(emass::fw::to_cdeg(-100), 35999);
+  for (int32_t a = 0; a < 3600000; a += 997) {
+    ASSERT_EQ(emass::fw::slot_of(a), ((a + 56250) / 112500) % 32) << a;
+  }
+}
