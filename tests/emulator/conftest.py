@@ -12,7 +12,8 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 FIXTURES = Path(__file__).parent / "fixtures"
 EMULATOR_DIR = REPO / "firmware_arduino" / "emulator"
-FIRMWARE_ELF = REPO / "firmware_arduino" / "build" / "emass_fw.elf"
+# the firmware build; EMASS_FW_ELF points at another build (e.g. of a committed revision)
+FIRMWARE_ELF = Path(os.environ.get("EMASS_FW_ELF", REPO / "firmware_arduino" / "build" / "emass_fw.elf"))
 # the firmware's pin map; EMASS_FW_PINMAP points at another copy (for trying a firmware branch)
 FIRMWARE_PINMAP = Path(os.environ.get("EMASS_FW_PINMAP", REPO / "firmware_arduino" / "docs" / "pinmap.json"))
 
@@ -46,7 +47,8 @@ def echo_pinmap() -> Path:
 @pytest.fixture(scope="session")
 def firmware_elf(emulator_built: Path) -> Path:
     """The real firmware build; the tests that need it are skipped (with the reason) until it exists."""
-    if not FIRMWARE_ELF.exists() and (REPO / "firmware_arduino" / "Makefile").exists():
+    buildable = "EMASS_FW_ELF" not in os.environ and (REPO / "firmware_arduino" / "Makefile").exists()
+    if buildable and not FIRMWARE_ELF.exists():
         subprocess.run(["make", "-s", "-C", str(REPO / "firmware_arduino"), "all"], check=False)
     if not FIRMWARE_ELF.exists():
         pytest.skip(f"firmware not built: {FIRMWARE_ELF} missing (issue 5)")
