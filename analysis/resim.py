@@ -44,7 +44,9 @@ from .runlog import RunLog
 TILT_STEP_S = 0.001
 """Grid of the tilt filter (the IMU is sampled at 100 Hz; the pendulum's period is ~0.8 s)."""
 REST_PROBE_STEPS = 20
-"""Steps integrated before an all-coils-off interval at rest is skipped (the magnets stay stuck)."""
+"""Steps integrated to check that stuck magnets stay stuck before the rest of an interval is skipped."""
+CHUNK_STEPS = 250
+"""Steps per kernel call within an interval (between two calls the replay checks for stuck magnets)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -148,6 +150,33 @@ def cog_xy(
     return np.stack([k * np.sin(a).sum(axis=-1), k * np.cos(a).sum(axis=-1)], axis=-1)
 
 
+def run_ref(run: K.Run, n_steps: int) -> Any:
+    """``run`` set to integrate ``n_steps``, by reference for the kernel."""
+    run.n_steps = n_steps
+    return C.byref(run)
+
+
+class _PathBuffer:
+    """Preallocated (t, s, v) of a replay, filled from the kernel's record rows (first five columns)."""
+
+    def __init__(self, capacity: int) -> None:
+        self.rows = np.empty((capacity, 5))
+        self.n = 0
+
+    def add(self, rec: np.ndarray, rows: int) -> None:
+        if self.n + rows > len(self.rows):  # not expected: the capacity counts every step
+            self.rows = np.vstack([self.rows, np.empty((max(rows, len(self.rows)), 5))])
+        self.rows[self.n:self.n + rows] = rec[:rows, :5]
+        self.n += rows
+
+    def add_point(self, t: float, s1: float, s2: float, v1: float, v2: float) -> None:
+        self.add(np.array([[t, s1, s2, v1, v2]]), 1)
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        r = self.rows[: self.n]
+        return r[:, 0].copy(), r[:, 1:3].copy(), r[:, 3:5].copy()
+
+
 class Resimulator:
     """Open-loop replay of logged coil currents through the physics kernel (see the module docstring)."""
 
@@ -191,7 +220,9 @@ class Resimulator:
         run = self._run_struct(params)
         st = self.model.initial_state(initial_deg)
         st.t = t0_s
+        st_ref = C.byref(st)
         h_max = self.config.simulation.dt_s
+        ideal = self.config.drive.electrical == "ideal"
         width = K.REC_FIXED + self._n
         # interval boundaries: t0, every coil change inside (t0, t_end), t_end; currents before the first
         # logged COIL_STATE are zero (coils are off until the device reports otherwise)
@@ -200,49 +231,41 @@ class Resimulator:
         inner = (coil_t_s > t0_s) & (coil_t_s < t_end_s)
         times = np.concatenate([[t0_s], coil_t_s[inner], [t_end_s]])
         currents = np.vstack([cur[None, :], coil_a[inner, : self._n]]) if inner.any() else cur[None, :]
-        ts: list[np.ndarray] = [np.array([t0_s])]
-        ss: list[np.ndarray] = [np.array([[st.s[0], st.s[1]]])]
-        vs: list[np.ndarray] = [np.zeros((1, 2))]
+        spans = np.diff(times)
+        steps = np.maximum(1, np.ceil(spans / h_max - 1e-9).astype(np.int64))
+        steps[spans <= 0] = 0
+        out = _PathBuffer(int(steps.sum()) + len(times) + 1)
+        out.add_point(t0_s, st.s[0], st.s[1], 0.0, 0.0)
+        scratch = np.zeros((CHUNK_STEPS, width))
+        ptr = scratch.ctypes.data_as(C.POINTER(C.c_double))
         for k in range(len(times) - 1):
-            span = times[k + 1] - times[k]
-            if span <= 0:
+            n = int(steps[k])
+            if n == 0:
                 continue
             c = currents[k]
             for i in range(self._n):
                 run.ext_current[i] = float(c[i])
-            n = max(1, int(math.ceil(span / h_max - 1e-9)))
-            h = span / n
-            run.dt = h
-            resting = not c.any() and st.v[0] == 0.0 and st.v[1] == 0.0
-            if resting and n > 2 * REST_PROBE_STEPS:
-                # all coils off and both magnets stuck: integrate a few steps; if nothing moves, the magnets
-                # stay stuck (the repulsion is within static friction) and the rest of the interval is skipped
-                s_before = (st.s[0], st.s[1])
-                rec = self._steps(lib, tables, run, st, REST_PROBE_STEPS, width)
-                ts.append(rec[:, 0])
-                ss.append(rec[:, 1:3])
-                vs.append(rec[:, 3:5])
-                if st.v[0] == 0.0 and st.v[1] == 0.0 and (st.s[0], st.s[1]) == s_before:
-                    st.t = times[k + 1]
-                    ts.append(np.array([times[k + 1]]))
-                    ss.append(np.array([[st.s[0], st.s[1]]]))
-                    vs.append(np.zeros((1, 2)))
-                    continue
-                n -= REST_PROBE_STEPS
-            rec = self._steps(lib, tables, run, st, n, width)
-            ts.append(rec[:, 0])
-            ss.append(rec[:, 1:3])
-            vs.append(rec[:, 3:5])
-        return np.concatenate(ts), np.vstack(ss), np.vstack(vs)
-
-    @staticmethod
-    def _steps(lib: Any, tables: Any, run: K.Run, st: K.State, n: int, width: int) -> np.ndarray:
-        run.n_steps = n
-        rec = np.zeros((n, width))
-        rows = lib.em_simulate(
-            tables, C.byref(run), C.byref(st), rec.ctypes.data_as(C.POINTER(C.c_double)), n
-        )
-        return rec[:rows, :5]
+            run.dt = spans[k] / n
+            # With an ideal current source the currents are constant over the interval, so once both
+            # magnets are stuck (v = 0 and a probe of a few steps moves nothing: the applied force is within
+            # static friction) they stay stuck to its end, and the rest is skipped. The RL coil's current
+            # changes within an interval: there every step is integrated.
+            can_skip = ideal or not c.any()
+            remaining = n
+            while remaining > 0:
+                if can_skip and remaining > 2 * REST_PROBE_STEPS and st.v[0] == 0.0 and st.v[1] == 0.0:
+                    s_before = (st.s[0], st.s[1])
+                    out.add(scratch, lib.em_simulate(tables, run_ref(run, REST_PROBE_STEPS), st_ref, ptr,
+                                                     REST_PROBE_STEPS))
+                    remaining -= REST_PROBE_STEPS
+                    if st.v[0] == 0.0 and st.v[1] == 0.0 and (st.s[0], st.s[1]) == s_before:
+                        st.t = times[k + 1]
+                        out.add_point(times[k + 1], st.s[0], st.s[1], 0.0, 0.0)
+                        break
+                chunk = min(remaining, CHUNK_STEPS)
+                out.add(scratch, lib.em_simulate(tables, run_ref(run, chunk), st_ref, ptr, chunk))
+                remaining -= chunk
+        return out.arrays()
 
     # ---------------------------------------------------------------- sensors
 

@@ -1,7 +1,10 @@
 """A run as the analysis needs it: logged coil commands, gate events, tilt and estimates on the device clock.
 
-The bench log (``bench/docs/LOG_FORMAT.md``) is the source of truth; :func:`load_runs` decodes it with the
-bench's own readers (:func:`emass.bench.tables.read_tables`) and cuts out, for each run:
+The bench log (``bench/docs/LOG_FORMAT.md``) is the source of truth; :func:`load_runs` reads it with the
+format's record layout in one pass over the file and decodes each received frame with the protocol's
+message classes (:func:`read_log_tables`: the columns of :func:`emass.bench.tables.read_tables`, which it is
+tested against, at a fraction of the cost on hour-long logs; a damaged log or an irregular frame falls back
+to the bench's own readers), and cuts out, for each run:
 
 * the device-time window of the run (from the first RUNNING ``SCENARIO_STATUS``: ``device time - elapsed``,
   which is when the device executed RUN_SCENARIO, to the last record of the run);
@@ -19,13 +22,19 @@ from __future__ import annotations
 
 import json
 import math
+import struct
+import zlib
+from binascii import crc_hqx
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
+from cobs import cobs
+from emass.bench.log import FIXED_LEN_V1, REC_HDR_LEN, SYNC, LogReader, RecordFlag, RecordKind, read_header
 from emass.bench.tables import read_tables
+from emass.protocol.messages import TO_HOST, message_class
 
 from .errors import RunDataError
 
@@ -109,6 +118,125 @@ class RunLog:
         }
 
 
+_TABLE_COLUMNS = {
+    "gate_events": ("counter", "gate", "blocked"),
+    "tilt": ("counter", "roll_deg", "pitch_deg"),
+    "magnet_states": ("counter", "angle1_deg", "angle2_deg", "flags"),
+    "coil_states": ("counter", "energised"),
+    "scenario_status": ("scenario", "state", "elapsed_s"),
+    "faults": ("code", "detail"),
+}
+_BASE_COLUMNS = ("host_s", "device_us", "device_time_estimated", "run_id")
+_REC = struct.Struct("<HII")
+_ESTIMATED = int(RecordFlag.DEVICE_TIME_ESTIMATED)
+_EVENT, _RX_FRAME = int(RecordKind.EVENT), int(RecordKind.RX_FRAME)
+_FIXED = struct.Struct("<BBBBqqq")
+
+
+def _scan_records(path: Path) -> list[tuple[int, int, int, int, bytes]] | None:
+    """(kind, flags, host_mono_ns, device_us, data) of every record, by one pass over the file's bytes;
+    None if anything is irregular (damage, a newer fixed part): then the bench's LogReader reads it."""
+    buf = path.read_bytes()
+    with path.open("rb") as f:
+        read_header(f, str(path))
+        pos = f.tell()
+    out = []
+    n = len(buf)
+    while pos < n:
+        if pos + REC_HDR_LEN > n:
+            return None
+        sync, blen, crc = _REC.unpack_from(buf, pos)
+        body_end = pos + REC_HDR_LEN + blen
+        if sync != SYNC or body_end > n or blen < FIXED_LEN_V1:
+            return None
+        # CRC-32 over the 4 bytes of body_len, then the body (LOG_FORMAT.md)
+        if zlib.crc32(buf[pos + REC_HDR_LEN:body_end], zlib.crc32(buf[pos + 2:pos + 6])) != crc:
+            return None
+        kind, fixed, flags, _, mono, _wall, dev = _FIXED.unpack_from(buf, pos + REC_HDR_LEN)
+        if fixed != FIXED_LEN_V1:
+            return None
+        out.append((kind, flags, mono, dev, buf[pos + REC_HDR_LEN + fixed:body_end]))
+        pos = body_end
+    return out
+
+
+def _records(path: Path) -> list[tuple[int, int, int, int, bytes]]:
+    fast = _scan_records(path)
+    if fast is not None:
+        return fast
+    return [(int(r.kind), int(r.flags), r.host_mono_ns,
+             NO_DEVICE_TIME if r.device_us is None else r.device_us, r.data) for r in LogReader(path)]
+
+
+def _decode_rx(data: bytes) -> Any | None:
+    """The message of an RX_FRAME record's wire bytes (None if it does not check: then the slow path)."""
+    enc = data.strip(b"\x00")
+    frame = cobs.decode(enc)
+    if len(frame) < 6 or crc_hqx(frame[:-2], 0) != frame[-2] | frame[-1] << 8:
+        return None
+    cls = message_class(frame[1], TO_HOST)
+    return cls.from_payload(frame[4:-2]) if cls is not None else False
+
+
+def read_log_tables(path: str | Path) -> dict[str, pd.DataFrame]:
+    """The tables the analysis uses (``_TABLES``) with read_tables' columns, in one pass (see the module)."""
+    p = Path(path)
+    rows: dict[str, list[tuple[Any, ...]]] = {k: [] for k in _TABLE_COLUMNS}
+    coil_currents: list[list[float]] = []
+    events: list[dict[str, Any]] = []
+    current: str | None = None
+    for kind, flags, mono, dev, data in _records(p):
+        host_s = mono / 1e9
+        if kind == _EVENT:
+            ev = json.loads(data.decode("utf-8"))
+            name = ev.get("event")
+            if name == "run_start":
+                current = ev.get("run_id")
+            events.append({"host_s": host_s, "device_us": None if dev == NO_DEVICE_TIME else dev,
+                           "run_id": current, "event": name,
+                           "fields": json.dumps({k: v for k, v in ev.items() if k != "event"})})
+            if name == "run_stop":
+                current = None
+            continue
+        if kind != _RX_FRAME:
+            continue
+        try:
+            m = _decode_rx(data)
+        except Exception:  # noqa: BLE001 - any surprise in a frame: let the bench's reader handle the file
+            m = None
+        if m is None:
+            return read_tables(p, tables=_TABLES)
+        base = (host_s, dev, bool(flags & _ESTIMATED), current)
+        t = type(m).__name__
+        if t == "TiltSample":
+            rows["tilt"].append((*base, m.counter, m.roll_cdeg / 100.0, m.pitch_cdeg / 100.0))
+        elif t == "GateEvent":
+            rows["gate_events"].append((*base, m.counter, m.gate, bool(m.blocked)))
+        elif t == "MagnetState":
+            rows["magnet_states"].append((*base, m.counter, m.angle1_cdeg / 100.0, m.angle2_cdeg / 100.0,
+                                          int(m.flags)))
+        elif t == "CoilState":
+            en = int(m.energised)
+            rows["coil_states"].append((*base, m.counter, en))
+            row = [0.0] * N_COILS
+            it = iter(m.current_ma)
+            for i in range(N_COILS):
+                if en >> i & 1:
+                    row[i] = next(it, 0) / 1000.0
+            coil_currents.append(row)
+        elif t == "ScenarioStatus":
+            rows["scenario_status"].append((*base, int(m.scenario), getattr(m.state, "name", m.state),
+                                            m.elapsed_us / 1e6))
+        elif t == "Fault":
+            rows["faults"].append((*base, getattr(m.code, "name", m.code), m.detail))
+    out = {k: pd.DataFrame(v, columns=[*_BASE_COLUMNS, *_TABLE_COLUMNS[k]]) for k, v in rows.items()}
+    cur = np.array(coil_currents).reshape(-1, N_COILS)
+    for i in range(N_COILS):
+        out["coil_states"][f"current_a_{i:02d}"] = cur[:, i]
+    out["events"] = pd.DataFrame(events, columns=["host_s", "device_us", "run_id", "event", "fields"])
+    return out
+
+
 def _dev_s(df: pd.DataFrame) -> np.ndarray:
     if df.empty:
         return np.zeros(0)
@@ -140,7 +268,7 @@ def load_runs(
     p = Path(path)
     if not p.exists():
         raise RunDataError(f"log file {p} does not exist")
-    t = read_tables(p, tables=_TABLES)
+    t = read_log_tables(p)
     ev = t["events"]
     if ev.empty:
         raise RunDataError(f"{p}: no session events (not an E-MASS run log, or an empty one)")

@@ -81,3 +81,34 @@ def test_bad_inputs_name_what_is_wrong(tmp_path: Path, nominal_runs: tuple[Path,
     run = load_runs(nominal_runs[1][0]["log"])[0]
     with pytest.raises(RunDataError, match="nothing to re-simulate"):
         Resimulator().integrate(run.coil_t_s, run.coil_a, 1.0, 0.5, run.initial_deg, ModelParams())
+
+
+def test_fast_log_reader_agrees_with_the_bench_tables(nominal_runs: tuple[Path, list[dict]]) -> None:
+    from emass.analysis.runlog import _TABLES, read_log_tables
+    from emass.bench.tables import read_tables
+
+    for rec in nominal_runs[1]:
+        fast = read_log_tables(rec["log"])
+        ref = read_tables(rec["log"], tables=_TABLES)
+        for name in _TABLES:
+            a, b = fast[name], ref[name]
+            assert len(a) == len(b) > 0 or name == "faults", name
+            for col in a.columns:
+                if col == "fields":
+                    continue
+                # NaN == NaN here
+                same = [x == y or (x != x and y != y) for x, y in zip(a[col], b[col], strict=True)]
+                assert all(same), (name, col)
+
+
+def test_a_synthetic_log_is_replayed_edge_for_edge(tmp_path: Path) -> None:
+    from emass.analysis.synth import write_synthetic_log
+
+    info = write_synthetic_log(tmp_path / "synth.emlog", 20.0, seed=3)
+    assert info.tilt_samples > 1900 and info.gate_events > 200
+    (run,) = load_runs(info.path)
+    assert run.run_id == info.run_id and len(run.gate_t_s) == info.gate_events
+    d = compare_run(run, Resimulator().simulate(run)).as_dict()
+    assert d["gates"]["matched"] >= info.gate_events - 2  # the generator's jitter can flip a debounce
+    assert d["gates"]["time_error"]["rms_ms"] < 0.04
+    assert max(d["tilt"]["rms_deg"]) < 0.07
