@@ -89,6 +89,8 @@ void Device::reset_state(const DeviceConfig& config, uint32_t now) {
   reply_next_ = 0;
   post_ = kPostNone;
   post_params_ = 0;
+  out_valid_ = false;
+  out_type_ = out_len_ = 0;
   tx_seq_ = 0;
   tx_dropped_ = 0;
   nack_burst_ = 0;
@@ -105,6 +107,8 @@ void Device::reset_state(const DeviceConfig& config, uint32_t now) {
   status_dirty_ = false;
   last_tick_us_ = now;
   control_phase_ = 0;
+  outputs_due_ = false;
+  next_mask_ = next_negative_ = 0;
   last_hb_us_ = last_status_us_ = last_coil_us_ = last_magnet_us_ = last_tilt_us_ = now;
   gate_counter_ = tilt_counter_ = coil_counter_ = magnet_counter_ = 0;
   tilt_new_ = false;
@@ -175,13 +179,13 @@ void Device::send_reply(uint16_t seq, uint8_t type, uint8_t error) {
     Ack a;
     a.acked_seq = seq;
     a.acked_type = type;
-    send_msg(a);
+    queue_msg(a);
   } else {
     Nack n;
     n.acked_seq = seq;
     n.acked_type = type;
     n.error = error;
-    send_msg(n);
+    queue_msg(n);
   }
 }
 
@@ -584,10 +588,10 @@ void Device::control_tick(uint32_t now) {
   uint32_t neg = (caps_ & kCapBidirectional) ? want[1] & ~want[0] : 0;
   uint32_t mask = limit_coils(want[0] | want[1]);
   if (mask == energised_ && (neg & mask) == negative_) return;  // nothing changes (the common case)
-  uint32_t bit = 1;
-  for (uint8_t i = 0; i < kCoils; ++i, bit <<= 1) current_ma_[i] = (mask & bit) ? params_.i_max_ma : 0;
-  coils_dirty_ = true;
-  set_outputs(mask, neg & mask, now);
+  // the outputs change in the next pass (phase 5): this pass has done enough
+  next_mask_ = mask;
+  next_negative_ = neg & mask;
+  outputs_due_ = true;
 }
 
 // ---------------------------------------------------------------- coils and safety
@@ -679,6 +683,11 @@ void Device::poll(uint32_t now, bool light) {
     return;
   }
   if (light) return;
+  // 0. a frame built in the previous pass
+  if (out_valid_) {
+    flush_outbox();
+    return;
+  }
   // 1. the 1 ms tick: safety limits in one poll, estimator and control law in the next
   if (dt_us(now, last_tick_us_) >= static_cast<int32_t>(kTickUs)) {
     last_tick_us_ = now;
@@ -686,8 +695,18 @@ void Device::poll(uint32_t now, bool light) {
     control_phase_ = 1;
     return;
   }
-  // the control tick in four passes, each well inside the loop's budget: predict magnet 1, predict magnet
-  // 2, magnet 1's law, magnet 2's law with the settle check and the outputs
+  // the control tick in five passes, each well inside the loop's budget: predict magnet 1, predict magnet
+  // 2, magnet 1's law, magnet 2's law with the settle check, then (if they change) the outputs
+  if (outputs_due_) {
+    outputs_due_ = false;
+    if (running_) {
+      uint32_t bit = 1;
+      for (uint8_t i = 0; i < kCoils; ++i, bit <<= 1) current_ma_[i] = (next_mask_ & bit) ? params_.i_max_ma : 0;
+      coils_dirty_ = true;
+      set_outputs(next_mask_, next_negative_, now);
+    }
+    return;
+  }
   if (control_phase_) {
     uint8_t phase = control_phase_;
     control_phase_ = static_cast<uint8_t>(phase == 4 ? 0 : phase + 1);
@@ -709,7 +728,7 @@ void Device::poll(uint32_t now, bool light) {
     g.device_time_us = e.time_us;
     g.gate = e.gate;
     g.blocked = e.blocked;
-    send_msg(g);
+    queue_msg(g);
     if (lost >= 0 && (state_ == kDeviceArmed || state_ == kDeviceRunning)) {
       raise_fault(kFaultMagnetLost, static_cast<uint8_t>(lost), now);
     }
@@ -813,7 +832,7 @@ bool Device::stream_job(uint32_t now) {
           t.device_time_us = tilt_.time_us();
           t.roll_cdeg = tilt_.roll_cdeg();
           t.pitch_cdeg = tilt_.pitch_cdeg();
-          send_msg(t);
+          queue_msg(t);
         }
         break;
     }
@@ -827,7 +846,14 @@ bool Device::stream_job(uint32_t now) {
 
 // ---------------------------------------------------------------- output
 
+void Device::flush_outbox() {
+  if (!out_valid_) return;
+  out_valid_ = false;
+  send(out_type_, out_payload_, out_len_);
+}
+
 bool Device::send(uint8_t type, const uint8_t* payload, uint8_t len) {
+  if (out_valid_ && payload != out_payload_) flush_outbox();  // frames leave in the order they were made
   uint8_t wire[kMaxWire];
   size_t n = encode_frame(type, tx_seq_, payload, len, wire, sizeof wire);
   ++tx_seq_;  // also for a dropped frame: the host sees the gap in seq
@@ -850,7 +876,8 @@ bool Device::send_heartbeat(uint32_t now) {
   h.rx_frames = static_cast<uint16_t>(a.frames + b.frames);
   h.rx_errors = static_cast<uint16_t>(a.resyncs() + b.resyncs());
   h.tx_dropped = tx_dropped_;
-  return send_msg(h);
+  queue_msg(h);
+  return true;
 }
 
 bool Device::send_status(uint32_t now) {
@@ -864,7 +891,8 @@ bool Device::send_status(uint32_t now) {
   s.elapsed_us = static_cast<uint32_t>((running_ ? now : sc_end_us_) - sc_start_us_);
   s.angle1_cdeg = to_cdeg(est_.magnet(0).angle_e4);
   s.angle2_cdeg = to_cdeg(est_.magnet(1).angle_e4);
-  return send_msg(s);
+  queue_msg(s);
+  return true;
 }
 
 bool Device::send_coil_state(uint32_t now) {
@@ -881,7 +909,8 @@ bool Device::send_coil_state(uint32_t now) {
       c.current_ma[k++] = (negative_ & bit) ? static_cast<int16_t>(-current_ma_[i]) : current_ma_[i];
     }
   }
-  return send_msg(c);
+  queue_msg(c);
+  return true;
 }
 
 bool Device::send_magnet_state(uint32_t now) {
@@ -893,7 +922,8 @@ bool Device::send_magnet_state(uint32_t now) {
   m.angle2_cdeg = to_cdeg(est_.magnet(1).angle_e4);
   m.velocity2_ddeg_s = ddeg_s(est_.magnet(1).velocity_mdeg_s);
   m.flags = est_.flags();
-  return send_msg(m);
+  queue_msg(m);
+  return true;
 }
 
 bool Device::send_hello_reply(uint32_t now) {
@@ -910,7 +940,8 @@ bool Device::send_hello_reply(uint32_t now) {
   h.capabilities = caps_;
   h.device_time_us = now;
   h.max_payload = kMaxPayload;
-  return send_msg(h);
+  queue_msg(h);
+  return true;
 }
 
 bool Device::send_param(uint8_t id) {
@@ -919,7 +950,8 @@ bool Device::send_param(uint8_t id) {
   v.value = params_.get(id);
   // wait for room instead of dropping: a GET_PARAM answer must be complete
   if (hal_.tx_free(link_) < wire_len(ParamValue::kLen)) return false;
-  return send_msg(v);
+  queue_msg(v);
+  return true;
 }
 
 }  // namespace fw

@@ -137,6 +137,16 @@ class Device {
     uint8_t n = msg.encode(payload, kMaxPayload);
     return send(M::kType, payload, n);
   }
+  // Encodes the message's payload now and leaves the framing (CRC, COBS, the copy to the UART) to the next
+  // poll(): a frame costs ~2,000 AVR cycles in all, so building it and sending it are two passes.
+  template <class M>
+  void queue_msg(const M& msg) {
+    flush_outbox();
+    out_len_ = msg.encode(out_payload_, kMaxPayload);
+    out_type_ = M::kType;
+    out_valid_ = true;
+  }
+  void flush_outbox();
   bool send_heartbeat(uint32_t now);
   bool send_status(uint32_t now);
   bool send_coil_state(uint32_t now);
@@ -168,6 +178,10 @@ class Device {
   uint8_t post_;
   uint32_t post_params_;  // bit id: PARAM_VALUE still to send
 
+  bool out_valid_;
+  uint8_t out_type_, out_len_;
+  uint8_t out_payload_[kMaxPayload];
+
   uint16_t tx_seq_;
   uint16_t tx_dropped_;
   uint8_t nack_burst_;
@@ -195,7 +209,9 @@ class Device {
 
   // timers and stream counters
   uint32_t last_tick_us_;
-  uint8_t control_phase_;  // 1, 2: predict magnet 1, 2; 3: laws and outputs; 0: done
+  uint8_t control_phase_;
+  bool outputs_due_;  // control_tick chose new outputs (next_mask_), applied in the next pass
+  uint32_t next_mask_, next_negative_;  // 1, 2: predict magnet 1, 2; 3: laws and outputs; 0: done
   uint32_t last_hb_us_, last_status_us_, last_coil_us_, last_magnet_us_, last_tilt_us_;
   uint16_t gate_counter_, tilt_counter_, coil_counter_, magnet_counter_;
   bool tilt_new_;

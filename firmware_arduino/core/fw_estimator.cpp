@@ -140,8 +140,9 @@ void Estimator::predict_one(uint8_t i, uint32_t now_us) {
 }
 
 int8_t Estimator::on_edge(uint8_t gate, bool blocked, uint32_t time_us) {
-  gate %= kGates;
-  predict(time_us);
+  gate &= kGates - 1;
+  // No predict() here (estimator.py predicts first): the firmware predicts every millisecond, so the
+  // estimates are at most 1 ms old, and an edge sets its own magnet's position exactly.
   ++stats_.edges;
   if (blocked) return on_blocked(gate, time_us);
   on_cleared(gate, time_us);
@@ -233,18 +234,19 @@ void Estimator::on_cleared(uint8_t gate, uint32_t t) {
   if (blocked_us < 1) blocked_us = 1;
   // Passing the beam means travelling one body length in the time it stayed blocked; a reversal inside the
   // beam travels at most v*T/4 <= L. Taken as a pass while entry_speed * T <= 2 L (estimator.py, _on_cleared).
-  uint64_t vt = static_cast<uint64_t>(m.entry_speed_mdeg_s) * static_cast<uint32_t>(blocked_us);  // mdeg*us/s
-  const uint64_t L = static_cast<uint64_t>(kBodyMdeg) * 1000000u;
-  int32_t quarter = blocked_us / 4;
+  // v * T in mdeg (float: one multiplication, where 64-bit integers would cost thousands of AVR cycles)
+  float vt = static_cast<float>(m.entry_speed_mdeg_s) * static_cast<float>(blocked_us) * 1e-6f;
+  const float L = static_cast<float>(kBodyMdeg);
+  int32_t quarter = blocked_us >> 2;
   bool passed;
   if (m.drive_us > quarter) {
     passed = true;  // driven along its entry direction: it cannot have turned back
   } else if (m.entry_known) {
-    passed = vt * 10 >= 7 * L && vt <= 2 * L;  // coasting or braked: a pass covers L with L <= v T <= 2 L
+    passed = vt >= 0.7f * L && vt <= 2.0f * L;  // coasting or braked: a pass covers L with L <= v T <= 2 L
   } else if (m.drive_us < -quarter) {
     passed = false;  // slow re-entry against a braking coil
   } else {
-    passed = vt <= 2 * L;  // estimator.py's rule
+    passed = vt <= 2.0f * L;  // estimator.py's rule
   }
   int8_t dir = passed ? m.entry_dir : static_cast<int8_t>(-m.entry_dir);
   int32_t speed;
