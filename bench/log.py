@@ -166,6 +166,7 @@ class LogWriter:
                     f"run `emass log recover {self.path}` first"
                 )
         self._lock = threading.Lock()
+        self._sync_lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
         self._dirty = False
         self._pending_arrivals: list[float] = []
@@ -238,22 +239,25 @@ class LogWriter:
             self.sync()
 
     def sync(self) -> None:
-        """fdatasync now (called by the flusher; callers may call it at the end of a run)."""
-        with self._lock:
-            if self._fd < 0:
-                return
-            self._dirty = False
-            arrivals, self._pending_arrivals = self._pending_arrivals, []
-            fd = self._fd
-            # fdatasync under the lock keeps close() from racing it; writers wait at most one sync
+        """fdatasync what was written so far (the flusher calls it; close() does a last one)."""
+        with self._sync_lock:  # one sync at a time; writers are never blocked by it
+            with self._lock:
+                if self._fd < 0:
+                    return
+                self._dirty = False
+                arrivals, self._pending_arrivals = self._pending_arrivals, []
+                fd = self._fd
+            # outside the write lock: an fdatasync on a busy disk can take long, and the session's I/O
+            # thread (heartbeats!) must never wait for it; close() cannot close fd meanwhile (_sync_lock)
             os.fdatasync(fd)
-            self.stats.syncs += 1
-            if arrivals:
-                now = time.perf_counter()
-                lat = self.stats.latencies_s
-                lat.extend(now - a for a in arrivals)
-                if len(lat) > 2 * self.stats.max_samples:  # keep the most recent samples, bounded memory
-                    del lat[: len(lat) - self.stats.max_samples]
+            now = time.perf_counter()
+            with self._lock:
+                self.stats.syncs += 1
+                if arrivals:
+                    lat = self.stats.latencies_s
+                    lat.extend(now - a for a in arrivals)
+                    if len(lat) > 2 * self.stats.max_samples:  # keep the most recent samples, bounded
+                        del lat[: len(lat) - self.stats.max_samples]
 
     def close(self) -> None:
         with self._lock:
@@ -261,9 +265,9 @@ class LogWriter:
                 return
             self._closed = True
             self._cond.notify_all()
+        self._flusher.join(timeout=5.0)
         self.sync()
-        self._flusher.join(timeout=2.0)
-        with self._lock:
+        with self._sync_lock, self._lock:
             os.close(self._fd)
             self._fd = -1
 

@@ -39,6 +39,8 @@ import atexit
 import collections
 import datetime as _dt
 import enum
+import functools
+import queue
 import signal
 import threading
 import time
@@ -355,6 +357,11 @@ class Session:
         self._last_fault: str | None = None
         self._safety_pending: list[_Pending] = []
         self._last_rx_before_loss_s = 0.0
+        self._results: dict[str, RunResult] = {}
+        self._cat_jobs: queue.Queue[Callable[[], None] | None] = queue.Queue()
+        self._cat_thread = threading.Thread(
+            target=self._catalogue_worker, name="emass-catalogue", daemon=True
+        )
 
     # ------------------------------------------------------------------------------------------ lifecycle
     def __enter__(self) -> Session:
@@ -389,6 +396,7 @@ class Session:
             self.rrd_path = self.log_path.with_suffix(".rrd") if cfg.save_rrd else None
             self._view = LiveView(self.rrd_path, spawn=cfg.view, recording_id=self.session_id)
         _live_sessions.add(self)
+        self._cat_thread.start()
         self._install_signal_handlers()
         self._event(
             "session_start",
@@ -452,6 +460,9 @@ class Session:
                 self._view.close()
             if self.log is not None:
                 self.log.close()
+            self._cat_jobs.put(None)
+            if self._cat_thread.is_alive():
+                self._cat_thread.join(timeout=30.0)
             if self.catalogue is not None and self._own_catalogue:
                 self.catalogue.close()
             _live_sessions.discard(self)
@@ -955,21 +966,28 @@ class Session:
                 "device_state": _name(self.device_state),
             }
             self._event("run_stop", **stop)
-            self.catalogue.finish_run(
-                run.run_id,
-                status=status,
-                reason=reason,
-                stopped_wall=stop["stopped_wall"],
-                log_offset_end=self.log.tell(),
-                stop=stop,
-                results={
-                    "settle_time_s": settle,
-                    "final_angle1_deg": angles[0] if angles else None,
-                    "final_angle2_deg": angles[1] if angles else None,
-                    "cog_x_m": cog[0] if cog else None,
-                    "cog_y_m": cog[1] if cog else None,
-                },
+            # the catalogue write runs on its own thread: SQLite may wait for another writer (busy
+            # timeout), and the I/O thread, which often ends runs, must keep heartbeating meanwhile
+            results = {
+                "settle_time_s": settle,
+                "final_angle1_deg": angles[0] if angles else None,
+                "final_angle2_deg": angles[1] if angles else None,
+                "cog_x_m": cog[0] if cog else None,
+                "cog_y_m": cog[1] if cog else None,
+            }
+            self._cat_jobs.put(
+                functools.partial(
+                    self.catalogue.finish_run,
+                    run.run_id,
+                    status=status,
+                    reason=reason,
+                    stopped_wall=stop["stopped_wall"],
+                    log_offset_end=self.log.tell(),
+                    stop=stop,
+                    results=results,
+                )
             )
+            self._results[run.run_id] = result
             run.result = result
             self._run = None
             self.interlocks.scenario_running = False
@@ -981,6 +999,8 @@ class Session:
             self._cond.notify_all()
 
     def _result_of(self, run_id: str) -> RunResult:
+        if run_id in self._results:
+            return self._results[run_id]
         assert self.catalogue is not None
         row = self.catalogue.get_run(run_id)
         if row.status == "running":
@@ -1532,6 +1552,16 @@ class Session:
             _safe_cb(cb, "link_restored", {"gap_s": gap})
         self._link_lost_at_s = None
         self._notify_status()
+
+    def _catalogue_worker(self) -> None:
+        while True:
+            job = self._cat_jobs.get()
+            if job is None:
+                return
+            try:
+                job()
+            except Exception as exc:  # noqa: BLE001 - the log has the stop record; say the catalogue missed it
+                self._event("catalogue_error", error=f"{type(exc).__name__}: {exc}")
 
     def _clear_link_faults(self) -> None:
         """After a reconnect: a latched WATCHDOG fault that the link gap itself caused is cleared (logged).

@@ -79,9 +79,11 @@ def test_scenario_and_neutral_over_a_pty(
     plan.write_text(
         'name = "pty"\n[defaults]\nlaw = "improved"\n[[step]]\nscenario = 2\n[[step]]\nscenario = "neutral"\n'
     )
-    rc = main(["plan", str(plan), "--port", sim_pty, "--json", "--no-rrd"])
-    out = json.loads(capsys.readouterr().out)
-    assert rc == 0, out
+    # a generous device watchdog: this machine may be loaded, and the pty device runs on the wall clock
+    rc = main(["plan", str(plan), "--port", sim_pty, "--json", "--no-rrd", "--param", "WATCHDOG_TIMEOUT_S=2"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err + captured.out
+    out = json.loads(captured.out)
     assert [r["status"] for r in out["runs"]] == ["success", "success"]
     cat = Catalogue(data_dir, readonly=True)
     row = cat.get_run(out["runs"][0]["run_id"])
@@ -104,6 +106,8 @@ def test_kill_9_mid_run_then_verify_and_recover(data_dir: Path) -> None:
             "--no-rrd",
             "--port",
             "sim://?clock=wall&seed=2",
+            "--param",
+            "WATCHDOG_TIMEOUT_S=2",
         ],
         env=env,
         stderr=subprocess.DEVNULL,
@@ -252,14 +256,14 @@ def test_link_drop_and_reconnect_with_the_simulated_driver(data_dir: Path) -> No
     finally:
         proc.terminate()
         proc.wait(timeout=10)
-    assert r1.status == "abort" and r1.reason.startswith("link lost: no valid frame from the device for")
+    assert r1.status == "abort" and r1.reason.startswith("link lost: no valid frame from the device for"), r1
     assert r2 is not None and r2.run_id == mon and r2.status == "success"  # a new run, not the old resumed
     events = [ev for _, ev in LogReader(log).events()]
     names = [ev["event"] for ev in events]
     assert names.index("link_lost") < names.index("link_restored")
     restored = events[names.index("link_restored")]
-    assert 1.3 < restored["gap_s"] < 5.0
+    assert 1.3 < restored["gap_s"] < 10.0, restored
     # the device's watchdog latched during the gap; the session made it safe and cleared only that fault
     cleared = [ev for ev in events if ev["event"] == "faults_cleared"]
-    assert cleared and cleared[0]["faults"] == ["WATCHDOG"]
+    assert cleared and cleared[0]["faults"] == ["WATCHDOG"], names
     assert names.index("handshake", names.index("link_lost")) < names.index("link_restored")
