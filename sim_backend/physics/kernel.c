@@ -204,22 +204,30 @@ static void law_improved(const em_tables *T, const em_run *R, em_state *S, em_re
         } else if (ae < R->hold_enter_m && fabs(v) < R->hold_enter_v) {
             S->holding[j] = 1;
         }
+        /* A magnet that a switched-on coil repels (polarity -1 on unidirectional switches) is driven by
+         * pushing: the coils behind it in the wanted direction, and held by the target's two neighbours. */
+        int pushed = R->driver == DRIVER_UNIDIRECTIONAL && R->coupling == COUPLING_MACHINE && R->polarity[j] < 0;
         if (S->holding[j]) {
             int32_t c = ifloor(R->target_m[j] * T->inv_pitch + 0.5);
-            c = mod_coil(c, T->n_coils);
-            put(req, A, j, c, R->hold_current_a);
+            if (pushed) {
+                put(req, A, j, mod_coil(c - 1, T->n_coils), R->hold_current_a);
+                put(req, A, j, mod_coil(c + 1, T->n_coils), R->hold_current_a);
+            } else {
+                put(req, A, j, mod_coil(c, T->n_coils), R->hold_current_a);
+            }
             continue;
         }
         double u = e >= 0 ? 1.0 : -1.0;
         double sigma = (v * u < 0 || v * v < 2.0 * R->brake_decel_m_s2 * ae) ? u : -u;
-        /* nearest coil strictly beyond switch_ahead_m in direction sigma */
+        /* nearest coil strictly beyond switch_ahead_m in direction side: sigma (pull) or -sigma (push) */
+        double side = pushed ? -sigma : sigma;
         double x = S->s[j] * T->inv_pitch;
         double w = R->switch_ahead_m * T->inv_pitch;
         int32_t k;
-        if (sigma > 0) k = ifloor(x + w) + 1;
+        if (side > 0) k = ifloor(x + w) + 1;
         else k = -ifloor(-(x - w)) - 1; /* ceil(x - w) - 1 */
         for (int m = 0; m < 2; m++) {
-            int32_t c = k + (sigma > 0 ? m : -m);
+            int32_t c = k + (side > 0 ? m : -m);
             c = mod_coil(c, T->n_coils);
             put(req, A, j, c, R->i_max);
         }

@@ -28,6 +28,11 @@ distance, 3 mm), hold thresholds (enter |e| < 1 mm and |v| < 0.05 m/s, exit |e| 
    magnet: with x = s / P, k = floor(x + w / P) + 1 for sigma > 0 (coils k, k+1), k = ceil(x - w / P) - 1
    for sigma < 0 (coils k, k-1), indices mod 32.
 
+Unidirectional switches (the prototype): a switched-on coil repels magnet 2 (polarity -1), so for that
+magnet step 4 picks the two nearest coils on the *other* side (direction -sigma, beyond w: a coil behind the
+magnet pushes it forward) and step 2 holds it with the target coil's two neighbours (each pushes it back
+towards the target). Magnet 1 and every magnet on an H-bridge use the attracting form above.
+
 All comparisons are of distances against constants: in the firmware use integer micrometres for s and e,
 mm/s for v, and compare v^2 against 2 a_b |e| in 64-bit integers (no square root, no division); s and v
 come from the gate estimator (a gate edge gives s exactly, the time between edges gives v). a_b is set below

@@ -202,6 +202,12 @@ def run_reproduction(out_dir: str | Path, config: MechanismConfig | None = None,
     data["improved"] = {f"malfunction_{n}": _malfunction_entry(machine_cfg, improved_runs[n], n)
                         for n in SCENARIOS}
     data["improved"]["coupling"] = "machine"
+    uni_cfg = machine_cfg.replace(**{"drive.driver": "unidirectional"})
+    um = Model(uni_cfg)
+    data["improved_unidirectional"] = {
+        f"malfunction_{n}": _malfunction_entry(uni_cfg, malfunction(um, n, "improved",
+                                                                     IMPROVED_DURATION_S), n)
+        for n in SCENARIOS}
     hold = ImprovedParams().hold_current_a
     data["improved"]["hold_current_a"] = hold
     data["improved"]["hold_force_at_1mm_n"] = round(float(-hold * t.f(0.001)), 4)
@@ -211,7 +217,7 @@ def run_reproduction(out_dir: str | Path, config: MechanismConfig | None = None,
         for n in SCENARIOS}
     # robustness of the improved law: +-30% force scale and friction, both couplings
     rob: dict[str, Any] = {}
-    for label, model in (("machine", mm), ("paper", pm)):
+    for label, model in (("machine", mm), ("paper", pm), ("machine_unidirectional", um)):
         worst_settle, worst_over, unsettled = 0.0, 0.0, 0
         for n in SCENARIOS:
             sc = SCENARIOS[n]
@@ -229,7 +235,6 @@ def run_reproduction(out_dir: str | Path, config: MechanismConfig | None = None,
                       "unsettled_runs": unsettled, "runs": len(ROBUSTNESS_GRID) * len(SCENARIOS)}
     data["improved_robustness"] = {"grid_force_scale_x_friction": ROBUSTNESS_GRID, **rob}
     # eq. 13 on the machine as built (shared coils) and with the prototype's unidirectional switches
-    uni_cfg = machine_cfg.replace(**{"drive.driver": "unidirectional"})
     for label, cfgx in (("eq13_machine_bidirectional", machine_cfg),
                         ("eq13_machine_unidirectional", uni_cfg)):
         mx = Model(cfgx)
@@ -418,18 +423,23 @@ def render_report(d: dict[str, Any], plots: list[str]) -> str:
         "## Beyond the paper: our improved law on the machine as built",
         "",
         "Switching-curve bang-bang with coil commutation and a holding coil (sim_backend/physics/laws.py, "
-        "`ImprovedLaw`); every coil acts on both magnets (machine coupling, H-bridge), i_max = 10 A.",
+        "`ImprovedLaw`); every coil acts on both magnets (machine coupling, H-bridge), i_max = 10 A. On "
+        "unidirectional switches it pushes magnet 2 (polarity -1) from behind instead of pulling it, and "
+        "holds it between the target's two neighbours.",
         "",
-        "| malfunction | eq. 13 (paper coupling) | improved (machine coupling) | speed-up | overshoot |",
-        "|---|---|---|---|---|",
+        "| malfunction | eq. 13 (paper coupling) | improved (machine coupling) | speed-up | overshoot | "
+        "improved on unidirectional switches |",
+        "|---|---|---|---|---|---|",
     ]
     for n in range(1, 5):
         e, im = d[f"malfunction_{n}"], d["improved"][f"malfunction_{n}"]
+        iu = d["improved_unidirectional"][f"malfunction_{n}"]
         sp = d["improved"]["speedup_vs_eq13"][f"malfunction_{n}"]
         lines.append(f"| {e['failed_motor']} | {_fmt(e['settle_s'])} | {_fmt(im['settle_s'])} (final "
                      f"{im['final_deg'][0]:.2f}/{im['final_deg'][1]:.2f} deg) | "
                      f"{f'{sp:.1f} x' if sp else 'eq. 13 does not settle'} | "
-                     f"{max(im['max_overshoot_m']) * 1000:.2f} mm |")
+                     f"{max(im['max_overshoot_m']) * 1000:.2f} mm | {_fmt(iu['settle_s'])}, overshoot "
+                     f"{max(iu['max_overshoot_m']) * 1000:.2f} mm |")
     rb = d["improved_robustness"]
     lines += [
         "",
@@ -439,7 +449,10 @@ def render_report(d: dict[str, Any], plots: list[str]) -> str:
         f"{rb['machine']['worst_overshoot_m'] * 1000:.2f} mm, {rb['machine']['unsettled_runs']} of "
         f"{rb['machine']['runs']} runs unsettled; paper coupling worst {rb['paper']['worst_settle_s']:.3f} "
         "s, "
-        f"{rb['paper']['worst_overshoot_m'] * 1000:.2f} mm, {rb['paper']['unsettled_runs']} unsettled. "
+        f"{rb['paper']['worst_overshoot_m'] * 1000:.2f} mm, {rb['paper']['unsettled_runs']} unsettled; "
+        f"unidirectional switches worst {rb['machine_unidirectional']['worst_settle_s']:.3f} s, "
+        f"{rb['machine_unidirectional']['worst_overshoot_m'] * 1000:.2f} mm, "
+        f"{rb['machine_unidirectional']['unsettled_runs']} unsettled. "
         "One coil is 39.27 mm.",
         "",
         "What holds a magnet at its target: with eq. 13 all coils go off inside the dead band "

@@ -27,9 +27,10 @@ def test_twice_as_fast_as_eq13(number: int) -> None:
         assert abs((ours.final_deg[j] - sc.targets_deg[j] + 180) % 360 - 180) < 0.5
 
 
-@pytest.mark.parametrize("coupling", ["machine", "paper"])
-def test_robust_to_30_percent_force_and_friction_error(coupling: str) -> None:
-    cfg = CFG.replace(**{"drive.coupling": coupling})
+@pytest.mark.parametrize("coupling,driver", [("machine", "bidirectional"), ("paper", "bidirectional"),
+                                             ("machine", "unidirectional")])
+def test_robust_to_30_percent_force_and_friction_error(coupling: str, driver: str) -> None:
+    cfg = CFG.replace(**{"drive.coupling": coupling, "drive.driver": driver})
     model = Model(cfg)
     mu0 = cfg.mechanics.friction_coefficient
     variants = [{"force_scale": fs, "mu": mu * mu0} for fs in (0.7, 0.85, 1.0, 1.15, 1.3)
@@ -44,10 +45,11 @@ def test_robust_to_30_percent_force_and_friction_error(coupling: str) -> None:
             assert max(res.max_overshoot_m) < PITCH_M, (number, var)
 
 
-def test_unidirectional_machine_needs_the_h_bridge() -> None:
-    """Documented limitation: the improved law asks for attraction of magnet 2, which unidirectional
-    switches turn into repulsion; it needs the H-bridge (drive.driver = bidirectional)."""
-    sc = SCENARIOS[1]
-    res = Model(CFG.replace(**{"drive.driver": "unidirectional"})).simulate(
-        LawSpec("improved", sc.coils, sc.targets_deg), 3.0)
-    assert res.settle_s(1) is None
+def test_works_on_the_prototypes_unidirectional_switches() -> None:
+    """With one-way switches a coil repels magnet 2 (polarity -1): the law pushes it instead of pulling
+    (coils behind it; held by the target's two neighbours), so all four scenarios settle as fast."""
+    model = Model(CFG.replace(**{"drive.driver": "unidirectional"}))
+    for sc in SCENARIOS.values():
+        res = model.simulate(LawSpec("improved", sc.coils, sc.targets_deg), 3.0)
+        assert res.settle_s() is not None and res.settle_s() < 0.45
+        assert max(res.max_overshoot_m) < 0.005

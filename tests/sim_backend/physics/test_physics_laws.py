@@ -88,6 +88,19 @@ def test_improved_law_drives_brakes_and_holds() -> None:
     assert on(i) == {14, 18} and i[14] == pytest.approx(4.0) and i[18] == pytest.approx(-4.0)
 
 
+def test_improved_law_pushes_magnet_2_with_one_way_switches() -> None:
+    cfg = CFG.replace(**{"drive.driver": "unidirectional"})
+    law = ImprovedLaw(cfg, coil_sets=SCENARIOS[1].coils, targets_deg=(157.5, 202.5))
+    # magnet 2 at rest at 270 deg must go down: the coils above it (paper 26, 27 = indices 25, 26) push it
+    i = law.currents(0.0, (90.0, 270.0), (0.0, 0.0))
+    assert i[25] == 10.0 and i[26] == 10.0 and i[23] == 0.0 and i[22] == 0.0
+    assert i[9] == 10.0 and i[10] == 10.0            # magnet 1 is still pulled
+    assert np.all(i >= 0.0)
+    law.reset()
+    i = law.currents(0.0, (157.45, 202.55), (0.0, 0.0))
+    assert on(i) == {14, 17, 19}                     # magnet 2 held by the two neighbours of coil 19 (paper)
+
+
 def test_bad_inputs() -> None:
     law = CoilSequenceLaw(CFG, coil_sets=((1,), ()), targets_deg=(11.25, 0.0))
     with pytest.raises(ConfigError, match="one value per magnet"):
