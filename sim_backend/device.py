@@ -240,6 +240,7 @@ class SimDevice:
             EstimatorConfig(coil_count=geo.n_coils, radius_m=geo.radius_m,
                             magnet_length_m=geo.magnet_length_m),
             time_s=start_s, model=PhysicsMotionModel(self.mechanism))
+        self.estimator.config.edge_grace_s = self._edge_grace_s()
         # debounce: raw state per gate, when it last changed, and the state reported
         self._gate_raw = list(self.plant.gate_blocked)
         self._gate_raw_since = [start_s] * self.coil_count
@@ -666,7 +667,15 @@ class SimDevice:
         except ConfigError:
             return ErrorCode.OUT_OF_RANGE, [], None
         self.params[spec.param] = value
+        if spec.param == Param.GATE_DEBOUNCE_US:
+            self.estimator.config.edge_grace_s = self._edge_grace_s()
         return None, [ParamValue(param=spec.param, value=value)], None
+
+    def _edge_grace_s(self) -> float:
+        """How late a gate edge can reach the estimator: sensor latency and jitter, debounce, one loop."""
+        s = self.mechanism.sensors
+        return (s.gate_latency_s + s.gate_jitter_s + self.params[Param.GATE_DEBOUNCE_US] * 1e-6
+                + self.options.loop_dt_s)
 
     def _cmd_get_param(self, msg: Message) -> _Result:
         assert isinstance(msg, GetParam)

@@ -66,6 +66,8 @@ class EstimatorConfig:
     rest_relax_s: float = 0.2
     # integration step of the model-based prediction
     model_step_s: float = 0.0005
+    # how late a gate edge may arrive after the prediction reached the gate (latency + jitter + debounce)
+    edge_grace_s: float = 0.002
 
     @property
     def pitch_deg(self) -> float:
@@ -104,6 +106,8 @@ class MagnetEstimate:
     last_update_s: float = 0.0
     # the last clear was taken for a pass although a reversal was possible
     ambiguous_clear: bool = False
+    # since when the prediction has been held at a gate it should have reached (None: not held)
+    clamped_since_s: float | None = None
 
 
 @dataclass(slots=True)
@@ -250,10 +254,16 @@ class GateEstimator:
         off = signed_diff_deg(angle, g)
         if abs(off) > lim:
             off = math.copysign(lim, off)
-            # between two gates: it would have blocked a gate by now and none did, so it stopped short of
-            # it. (Inside a beam the limits are where the beam clears, which a debounce may hide a while.)
+            # Between two gates: it would have blocked a gate by now. Its edge may still be on its way
+            # (sensor latency, debounce): keep the speed that long, then conclude it stopped short.
+            # (Inside a beam the limits are where the beam clears, which a debounce may hide likewise.)
             if m.in_gate is None and m.velocity_deg_s * off > 0:
-                m.velocity_deg_s = 0.0
+                if m.clamped_since_s is None:
+                    m.clamped_since_s = self._t
+                elif self._t - m.clamped_since_s > cfg.edge_grace_s:
+                    m.velocity_deg_s = 0.0
+        else:
+            m.clamped_since_s = None
         m.angle_deg = wrap_deg(g + off)
 
     # ------------------------------------------------------------------ edges
@@ -317,6 +327,7 @@ class GateEstimator:
             speed = abs(m.velocity_deg_s)
         m.in_gate = gate % cfg.coil_count
         m.ambiguous_clear = False
+        m.clamped_since_s = None
         m.entry_dir = direction
         m.entry_time_s = time_s
         m.entry_speed_deg_s = speed

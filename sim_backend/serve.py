@@ -192,17 +192,16 @@ def serve(engine: SimEngine, endpoint: _Endpoint, duration_s: float = 0.0, perio
             now = time.monotonic() - t0
             if duration_s and now >= duration_s:
                 break
-            readable, _, _ = select.select(endpoint.fileno_for_select(), [], [], period_s)
-            now = time.monotonic() - t0
+            behind = engine.t_s < time.monotonic() - t0 - period_s
+            readable, _, _ = select.select(endpoint.fileno_for_select(), [], [], 0.0 if behind else period_s)
             data = endpoint.service(readable)
             if data:
-                # The bytes arrived at some time since the last pass; if this process was starved of CPU,
-                # the simulation is behind the wall clock and catches up below. Delivering them at the start
-                # of the catch-up (not at its end) keeps a starved server from seeing a host that fell silent
-                # (a false watchdog).
+                # the bytes enter at the simulation's time: if this process was starved of CPU the simulation
+                # runs behind the wall clock for a while (SimEngine.pace) and must not see a silence the
+                # host did not make (a false watchdog)
                 engine.host_write(data, engine.t_s)
-            engine.run_until(now)
-            out = engine.host_read(now)
+            t_sim = engine.pace(time.monotonic() - t0)
+            out = engine.host_read(t_sim)
             if out:
                 endpoint.write(out)
     finally:

@@ -39,6 +39,8 @@ from emass.protocol.transport import BaseTransport, register_scheme
 from emass.sim_backend.device import DeviceOptions, SimDevice
 from emass.sim_backend.link import TIME_EPS_S, ImpairedLink, LinkImpairments
 
+MAX_CATCHUP_S = 0.02
+"""Real-time pacing: the most simulated time one pacing step may run (see :meth:`SimEngine.pace`)."""
 _MAX_BLOCK_S = 3600.0
 """A read with ``timeout=None`` gives up after this much simulated silence (a device sends 5 Hz heartbeats,
 so this only ends reads on a link that is down for good)."""
@@ -63,6 +65,18 @@ class SimEngine:
     def host_read(self, t_s: float, max_bytes: int | None = None) -> bytes:
         """Bytes that have reached the host by ``t_s``."""
         return self.link.to_host.receive(t_s, max_bytes)
+
+    def pace(self, wall_s: float) -> float:
+        """Advance towards wall-clock time ``wall_s`` (s since start), by at most MAX_CATCHUP_S per call;
+        returns the simulation time reached.
+
+        A starved process (a busy machine) then runs the simulation slower than real time for a while
+        instead of jumping: host bytes read after a stall are taken in at the simulation time they find,
+        so the device never sees a silence the host did not make (no false watchdog), and the simulation
+        stays causal. The device's clock then lags the wall clock, which a host's clock mapping absorbs.
+        """
+        self.run_until(min(wall_s, self.t_s + MAX_CATCHUP_S))
+        return self.t_s
 
     def run_until(self, t_s: float, stop_on_output: bool = False) -> float:
         """Advance to ``t_s`` and return the time reached.
@@ -185,10 +199,11 @@ class SimTransport(BaseTransport):
         period = self.engine.device.options.loop_dt_s
         while not self._closed:
             with self._lock:
-                self.engine.run_until(self._now())
+                behind = self.engine.pace(self._now()) < self._now() - period
                 if self.engine.link.to_host.next_arrival_s() is not None:
                     self._data.notify_all()
-            time.sleep(period)
+            if not behind:
+                time.sleep(period)
 
     # ------------------------------------------------------------------ Transport interface
 
@@ -208,8 +223,8 @@ class SimTransport(BaseTransport):
         with self._lock:
             deadline = time.monotonic() + (_MAX_BLOCK_S if timeout is None else timeout)
             while True:
-                self.engine.run_until(self._now())
-                data = self.engine.host_read(self._now(), max_bytes)
+                t = self.engine.pace(self._now())
+                data = self.engine.host_read(t, max_bytes)
                 remaining = deadline - time.monotonic()
                 if data or remaining <= 0:
                     return data
@@ -218,9 +233,8 @@ class SimTransport(BaseTransport):
     def write(self, data: bytes) -> None:
         self._check_open("write")
         with self._lock:
-            t = self.clock.monotonic() if isinstance(self.clock, VirtualClock) else self._now()
-            if not isinstance(self.clock, VirtualClock):
-                self.engine.run_until(t)
+            # on the wall clock the bytes enter at the simulation's time (see SimEngine.pace)
+            t = self.clock.monotonic() if isinstance(self.clock, VirtualClock) else self.engine.t_s
             self.engine.host_write(data, t)
 
     def close(self) -> None:

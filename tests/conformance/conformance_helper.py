@@ -15,6 +15,8 @@ from emass.protocol.messages import (
     DeviceHeartbeat,
     DeviceState,
     ErrorCode,
+    Fault,
+    FaultCode,
     GetParam,
     Hello,
     HelloReply,
@@ -93,6 +95,15 @@ class Device:
 
     def state(self) -> DeviceState:
         return DeviceState(self.heartbeat().state)
+
+    def expect_state(self, want: DeviceState) -> None:
+        """The next HEARTBEAT shows ``want``; otherwise fail naming the faults the device reported."""
+        got = self.state()
+        if got != want:
+            faults = [(FaultCode(f.code).name if f.code in FaultCode._value2member_map_ else f.code, f.detail,
+                       f.device_time_us) for f in self.link.messages(Fault)]
+            raise AssertionError(f"{self.name}: device state {got.name}, expected {want.name}; "
+                                 f"FAULT frames received: {faults}")
 
     def scenario_end(self, timeout_s: float, since: int | None = None) -> ScenarioStatus:
         """The SCENARIO_STATUS that ends the running scenario (state no longer RUNNING)."""

@@ -106,7 +106,7 @@ def test_set_param_range_rounding_and_refusals(device: Device) -> None:
 def test_coils_need_arm_and_respect_limits(device: Device) -> None:
     assert device.nack(SetCoil(coil=3, current_ma=1000)) in (ErrorCode.NOT_ARMED, ErrorCode.BAD_STATE)
     device.ack(Arm())
-    assert device.state() == DeviceState.ARMED
+    device.expect_state(DeviceState.ARMED)
     assert device.nack(SetCoil.unchecked(coil=32, current_ma=1000, max_on_ms=0)) == ErrorCode.OUT_OF_RANGE
     assert device.nack(SetCoil.unchecked(coil=3, current_ma=10001, max_on_ms=0)) == ErrorCode.OUT_OF_RANGE
     assert device.nack(SetCoil.unchecked(coil=3, current_ma=1000, max_on_ms=5001)) == ErrorCode.OUT_OF_RANGE
@@ -122,7 +122,7 @@ def test_coils_need_arm_and_respect_limits(device: Device) -> None:
     device.ack(Disarm())
     cs = device.link.wait_for(lambda m: isinstance(m, CoilState) and m.energised == 0, 1.0, since=mark)
     assert cs is not None, "DISARM must switch every coil off"
-    assert device.state() == DeviceState.IDLE
+    device.expect_state(DeviceState.IDLE)
 
 
 def test_coil_switches_off_at_its_max_on_time(device: Device) -> None:
@@ -140,11 +140,11 @@ def test_estop_latches_until_disarm(device: Device) -> None:
     mark = device.link.mark()
     device.ack(Estop())
     assert device.link.wait_for(lambda m: isinstance(m, CoilState) and m.energised == 0, 1.0, since=mark)
-    assert device.state() == DeviceState.ESTOP
+    device.expect_state(DeviceState.ESTOP)
     assert device.nack(Arm()) in (ErrorCode.BAD_STATE, ErrorCode.FAULT_ACTIVE)
     assert device.nack(SetCoil(coil=12, current_ma=3000)) in (ErrorCode.NOT_ARMED, ErrorCode.BAD_STATE)
     device.ack(Disarm())
-    assert device.state() == DeviceState.IDLE
+    device.expect_state(DeviceState.IDLE)
     device.ack(Arm())
 
 
@@ -215,7 +215,7 @@ def test_bad_frames_are_counted_not_answered(device: Device) -> None:
     assert not [m for m in device.link.messages((Ack, Nack), since=mark) if m.acked_seq == seq]
     after = device.heartbeat()
     assert (after.rx_errors - before.rx_errors) & 0xFFFF == 1
-    assert device.state() == DeviceState.IDLE  # the corrupted ARM was not executed
+    device.expect_state(DeviceState.IDLE)  # the corrupted ARM was not executed
 
 
 def test_unknown_command_and_bad_length_are_nacked(device: Device) -> None:
@@ -262,7 +262,7 @@ def test_malfunction_scenario_reaches_table2_targets(device: Device, scenario: i
     statuses = device.link.messages(ScenarioStatus, since=mark)
     assert statuses[0].state == ScenarioState.RUNNING
     assert device.link.messages(GateEvent, since=mark), "magnets moving past gates produce GATE_EVENTs"
-    assert device.state() == DeviceState.ARMED  # a finished scenario leaves the device armed
+    device.expect_state(DeviceState.ARMED)  # a finished scenario leaves the device armed
 
 
 def _end_angles(end: ScenarioStatus) -> tuple[float, float]:
@@ -310,7 +310,7 @@ def test_stop_scenario_aborts_and_stays_armed(device: Device) -> None:
     end = device.scenario_end(1.0, since=mark)
     assert end.state == ScenarioState.ABORTED and end.result == ScenarioResult.ABORTED
     assert device.link.wait_for(lambda m: isinstance(m, CoilState) and m.energised == 0, 1.0, since=mark)
-    assert device.state() == DeviceState.ARMED
+    device.expect_state(DeviceState.ARMED)
 
 
 def test_set_estimate_only_while_not_running(device: Device) -> None:

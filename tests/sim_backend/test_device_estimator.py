@@ -137,3 +137,35 @@ def test_wrap_helpers() -> None:
     assert wrap_deg(-1.0) == 359.0 and wrap_deg(361.0) == pytest.approx(1.0)
     assert signed_diff_deg(1.0, 359.0) == pytest.approx(2.0)
     assert CFG.slot_of(359.0) == 0 and CFG.slot_of(5.0) == 0 and CFG.slot_of(6.0) == 1
+
+
+@pytest.mark.parametrize("scenario", [1, 2])
+def test_model_estimator_follows_the_physics_plant(scenario: int) -> None:
+    """Feed a passive model-based estimator the gate edges of a real plant run (the improved law on true
+    positions drives the coils) and compare it with the truth all along."""
+    from emass.sim_backend.estimator import PhysicsMotionModel
+    from emass.sim_backend.physics.config import SCENARIOS, load_config
+    from emass.sim_backend.physics.laws import ImprovedLaw
+    from emass.sim_backend.physics.plant import Plant
+
+    cfg = load_config(None)
+    spec = SCENARIOS[scenario]
+    plant = Plant(cfg, seed=1)
+    law = ImprovedLaw(cfg, coil_sets=spec.coils, targets_deg=spec.targets_deg)
+    est = GateEstimator((90.0, 270.0), model=PhysicsMotionModel(cfg))
+    dt = 0.001
+    errors = []
+    for k in range(1, 1001):
+        t = k * dt
+        currents = [float(c) for c in law.currents(t, tuple(plant.angles_deg), tuple(plant.velocities_deg_s))]
+        plant.set_coil_currents(currents)
+        est.set_coil_currents(currents, t - dt)
+        for edge in plant.advance(dt):
+            assert est.on_edge(edge.gate, edge.blocked, edge.t_s) is None
+        est.predict(t)
+        truth = plant.angles_deg
+        errors.append(max(abs(signed_diff_deg(est.angles_deg()[i], truth[i])) for i in range(2)))
+    assert est.stats.inconsistent == 0
+    # within about a third of a gate pitch while moving at up to ~1 m/s, and on target at the end
+    assert max(errors) < 4.0
+    assert errors[-1] < 0.6

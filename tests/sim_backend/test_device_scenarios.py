@@ -7,7 +7,7 @@ Stated tolerances:
   time (``elapsed`` of the SETTLED status minus SETTLE_TIME_S, the instant the magnets entered the band for
   good) is within 0.05 s of the physics run's settle time, and the final true angles within 0.3 deg;
 * gate sensing (the device's own estimate): settled, the true final angles within 1.0 deg of Table 2 and the
-  settle time within 0.2 s of the physics run.
+  settle time within 0.1 s of the physics run.
 
 The difference with ideal sensing comes from the device's 1 ms control loop (the physics kernel evaluates
 the law every 0.1 ms step); with the gates from the estimate's error of a fraction of a degree.
@@ -88,7 +88,7 @@ def test_gate_sensing_reaches_table2_targets(scenario: int) -> None:
     assert abs(signed_diff_deg(true[0], spec.target1_deg)) <= 1.0
     assert abs(signed_diff_deg(true[1], spec.target2_deg)) <= 1.0
     settle_s, _ = physics_run(scenario)
-    assert abs((end.elapsed_us / 1e6 - 0.3) - settle_s) <= 0.2
+    assert abs((end.elapsed_us / 1e6 - 0.3) - settle_s) <= 0.1
     est = tr.device.estimator  # type: ignore[attr-defined]
     assert est.stats.edges > 0 and est.stats.inconsistent == 0
 

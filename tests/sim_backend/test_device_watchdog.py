@@ -66,8 +66,9 @@ def test_silence_during_a_scenario_fails_it_and_de_energises() -> None:
     link = HostLink(tr)
     link.command(Arm())
     mark = link.mark()
-    link.command(RunScenario.predefined(1, law=ControlLaw.EQ13))  # eq. 13 takes 1.8 s: still running
-    link.pump(0.1)
+    # the improved law keeps two coils per magnet on until it settles (~0.67 s for motor II)
+    link.command(RunScenario.predefined(2, law=ControlLaw.IMPROVED))
+    link.pump(0.05)
     assert tr.device.plant.coil_currents_a.any()
     t_silent, t_off = coils_off_after_silence(link, 1.0)
     assert t_off - t_silent <= 0.5 + LOOPS_3
