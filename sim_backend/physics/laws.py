@@ -40,9 +40,10 @@ the smallest braking deceleration the two-coil commutation gives at force scale 
 coil profile of forces.py), so a +-30% error in force scale or friction cannot make it overshoot by more
 than the few millimetres the holding coil absorbs.
 
-Measured (tests/sim_backend/physics/test_physics_improved_gates.py): closed at 1 kHz on the gate
-estimator of emass.sim_backend.estimator (the firmware's algorithm, no true positions), it settles the four
-malfunctions in 0.53-0.57 s with at most 3.7 deg of overshoot; on true positions in 0.25-0.38 s.
+Measured (``pytest -s tests/sim_backend/physics/test_physics_improved_gates.py``): closed at 1 kHz on the
+gate estimator of emass.sim_backend.estimator (the firmware's algorithm, no true positions), it settled the
+four malfunctions in 0.36-0.50 s with at most 1 deg of overshoot (2.9 deg with a 30 % force or friction
+error), with either driver; on true positions in 0.25-0.39 s.
 """
 
 from __future__ import annotations

@@ -22,8 +22,10 @@ def closed_loop_on_gates(number: int, plant_cfg: MechanismConfig = CFG, duration
     """Run; return (last time a magnet was > 2 mm from its target, worst overshoot in deg, final angles)."""
     sc = SCENARIOS[number]
     plant = Plant(plant_cfg, seed=number)
-    law = scenario_law("improved", sc, CFG)            # the law and the estimator use nominal parameters
-    est = GateEstimator(tuple(CFG.mechanics.initial_deg), model=PhysicsMotionModel(CFG))
+    # the law and the estimator know the driver but only the nominal force scale and friction
+    nominal = CFG.replace(**{"drive.driver": plant_cfg.drive.driver})
+    law = scenario_law("improved", sc, nominal)
+    est = GateEstimator(tuple(CFG.mechanics.initial_deg), model=PhysicsMotionModel(nominal))
     tol_deg = np.degrees(CFG.simulation.settle_tolerance_m / CFG.geometry.radius_m)
     start = CFG.mechanics.initial_deg
     direction = [np.sign((sc.targets_deg[j] - start[j] + 180) % 360 - 180) for j in range(2)]
@@ -43,10 +45,12 @@ def closed_loop_on_gates(number: int, plant_cfg: MechanismConfig = CFG, duration
     return last_out, overshoot, plant.angles_deg
 
 
+@pytest.mark.parametrize("driver", ["bidirectional", "unidirectional"])
 @pytest.mark.parametrize("number", [1, 2, 3, 4])
-def test_improved_law_on_gate_estimates(number: int) -> None:
-    settle, overshoot, final = closed_loop_on_gates(number)
-    print(f"malfunction {number}: settle {settle:.3f} s on gate estimates, overshoot {overshoot:.2f} deg")
+def test_improved_law_on_gate_estimates(number: int, driver: str) -> None:
+    settle, overshoot, final = closed_loop_on_gates(number, CFG.replace(**{"drive.driver": driver}))
+    print(f"malfunction {number}, {driver}: settle {settle:.3f} s on gate estimates, "
+          f"overshoot {overshoot:.2f} deg")
     assert settle <= 0.8, "at least twice as fast as eq. 13's 1.6 s"
     assert overshoot < PITCH_DEG
     np.testing.assert_allclose(final, SCENARIOS[number].targets_deg, atol=0.6)
