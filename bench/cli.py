@@ -22,6 +22,7 @@ SUBCOMMAND_MODULES: list[str] = [
     "emass.bench.commands",
     "emass.bench.mavlink_cli",
     "emass.bench.flash",
+    "emass.sim_backend.emu.cli",
     "emass.analysis.cli",
 ]
 
