@@ -25,6 +25,12 @@ from .compare import RunComparison
 from .resim import cog_xy
 
 MAGNET_COLORS = ("#d62728", "#1f77b4")
+MAX_PLOT_POINTS = 20000
+"""Longest series drawn (an hour-long run is thinned to this, evenly; metrics always use everything)."""
+
+
+def _thin(n: int) -> slice:
+    return slice(None, None, max(1, n // MAX_PLOT_POINTS))
 
 
 def _mpl() -> Any:
@@ -62,19 +68,22 @@ def plot_run(c: RunComparison, out_dir: Path, stem: str) -> list[Path]:
     run, tr = c.run, c.trace
     t0 = run.run_start_s
     files: list[Path] = []
-    in_run = (tr.t_s >= t0 - 0.05) & (tr.t_s <= run.run_end_s)
+    in_run = np.nonzero((tr.t_s >= t0 - 0.05) & (tr.t_s <= run.run_end_s))[0]
+    in_run = in_run[_thin(len(in_run))]
     ts = tr.t_s[in_run] - t0
     sim_ang = tr.angle_deg[in_run] % 360.0
+    mt = _thin(len(run.magnet_t_s))
+    mag_t, mag_deg = run.magnet_t_s[mt], run.magnet_deg[mt]
 
     fig, ax = plt.subplots(figsize=(9, 4.8))
     for j in range(2):
         ref = sim_ang[:, j]
         ax.plot(ts, ref, color=MAGNET_COLORS[j], lw=1.4, label=f"magnet {j + 1} simulated")
-        if len(run.magnet_t_s):
-            refm = np.interp(run.magnet_t_s, tr.t_s, tr.angle_deg[:, j] % 360.0)
+        if len(mag_t):
+            refm = np.interp(mag_t, tr.t_s, tr.angle_deg[:, j] % 360.0)
             ax.plot(
-                run.magnet_t_s - t0,
-                _unwrap_near(run.magnet_deg[:, j], refm),
+                mag_t - t0,
+                _unwrap_near(mag_deg[:, j], refm),
                 "o",
                 ms=3,
                 color=MAGNET_COLORS[j],
@@ -82,6 +91,7 @@ def plot_run(c: RunComparison, out_dir: Path, stem: str) -> list[Path]:
                 label=f"magnet {j + 1} device estimate",
             )
     et, ea, em = edge_centres_deg(c)
+    et, ea, em = et[_thin(len(et))], ea[_thin(len(ea))], em[_thin(len(em))]
     for j in range(2):
         sel = em == j
         if sel.any():
@@ -107,13 +117,11 @@ def plot_run(c: RunComparison, out_dir: Path, stem: str) -> list[Path]:
     total = 2 * tr.magnet_mass_kg + 2.5
     fig, axs = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
     sim_cog = cog_xy(sim_ang, tr.magnet_mass_kg, tr.radius_m, total) * 1e3
-    est_cog = (
-        cog_xy(run.magnet_deg, tr.magnet_mass_kg, tr.radius_m, total) * 1e3 if len(run.magnet_t_s) else None
-    )
+    est_cog = cog_xy(mag_deg, tr.magnet_mass_kg, tr.radius_m, total) * 1e3 if len(mag_t) else None
     for k, name in enumerate(("x_c", "y_c")):
         axs[k].plot(ts, sim_cog[:, k], lw=1.4, label=f"{name} simulated")
         if est_cog is not None:
-            axs[k].plot(run.magnet_t_s - t0, est_cog[:, k], "o", ms=3, label=f"{name} from the gates")
+            axs[k].plot(mag_t - t0, est_cog[:, k], "o", ms=3, label=f"{name} from the gates")
         axs[k].set_ylabel(f"{name} (mm)")
         axs[k].grid(alpha=0.3)
         axs[k].legend(fontsize=7)
@@ -124,9 +132,11 @@ def plot_run(c: RunComparison, out_dir: Path, stem: str) -> list[Path]:
     if len(run.tilt_t_s):
         fig, axs = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
         bias = np.asarray(c.tilt.get("bias_deg") or [0.0, 0.0])
-        tg = (tr.tilt_t_s >= t0 - 0.05) & (tr.tilt_t_s <= run.run_end_s)
+        tg = np.nonzero((tr.tilt_t_s >= t0 - 0.05) & (tr.tilt_t_s <= run.run_end_s))[0]
+        tg = tg[_thin(len(tg))]
+        mt = _thin(len(run.tilt_t_s))
         for k, name in enumerate(("roll", "pitch")):
-            axs[k].plot(run.tilt_t_s - t0, run.tilt_deg[:, k], ".", ms=3, label=f"{name} measured")
+            axs[k].plot(run.tilt_t_s[mt] - t0, run.tilt_deg[mt, k], ".", ms=3, label=f"{name} measured")
             axs[k].plot(
                 tr.tilt_t_s[tg] - t0,
                 tr.tilt_deg[tg, k] + bias[k],
@@ -141,8 +151,9 @@ def plot_run(c: RunComparison, out_dir: Path, stem: str) -> list[Path]:
         files.append(_save(fig, out_dir / f"{stem}_tilt.png"))
 
     fig, axs = plt.subplots(1, 2, figsize=(10, 3.8))
-    err = c.match.errors_s(run, tr) * 1e3
-    gates = run.gate_index[c.match.measured]
+    sel = _thin(len(c.match.measured))
+    err = c.match.errors_s(run, tr)[sel] * 1e3
+    gates = run.gate_index[c.match.measured][sel]
     if len(err):
         axs[0].plot(gates, err, "o", ms=3)
     axs[0].axhline(0, color="grey", lw=0.8)
