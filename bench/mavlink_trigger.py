@@ -15,10 +15,11 @@ Rules (issue 8; facts checked in shared/notes/mavlink.md):
 * instance (param3) is 1-based, 0 = all motors; when param3 is NaN, param4 is a bitmask (bit 0 = motor 1).
 * exactly one COMMAND_ACK per received copy, addressed to the sender (its system and component ids);
   commands addressed to another system/component are not ours and get no ACK.
-* retransmitted copies never start a second run: a copy identical to the sender's previous trigger (same
-  command and parameters, within :attr:`TriggerConfig.duplicate_window_s`, and no other trigger executed in
-  between) is answered with the first copy's result and not executed; in addition, OFF for the motor whose
-  scenario is running or settled is a no-op (ACCEPTED), whatever the timing.
+* retransmitted copies never start a second run: a copy identical to the sender's previous accepted trigger
+  (same command and parameters, within :attr:`TriggerConfig.duplicate_window_s`, and no other trigger
+  executed in between) is answered ACCEPTED and not executed; in addition, OFF for the motor whose scenario
+  is running or settled is a no-op (ACCEPTED), whatever the timing. Refused requests are evaluated afresh
+  on every copy (a retry after TEMPORARILY_REJECTED can succeed).
 * gating: the parameter ``SYS_FAILURE_EN`` (as PX4), readable and settable with PARAM_REQUEST_READ /
   PARAM_REQUEST_LIST / PARAM_SET; 0 -> DENIED. MAVSDK reads it before sending.
 * signing (MAVLink 2): with a key every message except HEARTBEAT and RADIO_STATUS must carry a valid
@@ -740,12 +741,15 @@ class MavlinkTrigger:
 
     def _dedupe_execute(self, sender: tuple[int, int], key: bytes, params: Params4,
                         trigger: TriggerInfo, bypass_gate: bool = False) -> tuple[int, str, bool]:
-        """(result, text, was_duplicate): a copy identical to the sender's last trigger within the window,
-        with no trigger executed since, gets the first copy's result; anything else is executed."""
+        """(result, text, was_duplicate): a copy identical to the sender's last *accepted* trigger within
+        the window, with no trigger executed since, gets ACCEPTED again and is not executed; anything else
+        is evaluated afresh. Refusals are not remembered: a retry after TEMPORARILY_REJECTED (or after the
+        gate was opened) must be able to succeed, and evaluating a refused request again starts nothing
+        that the state does not allow."""
         now = time.monotonic()
         last = self._last_trigger.get(sender)
         if (last is not None and last[0] == key and now - last[1] <= self.config.duplicate_window_s
-                and last[3] == self._generation):
+                and last[3] == self._generation and last[2] == MAV_RESULT_ACCEPTED):
             self.stats.duplicates += 1
             self._last_trigger[sender] = (key, now, last[2], last[3])  # the window slides with the storm
             return last[2], "", True

@@ -96,6 +96,7 @@ class Peer:
         self.conn.mav.robust_parsing = True
         if signing_key is not None:
             self.conn.setup_signing(signing_key, sign_outgoing=True)
+        self.system, self.component = system, component
         self.received: list[Any] = []
 
     @property
@@ -126,8 +127,14 @@ class Peer:
         raise AssertionError(f"no {msg_type} matching within {timeout_s} s; got "
                              f"{sorted({m.get_type() for m in self.received})}")
 
+    def mine(self, m: Any) -> bool:
+        """Addressed to this peer (a udpin endpoint sends every message to every client)."""
+        return (m.target_system, m.target_component) == (self.system, self.component)
+
     def acks(self, command: int = 420) -> list[Any]:
-        return [m for m in self.received if m.get_type() == "COMMAND_ACK" and m.command == command]
+        """COMMAND_ACKs addressed to this peer."""
+        return [m for m in self.received
+                if m.get_type() == "COMMAND_ACK" and m.command == command and self.mine(m)]
 
     def close(self) -> None:
         self.conn.close()

@@ -104,38 +104,13 @@ def test_mavproxy_triggers_the_scenario_on_the_simulated_device(tmp_path: Path) 
         decision = app.wait_event("decision")
         assert decision["result"] == "ACCEPTED" and "scenario IV started" in decision["text"]
         peer.wait_line("AP: EMASS: motor IV RUNNING", timeout_s=10)
-        peer.close()
-        peer = None
-        # a retransmit storm from a pymavlink ground station: clear, then 100 copies of OFF motor 1
-        gcs = Peer(f"udpout:127.0.0.1:{port}", system=250, component=190)
-        try:
-            gcs.mav.command_long_send(0, 0, 420, 0, 101, 0, 3, 0, 0, 0, 0)
-            cleared = gcs.wait_for("COMMAND_ACK", lambda m: m.command == 420, 10)
-            gcs.pump(0.3)
-            assert cleared.result == 0, [m.text for m in gcs.received if m.get_type() == "STATUSTEXT"]
-            time.sleep(0.5)  # let neutral start; OFF while it runs is TEMPORARILY_REJECTED, retried below
-            deadline = time.monotonic() + 20
-            while time.monotonic() < deadline:
-                gcs.mav.command_long_send(0, 0, 420, 0, 101, 1, 1, 0, 0, 0, 0)
-                if gcs.wait_for("COMMAND_ACK", lambda m: m.command == 420, 5).result == 0:
-                    break
-                time.sleep(0.3)
-            for i in range(100):
-                gcs.mav.command_long_send(0, 0, 420, min(i, 255), 101, 1, 1, 0, 0, 0, 0)
-            gcs.pump(1.5)
-            storm_acks = [m.result for m in gcs.acks()]
-            assert len(storm_acks) == 100 and set(storm_acks) == {0}
-        finally:
-            gcs.close()
     finally:
         if peer is not None:
             peer.close()
         summary = app.stop()
-    assert summary["duplicates"] >= 99
+    assert summary["scenarios_started"] == 1 and summary["acks"].get("ACCEPTED") == 1
     sent, reported, mavlink, events = scenarios_on_the_link(summary["log"])
-    # IV, neutral (sent twice if the device NACKed the first with BAD_STATE), then I: the storm of 100
-    # copies started scenario I exactly once
-    assert sent[0] == 4 and sent[-1] == 1 and sent.count(1) == 1 and set(sent[1:-1]) == {5}, sent
+    assert sent == [4], sent
     assert 4 in reported  # the device ran scenario IV
     ids = [_msgid(f) for f in mavlink]
     assert 76 in ids and 77 in ids and 0 in ids  # COMMAND_LONG received, COMMAND_ACK and HEARTBEAT sent
@@ -144,6 +119,30 @@ def test_mavproxy_triggers_the_scenario_on_the_simulated_device(tmp_path: Path) 
     starts = [e for e in events if e.get("event") == "run_start"]
     assert starts and starts[0]["trigger"]["source"] == "COMMAND_LONG"
     assert starts[0]["trigger"]["autopilot_motor"] == 3
+
+
+def test_retransmit_storm_through_the_cli(tmp_path: Path) -> None:
+    """100 copies of OFF motor 1 from a pymavlink ground station: 100 ACCEPTED, one RUN_SCENARIO."""
+    port = free_udp_port()
+    app = EmassMavlink(["--mav", f"udpin:127.0.0.1:{port}", "--port", SIM_PORT, "--enable-injection"],
+                       tmp_path / "runs")
+    gcs = None
+    try:
+        app.wait_event("ready")
+        gcs = Peer(f"udpout:127.0.0.1:{port}", system=250, component=190)
+        for i in range(100):
+            gcs.mav.command_long_send(0, 0, 420, min(i, 255), 101, 1, 1, 0, 0, 0, 0)
+        gcs.pump(2.0)
+        storm_acks = [m.result for m in gcs.acks()]
+        texts = [m.text for m in gcs.received if m.get_type() == "STATUSTEXT"]
+        assert len(storm_acks) == 100 and set(storm_acks) == {0}, (storm_acks[:3], texts)
+    finally:
+        if gcs is not None:
+            gcs.close()
+        summary = app.stop()
+    assert summary["duplicates"] == 99 and summary["scenarios_started"] == 1
+    sent, reported, _, _ = scenarios_on_the_link(summary["log"])
+    assert sent == [1] and 1 in reported  # one run of scenario I on the device
 
 
 @pytest.mark.parametrize("motor,paper", [(2, 3)])
@@ -156,11 +155,14 @@ def test_mavsdk_triggers_the_scenario_on_the_simulated_device(tmp_path: Path, mo
     try:
         assert app.wait_event("ready")["port"] == "sim://?ideal_sensing=1&clock=wall"
         verdict = mavsdk_inject(port, motor=motor)
-        assert verdict["result"] == "SUCCESS", verdict
     finally:
         summary = app.stop()
-    sent, reported, _, _ = scenarios_on_the_link(summary["log"])
-    assert sent == [paper] and paper in reported
+    sent, reported, _, events = scenarios_on_the_link(summary["log"])
+    # on failure, say what the device and the session reported (faults, interlocks, refusals)
+    diagnosis = [e for e in events
+                 if e.get("event") in ("fault", "interlock_trip", "mavlink_ack", "run_stop")]
+    assert verdict["result"] == "SUCCESS", (verdict, diagnosis)
+    assert sent == [paper] and paper in reported, (sent, diagnosis)
 
 
 def test_signing_through_the_cli(tmp_path: Path) -> None:
@@ -181,7 +183,7 @@ def test_signing_through_the_cli(tmp_path: Path) -> None:
         signed = Peer(f"udpout:127.0.0.1:{port}", system=203,
                       signing_key=signing_key_from_passphrase("emass-rig-7"))
         signed.mav.command_long_send(0, 0, 420, 0, 101, 1, 2, 0, 0, 0, 0)
-        reply = signed.wait_for("COMMAND_ACK", lambda m: m.command == 420, 10)
+        reply = signed.wait_for("COMMAND_ACK", lambda m: m.command == 420 and signed.mine(m), 10)
         assert reply.result == 0 and reply.target_system == 203 and reply._signed
     finally:
         for p in (unsigned, signed):

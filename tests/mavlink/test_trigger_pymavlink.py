@@ -43,7 +43,9 @@ def wait_records(target: RecordingTarget, direction: str, msg_type: str, timeout
 
 
 def ack(peer: Peer, timeout_s: float = 3.0):
-    return peer.wait_for("COMMAND_ACK", lambda m: m.command == MAV_CMD_INJECT_FAILURE, timeout_s)
+    """The next COMMAND_ACK for INJECT_FAILURE addressed to ``peer``."""
+    return peer.wait_for("COMMAND_ACK", lambda m: m.command == MAV_CMD_INJECT_FAILURE and peer.mine(m),
+                         timeout_s)
 
 
 def test_command_long_off_starts_mapped_scenario_and_acks_the_sender(endpoint_factory, peer_factory,
@@ -206,20 +208,27 @@ def test_retransmit_storm_starts_one_run_and_acks_every_copy(endpoint_factory, p
     assert len(peer.acks()) == copies + 20
     assert [m for m, _ in target.started] == [3]
     assert endpoint.stats.duplicates >= copies - 1 + 20
-    # a second sender repeating it: state-based idempotency (scenario III is not running any more, but
-    # its failure is active) -> no second run either
+    # another sender's request is not a retransmit: after the FAILED run it is a retry and runs again;
+    # while that run is RUNNING (and later SETTLED) further OFFs of the same motor are no-ops
     other = peer_factory(port, system=254, component=1)
     send_long(other, MOTOR, OFF, 2)
-    assert ack(other).result in (MAV_RESULT_ACCEPTED, MAV_RESULT_TEMPORARILY_REJECTED)
-    # a genuine new cycle (OK, then OFF again) is executed, not mistaken for a retransmit
+    assert ack(other).result == MAV_RESULT_ACCEPTED
+    assert [m for m, _ in target.started] == [3, 3]
+    third = peer_factory(port, system=253, component=1)
+    send_long(third, MOTOR, OFF, 2)
+    assert ack(third).result == MAV_RESULT_ACCEPTED
+    target.finish()
+    send_long(third, MOTOR, OFF, 2, confirmation=1)  # SETTLED: nothing new either
+    assert ack(third).result == MAV_RESULT_ACCEPTED
+    assert [m for m, _ in target.started] == [3, 3]
+    # a genuine new cycle (OK, then OFF again) from the first sender is executed, not taken for a copy
+    peer.received.clear()  # the storm's ACKs, already counted
     send_long(peer, MOTOR, OK, 2)
     assert ack(peer).result == MAV_RESULT_ACCEPTED
     target.finish()
     send_long(peer, MOTOR, OFF, 2)
     assert ack(peer).result == MAV_RESULT_ACCEPTED
-    assert [m for m, _ in target.started][-1] == 3
-    started_iii = [m for m, _ in target.started if m == 3]
-    assert len(started_iii) in (2, 3)  # the second sender may legitimately retry the failed run once
+    assert [m for m, _ in target.started] == [3, 3, 3] and len(target.neutral) == 1
 
 
 def test_everything_goes_to_the_run_log(endpoint_factory, peer_factory, target) -> None:
@@ -347,3 +356,21 @@ def test_serial_link_over_a_pty_pair(tmp_path, target) -> None:
     finally:
         proc.terminate()
         proc.wait(timeout=5)
+
+
+def test_a_refused_request_is_evaluated_again_on_retry(endpoint_factory, peer_factory, target) -> None:
+    endpoint, port = endpoint_factory()
+    peer = peer_factory(port)
+    send_long(peer, MOTOR, OFF, 1)
+    assert ack(peer).result == MAV_RESULT_DENIED  # gate closed
+    peer.mav.param_set_send(1, 191, PARAM_FAILURE_ENABLE.encode(), 1.0, 9)
+    peer.wait_for("PARAM_VALUE", lambda m: m.param_id == PARAM_FAILURE_ENABLE)
+    target.busy_reason = "coil driver reconnecting"
+    send_long(peer, MOTOR, OFF, 1)  # the very same request, within the duplicate window
+    assert ack(peer).result == MAV_RESULT_TEMPORARILY_REJECTED
+    target.busy_reason = None
+    send_long(peer, MOTOR, OFF, 1)  # and again: now it can run
+    assert ack(peer).result == MAV_RESULT_ACCEPTED
+    send_long(peer, MOTOR, OFF, 1)  # a copy of the accepted one: not executed again
+    assert ack(peer).result == MAV_RESULT_ACCEPTED
+    assert [m for m, _ in target.started] == [1] and endpoint.stats.duplicates == 1
