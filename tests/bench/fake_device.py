@@ -55,6 +55,7 @@ class FakeConfig:
     drop_connection_after_s: float | None = None  # close the socket this long after a RUN_SCENARIO
     lose_first_reply_to: set[int] = field(default_factory=set)  # message types whose first ACK is "lost"
     noise_every_s: float | None = None  # send line noise (bytes that are no frame) this often
+    streams_stop_after_s: float | None = None  # TILT/MAGNET_STATE stop this long into a scenario
 
 
 class FakeDevice:
@@ -171,7 +172,7 @@ class FakeDevice:
                     replies = [ack, HelloReply(protocol=self.cfg.protocol, protocol_minor=0, fw_major=0,
                                                fw_minor=9, fw_patch=1, build_hash=b"\x01" * 8,
                                                board=Board.SIMULATED, coil_count=32, gate_count=32,
-                                               capabilities=4, device_time_us=dev_us(), max_payload=96)]
+                                               capabilities=5, device_time_us=dev_us(), max_payload=96)]
                 elif isinstance(msg, GetParam):
                     replies = [ack] + [ParamValue(param=p, value=v) for p, v in params.items()]
                 elif isinstance(msg, SetParam):
@@ -234,7 +235,9 @@ class FakeDevice:
                     targets = None
                     state = DeviceState.ARMED
                     status(ScenarioState.SETTLED, ScenarioResult.OK)
-            if now >= next_tilt:
+            silent = (self.cfg.streams_stop_after_s is not None and targets is not None
+                      and now - run_started > self.cfg.streams_stop_after_s)
+            if now >= next_tilt and not silent:
                 next_tilt = now + 0.01
                 tilt = self.cfg.tilt_cdeg if state == DeviceState.RUNNING else 0
                 send(TiltSample(counter=tilt_counter, device_time_us=dev_us(), roll_cdeg=tilt, pitch_cdeg=0))

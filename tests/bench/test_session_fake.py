@@ -176,3 +176,15 @@ def test_no_reconnect_fails_the_waiters(data_dir: Path) -> None:
                 s.start_scenario(2)
     finally:
         d.close()
+
+
+def test_stream_silence_during_a_scenario_trips(data_dir: Path) -> None:
+    d = FakeDevice(FakeConfig(speed_deg_s=20.0, streams_stop_after_s=0.2))
+    try:
+        ilk = InterlockConfig(stream_silence_s=0.5)
+        with Session(_cfg(d.url, data_dir, interlocks=ilk, link_timeout_s=3.0)) as s:
+            r = s.wait_for_run(s.start_scenario(1), 10.0)
+    finally:
+        d.close()
+    assert r.status == "abort" and r.reason.startswith("interlock stream_gap: no "), r.reason
+    assert "while a scenario runs" in r.reason
