@@ -101,6 +101,8 @@ void Device::reset_state(const DeviceConfig& config, uint32_t now) {
   sc_state_ = kScenarioIdle;
   sc_result_ = kResultNone;
   memset(plan_, 0, sizeof plan_);
+  memset(req_, 0, sizeof req_);
+  plans_pending_ = 0;
   sc_start_us_ = sc_end_us_ = now;
   in_tol_ = false;
   in_tol_since_us_ = now;
@@ -353,17 +355,9 @@ uint8_t Device::cmd_run_scenario(const uint8_t* p, uint8_t len, uint32_t now) {
     // the paper's coil sets replace the filled-in ones (plus the braking coil past the target)
     const uint8_t* s = kTableCoils[m.scenario - 1];
     for (uint8_t mg = 0; mg < kMagnets; ++mg) {
-      MagnetPlan& pl = plan_[mg];
-      uint8_t first = s[2 * mg], last = s[2 * mg + 1];
-      pl.dir = last >= first ? 1 : -1;
-      pl.n = 0;
-      for (uint8_t c = first;; c = static_cast<uint8_t>(c + pl.dir)) {
-        pl.coils[pl.n++] = c;
-        if (c == last) break;
-      }
-      pl.n_steps = pl.n;
-      pl.coils[pl.n++] = static_cast<uint8_t>((last + kCoils + pl.dir) % kCoils);
-      finish_plan(pl);
+      req_[mg].table = true;
+      req_[mg].first = s[2 * mg];
+      req_[mg].last = s[2 * mg + 1];
     }
   }
   return 0;
@@ -407,52 +401,71 @@ uint8_t Device::cmd_set_estimate(const uint8_t* p, uint8_t len, uint32_t now) {
 
 // ---------------------------------------------------------------- scenarios
 
-void Device::plan_magnet(uint8_t mg, int32_t target_e4, const uint8_t* coils, uint8_t n, bool active,
-                         uint32_t now) {
+void Device::plan_magnet(uint8_t mg, uint32_t now) {
+  const PlanRequest& rq = req_[mg];
   MagnetPlan& pl = plan_[mg];
   memset(&pl, 0, sizeof pl);
-  pl.active = active;
+  pl.active = rq.active;
   // magnet 1 is attracted by a positive current; magnet 2 only on an H-bridge (with a negative current)
   pl.attract = kPolarity[mg] > 0 || (caps_ & kCapBidirectional);
   int32_t from = est_.magnet(mg).angle_e4;
   int32_t other = est_.magnet(static_cast<uint8_t>(1 - mg)).angle_e4;
   pl.start_e4 = from;
-  pl.target_e4 = wrap(target_e4);
-  if (n >= 2) {
-    pl.dir = sign_of(diff(coil_angle(coils[1]), coil_angle(coils[0])));
-  } else {
-    // the way round that does not run into the other magnet
-    int32_t ahead = wrap(pl.target_e4 - from);
-    int32_t to_other = wrap(other - from);
-    pl.dir = (to_other > 0 && to_other < ahead) ? -1 : 1;
-    if (n == 1 && coils) pl.dir = sign_of(diff(coil_angle(coils[0]), from));
-  }
-  if (n == 0 || !coils) {
-    fill_sequence(pl, from);
-  } else {
-    for (uint8_t j = 0; j < n && j < kMaxSequence; ++j) pl.coils[j] = coils[j];
-    pl.n = n < kMaxSequence ? n : kMaxSequence;
+  pl.target_e4 = wrap(rq.target_e4);
+  if (rq.table) {
+    pl.dir = rq.last >= rq.first ? 1 : -1;
+    for (uint8_t c = rq.first;; c = static_cast<uint8_t>(c + pl.dir)) {
+      pl.coils[pl.n++] = c;
+      if (c == rq.last) break;
+    }
     pl.n_steps = pl.n;
+    pl.coils[pl.n++] = static_cast<uint8_t>((rq.last + kCoils + pl.dir) & (kCoils - 1));
     finish_plan(pl);
+  } else {
+    if (rq.n >= 2) {
+      pl.dir = sign_of(diff(coil_angle(rq.coils[1]), coil_angle(rq.coils[0])));
+    } else if (rq.n == 1) {
+      pl.dir = sign_of(diff(coil_angle(rq.coils[0]), from));
+    } else {
+      // the way round that does not run into the other magnet
+      int32_t ahead = wrap(pl.target_e4 - from);
+      int32_t to_other = wrap(other - from);
+      pl.dir = (to_other > 0 && to_other < ahead) ? -1 : 1;
+    }
+    if (rq.n == 0) {
+      fill_sequence(pl, from);
+    } else {
+      for (uint8_t j = 0; j < rq.n; ++j) pl.coils[j] = rq.coils[j];
+      pl.n = rq.n;
+      pl.n_steps = pl.n;
+      finish_plan(pl);
+    }
   }
   pl.step_index = 0;
   pl.step_started_us = now;
   pl.done = false;
+  // 100 * 2^16 / (total / 64): progress_pct() multiplies (done / 64) by it; 0 = no travel
+  int32_t total = path_of(pl, pl.target_e4) >> 6;
+  pct_total64_[mg] = total;
+  pct_recip_[mg] = total > 0 ? static_cast<uint32_t>(6553600u / static_cast<uint32_t>(total)) : 0;
 }
 
 uint8_t Device::start_scenario(uint8_t scenario, uint8_t law, const int32_t target_e4[2], const uint8_t* coils1,
                                uint8_t n1, const uint8_t* coils2, uint8_t n2, const bool active[2],
                                uint32_t now) {
-  est_.predict(now);
   all_coils_off(now);  // manual coils never carry over into a scenario
-  plan_magnet(0, target_e4[0], coils1, n1, active[0], now);
-  plan_magnet(1, target_e4[1], coils2, n2, active[1], now);
-  for (uint8_t i = 0; i < kMagnets; ++i) {
-    // 100 * 2^16 / (total / 64): progress_pct() multiplies (done / 64) by it; 0 = no travel
-    int32_t total = path_of(plan_[i], plan_[i].target_e4) >> 6;
-    pct_total64_[i] = total;
-    pct_recip_[i] = total > 0 ? static_cast<uint32_t>(6553600u / static_cast<uint32_t>(total)) : 0;
+  const uint8_t* coils[2] = {coils1, coils2};
+  const uint8_t n[2] = {n1, n2};
+  for (uint8_t mg = 0; mg < kMagnets; ++mg) {
+    PlanRequest& rq = req_[mg];
+    rq.target_e4 = target_e4[mg];
+    rq.active = active[mg];
+    rq.table = false;
+    rq.n = coils[mg] ? (n[mg] < kMaxSequence ? n[mg] : kMaxSequence) : 0;
+    for (uint8_t j = 0; j < rq.n; ++j) rq.coils[j] = coils[mg][j];
+    plan_[mg].active = false;  // no law runs until its plan is made (poll)
   }
+  plans_pending_ = 3;
   running_ = true;
   sc_id_ = scenario;
   sc_law_ = law;
@@ -697,6 +710,16 @@ void Device::poll(uint32_t now, bool light) {
   }
   // the control tick in five passes, each well inside the loop's budget: predict magnet 1, predict magnet
   // 2, magnet 1's law, magnet 2's law with the settle check, then (if they change) the outputs
+  if (plans_pending_) {
+    uint8_t mg = (plans_pending_ & 1) ? 0 : 1;
+    plans_pending_ = static_cast<uint8_t>(plans_pending_ & ~(1u << mg));
+    if (running_) plan_magnet(mg, now);
+    if (!plans_pending_) {
+      est_.predict(now);
+      sc_start_us_ = now;  // the scenario's time runs from its first control tick
+    }
+    return;
+  }
   if (outputs_due_) {
     outputs_due_ = false;
     if (running_) {
@@ -712,9 +735,9 @@ void Device::poll(uint32_t now, bool light) {
     control_phase_ = static_cast<uint8_t>(phase == 4 ? 0 : phase + 1);
     if (phase < 3) {
       est_.predict_one(static_cast<uint8_t>(phase - 1), now);
-    } else if (running_ && phase == 3) {
+    } else if (running_ && !plans_pending_ && phase == 3) {
       run_law(0, now);
-    } else if (running_) {
+    } else if (running_ && !plans_pending_) {
       control_tick(now);
     }
     return;

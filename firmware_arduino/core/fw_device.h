@@ -50,8 +50,8 @@ class Device {
   static const uint32_t kTickUs = 1000;        // control and safety tick
   static const uint32_t kHeartbeatUs = 200000; // device HEARTBEAT at 5 Hz (SPEC section 4)
   // Periodic and bulk frames are queued only while at most this many bytes wait in the transmit buffer, so
-  // that an urgent frame (ACK/NACK, FAULT, GATE_EVENT) never queues behind more than ~2 ms at 115200 baud.
-  static const uint16_t kQuietBytes = 24;
+  // that an urgent frame (ACK/NACK, FAULT, GATE_EVENT) queues behind at most ~1 ms of bytes at 115200 baud.
+  static const uint16_t kQuietBytes = 12;
 
   explicit Device(Hal& hal);
 
@@ -115,7 +115,7 @@ class Device {
   // scenarios
   uint8_t start_scenario(uint8_t scenario, uint8_t law, const int32_t target_e4[2], const uint8_t* coils1,
                          uint8_t n1, const uint8_t* coils2, uint8_t n2, const bool active[2], uint32_t now);
-  void plan_magnet(uint8_t m, int32_t target_e4, const uint8_t* coils, uint8_t n, bool active, uint32_t now);
+  void plan_magnet(uint8_t m, uint32_t now);
   void control_tick(uint32_t now);
   void run_law(uint8_t magnet, uint32_t now);
   void end_scenario(uint8_t state, uint8_t result, uint32_t now);
@@ -198,6 +198,17 @@ class Device {
   bool running_;
   uint8_t sc_id_, sc_law_, sc_state_, sc_result_;
   MagnetPlan plan_[kMagnets];
+  // A scenario's plans are made in the passes after its command (planning costs thousands of cycles):
+  struct PlanRequest {
+    int32_t target_e4;
+    uint8_t n;                     // 0: every coil on the way
+    uint8_t coils[kMaxSequence];
+    bool active;
+    bool table;                    // Section 3.4 set: coils first..last plus the braking coil
+    uint8_t first, last;
+  };
+  PlanRequest req_[kMagnets];
+  uint8_t plans_pending_;  // bit m: plan_[m] still to be made from req_[m]
   uint32_t want_[kMagnets];  // coils each magnet's law asks for in the current control tick
   uint32_t pct_recip_[kMagnets];  // progress_pct(): 100 * 2^16 / (total travel / 64), from the start
   int32_t pct_total64_[kMagnets];

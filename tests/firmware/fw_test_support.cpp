@@ -67,7 +67,7 @@ void feed(fw::Device& d, const std::vector<uint8_t>& bytes, uint32_t now_us, uin
       d.poll(now_us);
     }
   }
-  for (int i = 0; i < 8; ++i) d.poll(now_us);  // let the replies' data go out
+  for (int i = 0; i < 24; ++i) d.poll(now_us);  // let the replies' data go out
 }
 
 int reply_of(const std::vector<Frame>& frames, uint16_t seq, uint8_t type, int* count) {
