@@ -358,6 +358,7 @@ class Session:
         self._safety_pending: list[_Pending] = []
         self._last_rx_before_loss_s = 0.0
         self._results: dict[str, RunResult] = {}
+        self._log_open = False
         self._cat_jobs: queue.Queue[Callable[[], None] | None] = queue.Queue()
         self._cat_thread = threading.Thread(
             target=self._catalogue_worker, name="emass-catalogue", daemon=True
@@ -387,14 +388,25 @@ class Session:
             if cfg.log_path
             else self.data_dir / "logs" / f"{stamp}-{self.session_id[:8]}.emlog"
         )
-        self.log = LogWriter(self.log_path)
-        if self.catalogue is None:
-            self.catalogue = Catalogue(self.data_dir)
-        if self._view is None and (cfg.save_rrd or cfg.view):
-            from emass.bench.view import LiveView
+        try:
+            self.log = LogWriter(self.log_path)
+            self._log_open = True
+            if self.catalogue is None:
+                self.catalogue = Catalogue(self.data_dir)
+            if self._view is None and (cfg.save_rrd or cfg.view):
+                from emass.bench.view import LiveView
 
-            self.rrd_path = self.log_path.with_suffix(".rrd") if cfg.save_rrd else None
-            self._view = LiveView(self.rrd_path, spawn=cfg.view, recording_id=self.session_id)
+                self.rrd_path = self.log_path.with_suffix(".rrd") if cfg.save_rrd else None
+                self._view = LiveView(self.rrd_path, spawn=cfg.view, recording_id=self.session_id)
+        except OSError as exc:
+            self.close()  # nothing was sent yet: release the port and whatever else was opened
+            raise ConfigError(
+                f"cannot write the run log and catalogue under {self.data_dir}: "
+                f"{exc.strerror or exc}; choose another --data-dir (or EMASS_DATA_DIR)"
+            ) from exc
+        except BaseException:
+            self.close()
+            raise
         _live_sessions.add(self)
         self._cat_thread.start()
         self._install_signal_handlers()
@@ -456,13 +468,14 @@ class Session:
                     self.transport.close()
                 except Exception:  # noqa: BLE001 - closing a broken link must not hide the real error
                     pass
+            self._cat_jobs.put(None)  # pending catalogue writes first: they may still log an error
+            if self._cat_thread.is_alive():
+                self._cat_thread.join(timeout=30.0)
             if self._view is not None:
                 self._view.close()
             if self.log is not None:
+                self._log_open = False
                 self.log.close()
-            self._cat_jobs.put(None)
-            if self._cat_thread.is_alive():
-                self._cat_thread.join(timeout=30.0)
             if self.catalogue is not None and self._own_catalogue:
                 self.catalogue.close()
             _live_sessions.discard(self)
@@ -775,7 +788,7 @@ class Session:
         """Log another link's bytes (``direction`` "rx" or "tx"; ``channel`` 1 = MAVLink) with the run."""
         kind = RecordKind.EXT_RX if direction == "rx" else RecordKind.EXT_TX
         t = self.clock.monotonic() if host_mono_s is None else host_mono_s
-        if self.log is not None:
+        if self.log is not None and self._log_open:
             self.log.write(
                 kind,
                 int(t * 1e9),
@@ -1588,7 +1601,7 @@ class Session:
 
     # ------------------------------------------------------------------------------------------ helpers
     def _event(self, event_name: str, /, **fields: Any) -> None:
-        if self.log is None:
+        if self.log is None or not self._log_open:
             return
         now = self.clock.monotonic()
         self.log.event(event_name, int(now * 1e9), self._device_us_estimate(now), **fields)

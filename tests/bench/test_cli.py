@@ -49,6 +49,7 @@ SIM = "sim://?clock=virtual&seed=1"
         ),
         (["runs", "show", "zzzz"], "no run catalogue"),
         (["log", "verify", "/nonexistent/x.emlog"], "does not exist"),
+        (["run", "1", "--port", SIM, "--data-dir", "/proc/emass"], "cannot write the run log and catalogue"),
     ],
 )
 def test_bad_input_gives_a_clear_error(
