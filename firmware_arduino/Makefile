@@ -43,7 +43,9 @@ CFLAGS := $(COMMON) -std=gnu11
 # DECIMAL_DIG: gcc-avr 5.4's <float.h> hides it in C++ mode, which Debian's WString.cpp needs.
 CXXFLAGS := $(COMMON) -std=gnu++11 -fno-exceptions -fno-rtti -fno-threadsafe-statics -DDECIMAL_DIG=__DECIMAL_DIG__
 ASFLAGS := $(COMMON) -x assembler-with-cpp
-OUR_FLAGS := -Wextra -Werror -Wno-missing-field-initializers -Icore -Iarduino -I$(PROTO_DIR) \
+# EXTRA_FLAGS: build options, e.g. EXTRA_FLAGS=-DEMASS_GATE_ACTIVE_LOW=1 (docs/WIRING.md)
+EXTRA_FLAGS ?=
+OUR_FLAGS := -Wextra -Werror -Wno-missing-field-initializers -Icore -Iarduino -I$(PROTO_DIR) $(EXTRA_FLAGS) \
              -DEMASS_BUILD_HASH=\"$(GIT_HASH)\"
 LDFLAGS := -mmcu=$(MCU) -Os $(LTO) $(if $(LTO),-fuse-linker-plugin) -Wl,--gc-sections
 
