@@ -121,30 +121,6 @@ def test_mavproxy_triggers_the_scenario_on_the_simulated_device(tmp_path: Path) 
     assert starts[0]["trigger"]["autopilot_motor"] == 3
 
 
-def test_retransmit_storm_through_the_cli(tmp_path: Path) -> None:
-    """100 copies of OFF motor 1 from a pymavlink ground station: 100 ACCEPTED, one RUN_SCENARIO."""
-    port = free_udp_port()
-    app = EmassMavlink(["--mav", f"udpin:127.0.0.1:{port}", "--port", SIM_PORT, "--enable-injection"],
-                       tmp_path / "runs")
-    gcs = None
-    try:
-        app.wait_event("ready")
-        gcs = Peer(f"udpout:127.0.0.1:{port}", system=250, component=190)
-        for i in range(100):
-            gcs.mav.command_long_send(0, 0, 420, min(i, 255), 101, 1, 1, 0, 0, 0, 0)
-        gcs.pump(2.0)
-        storm_acks = [m.result for m in gcs.acks()]
-        texts = [m.text for m in gcs.received if m.get_type() == "STATUSTEXT"]
-        assert len(storm_acks) == 100 and set(storm_acks) == {0}, (storm_acks[:3], texts)
-    finally:
-        if gcs is not None:
-            gcs.close()
-        summary = app.stop()
-    assert summary["duplicates"] == 99 and summary["scenarios_started"] == 1
-    sent, reported, _, _ = scenarios_on_the_link(summary["log"])
-    assert sent == [1] and 1 in reported  # one run of scenario I on the device
-
-
 @pytest.mark.parametrize("motor,paper", [(2, 3)])
 def test_mavsdk_triggers_the_scenario_on_the_simulated_device(tmp_path: Path, motor: int, paper: int) -> None:
     port = free_udp_port()
@@ -165,7 +141,8 @@ def test_mavsdk_triggers_the_scenario_on_the_simulated_device(tmp_path: Path, mo
     assert sent == [paper] and paper in reported, (sent, diagnosis)
 
 
-def test_signing_through_the_cli(tmp_path: Path) -> None:
+def test_signing_and_a_retransmit_storm_through_the_cli(tmp_path: Path) -> None:
+    """Unsigned: rejected and logged. Signed: 100 copies of OFF motor 2, 100 ACCEPTED, one RUN_SCENARIO."""
     from emass.bench.mavlink_trigger import signing_key_from_passphrase
 
     port = free_udp_port()
@@ -182,25 +159,32 @@ def test_signing_through_the_cli(tmp_path: Path) -> None:
         assert unsigned.acks() == []
         signed = Peer(f"udpout:127.0.0.1:{port}", system=203,
                       signing_key=signing_key_from_passphrase("emass-rig-7"))
-        signed.mav.command_long_send(0, 0, 420, 0, 101, 1, 2, 0, 0, 0, 0)
+        for i in range(100):
+            signed.mav.command_long_send(0, 0, 420, min(i, 255), 101, 1, 2, 0, 0, 0, 0)
         reply = signed.wait_for("COMMAND_ACK", lambda m: m.command == 420 and signed.mine(m), 10)
         assert reply.result == 0 and reply.target_system == 203 and reply._signed
+        signed.pump(2.0)
+        storm_acks = [reply.result] + [m.result for m in signed.acks()]
+        texts = [m.text for m in signed.received if m.get_type() == "STATUSTEXT"]
+        assert len(storm_acks) == 100 and set(storm_acks) == {0}, (storm_acks[:3], texts)
     finally:
         for p in (unsigned, signed):
             if p is not None:
                 p.close()
         summary = app.stop()
     assert summary["rejected_signature"] >= 1
-    sent, _, _, events = scenarios_on_the_link(summary["log"])
-    assert sent == [3]  # only the signed request ran (motor 2 -> III)
+    assert summary["duplicates"] == 99 and summary["scenarios_started"] == 1
+    sent, reported, _, events = scenarios_on_the_link(summary["log"])
+    assert sent == [3] and 3 in reported  # one run, of the signed request (motor 2 -> III)
     rejected = [e for e in events if e.get("event") == "mavlink_rejected"]
     assert any(e["msg_type"] == "COMMAND_LONG" and e["src_system"] == 201 and "unsigned" in e["reason"]
                for e in rejected)
 
 
-def test_bad_options_give_clear_errors(tmp_path: Path) -> None:
+def test_bad_options_give_clear_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from emass.bench.cli import main
 
+    mav = f"udpin:127.0.0.1:{free_udp_port()}"
     for args, needle in (
         (["--motor-map", "1=V"], "motor map item"),
         (["--watch", "esc-info,nonsense"], "unknown MAVLink watcher"),
@@ -210,9 +194,7 @@ def test_bad_options_give_clear_errors(tmp_path: Path) -> None:
         (["--port", "sim://?clock=virtual"], "wall clock"),
         (["--port", "/dev/emass-no-such-port"], "emass-no-such-port"),
     ):
-        proc = subprocess.run([EMASS, "mavlink", "--mav", "udpin:127.0.0.1:9", "--port", SIM_PORT,
-                               "--data-dir", str(tmp_path), *args],
-                              capture_output=True, text=True, timeout=60)
-        assert proc.returncode == 2, (args, proc.stdout, proc.stderr)
-        assert needle in proc.stderr, (args, proc.stderr)
-    assert main is not None
+        rc = main(["mavlink", "--mav", mav, "--port", SIM_PORT, "--data-dir", str(tmp_path), *args])
+        err = capsys.readouterr().err
+        assert rc == 2, (args, err)
+        assert err.startswith("emass: error: ") and needle in err, (args, err)
