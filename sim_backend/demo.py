@@ -19,6 +19,7 @@ import argparse
 import json
 import math
 import sys
+import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -72,6 +73,11 @@ class ScenarioOutcome:
     cog_mm: tuple[float, float] | None = None
     cog_direction_deg: float | None = None
     link: dict[str, Any] = field(default_factory=dict)
+    link_time_s: float = 0.0
+    """Time on the link's clock the session took (simulated time on sim://?clock=virtual)."""
+    wall_s: float = 0.0
+    cpu_s: float = 0.0
+    """Wall-clock and CPU time of this process for the session (device construction included)."""
     reached: bool = False
     error: str | None = None
 
@@ -91,8 +97,10 @@ def run_one(url: str, scenario: int, law: str, ideal: bool, timeout_s: float) ->
     """One scenario on a fresh device at ``url``; errors of the link or the device end up in the row."""
     spec = SCENARIOS[scenario]
     out = ScenarioOutcome(scenario, spec.motor, (spec.target1_deg, spec.target2_deg), "NOT RUN")
+    wall0, cpu0 = time.perf_counter(), time.process_time()
     with open_transport(url) as tr:
         link = HostLink(tr, reply_timeout_s=0.3, retries=15)
+        link_t0 = link.now()
         try:
             _run_on(link, out, scenario, law, ideal, timeout_s)
         except EmassError as exc:
@@ -114,6 +122,9 @@ def run_one(url: str, scenario: int, law: str, ideal: bool, timeout_s: float) ->
         s = link.link_summary()
         out.link = {"frames": s["frames_received"], "lost": s["frames_lost"],
                     "damaged": s["decoder"]["resyncs"], "retries": s["host"]["retransmissions"]}
+        out.link_time_s = link.now() - link_t0
+    out.wall_s = time.perf_counter() - wall0
+    out.cpu_s = time.process_time() - cpu0
     return out
 
 
@@ -216,6 +227,11 @@ def main(argv: list[str] | None = None) -> int:
           f"sits at 0/90/180/270 for I/II/III/IV).\nsettle s: when both magnets entered the "
           f"{SETTLE_TOL_DEG:.3f} deg band for good (device) / last exit from the 2 mm band (physics model "
           f"alone, true positions).")
+    link_s = sum(r.link_time_s for r in rows)
+    wall_s = sum(r.wall_s for r in rows)
+    cpu_s = sum(r.cpu_s for r in rows)
+    print(f"\nsessions: {link_s:.2f} s on the link's clock, {wall_s:.2f} s wall, {cpu_s:.2f} s CPU "
+          f"({link_s / cpu_s:.1f}x real time per CPU second; device loop 1 kHz, physics step 0.1 ms)")
     print("\nall four scenarios reached their targets" if ok
           else "\nNOT all scenarios reached their targets")
     if args.json:

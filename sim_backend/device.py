@@ -19,7 +19,7 @@ ring: a frame that does not fit is dropped and counted in ``tx_dropped``. A drop
 from __future__ import annotations
 
 import subprocess
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -94,6 +94,9 @@ TX_BUFFER_BYTES = 512
 FINAL_STATUS_REPEATS = 2
 """Extra copies of a scenario's final SCENARIO_STATUS (at STATUS_RATE_HZ): the end is sent only on a
 state change, and a host on a lossy link must not miss it."""
+BAD_COMMAND_COUNT = 10
+BAD_COMMAND_WINDOW_S = 1.0
+"""FAULT BAD_COMMAND (informational) after this many NACKs within this window."""
 DUPLICATE_MEMORY = 8
 """Commands remembered for duplicate suppression (SPEC §4)."""
 POLARITY = (1, -1)
@@ -203,7 +206,11 @@ class SimDevice:
 
         self.options = options or DeviceOptions()
         self.link = link
-        self.mechanism = load_config(self.options.mechanism_path)
+        mechanism = load_config(self.options.mechanism_path)
+        if not self.options.bidirectional:
+            # the prototype's switches: the plant (and the laws) can only switch a coil on
+            mechanism = mechanism.replace(**{"drive.driver": "unidirectional"})
+        self.mechanism = mechanism
         self.plant = Plant(self.mechanism, seed=self.options.seed)
         self.coil_count = self.mechanism.geometry.n_coils
         self.t_s = start_s
@@ -218,6 +225,8 @@ class SimDevice:
         self._rx_errors_seen = 0
         self._decoder = Decoder("to_device", on_reject=self._on_reject)
         self._replies: OrderedDict[tuple[int, int], list[Message]] = OrderedDict()
+        self._nack_times: deque[float] = deque()
+        self._bad_command_sent_s = -float("inf")
         self._last_host_frame_s = start_s
         self._next_heartbeat_s = start_s
         self._next_tilt_s = start_s
@@ -353,7 +362,8 @@ class SimDevice:
             signs = (drive_sign(angles[0], POLARITY[0], self._coil_a),
                      drive_sign(angles[1], POLARITY[1], self._coil_a))
             lost = self.estimator.on_edge(g, blocked, t_edge, signs)
-            if lost is not None and self._run is not None and not self._run.ideal:
+            ideal_run = self._running() and self._run is not None and self._run.ideal
+            if lost is not None and not ideal_run:  # an ideal-sensing run does not use the estimate
                 self._fault(FaultCode.MAGNET_LOST, lost.magnet)
 
     # ------------------------------------------------------------------ safety
@@ -568,6 +578,18 @@ class SimDevice:
 
         self._reply_once(seq, msg_type, refuse)
 
+    def _note_bad_command(self, error: int) -> None:
+        """SPEC §3.6 BAD_COMMAND (informational, not latched): BAD_COMMAND_COUNT NACKs within
+        BAD_COMMAND_WINDOW_S; reported at most once per window; detail = the last error code."""
+        t = self.t_s
+        self._nack_times.append(t)
+        while self._nack_times and t - self._nack_times[0] > BAD_COMMAND_WINDOW_S:
+            self._nack_times.popleft()
+        if len(self._nack_times) >= BAD_COMMAND_COUNT and t - self._bad_command_sent_s > BAD_COMMAND_WINDOW_S:
+            self._bad_command_sent_s = t
+            # SPEC §3.6: every fault, this informational one too, de-energises every coil first
+            self._fault(FaultCode.BAD_COMMAND, error)
+
     def _handle(self, frame: Frame) -> None:
         if frame.type == MsgType.HEARTBEAT:
             return  # its arrival fed the watchdog
@@ -593,6 +615,7 @@ class SimDevice:
         self.counters.commands_executed += 1
         if isinstance(replies[0], Nack):
             self.counters.nacks += 1
+            self._note_bad_command(int(replies[0].error))
         self._replies[key] = replies
         while len(self._replies) > DUPLICATE_MEMORY:
             self._replies.popitem(last=False)

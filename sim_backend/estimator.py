@@ -17,10 +17,20 @@ blocks none. What the gates tell:
 * speed: a body length divided by the time the beam stayed blocked, and the gate pitch divided by the time
   between blocking two neighbouring gates.
 
-Between edges the estimate is dead-reckoned with a friction-like velocity decay and clamped to the interval
-in which no gate would be blocked (the slot's coil centre ± 1.33°), because a magnet cannot leave a slot
-without blocking a gate. A blocked gate that neither magnet can have reached from its slot is inconsistent
-with the estimate: that magnet is *lost* (SPEC §3.6 fault ``MAGNET_LOST``).
+Between edges the estimate is *predicted*, and always kept where the gates allow it to be (between two
+gates: within the slot's coil centre ± 1.33°, since a magnet cannot leave a slot without blocking a gate;
+in a beam: within half a body length of it):
+
+* with a :class:`MotionModel` (what the simulated driver uses: :class:`PhysicsMotionModel`, the force
+  tables a firmware would carry as a lookup table), eq. 3 is integrated from the device's own coil
+  currents, the magnets' repulsion, Coulomb friction and damping; whether a magnet went through a beam or
+  turned back in it is then read off the prediction, and the speed after a reversal is bounded from the
+  time the beam stayed blocked (see :meth:`GateEstimator._on_cleared`);
+* without one, by dead reckoning with a friction-like speed decay, and the pass/reversal decision from the
+  sign of the coils' force (:func:`drive_sign`) and the blocked time.
+
+A blocked gate that neither magnet can have reached from its slot is inconsistent with the estimate: that
+magnet is *lost* (SPEC §3.6 fault ``MAGNET_LOST``).
 """
 
 from __future__ import annotations

@@ -25,6 +25,7 @@ def test_demo_reaches_all_four_targets(tmp_path: Path, capsys: pytest.CaptureFix
 
 
 def test_demo_exit_status_is_not_zero_when_a_target_is_missed(capsys: pytest.CaptureFixture[str]) -> None:
-    # eq. 13 on the paper's coil sets does not settle motors II and IV (the physics model agrees)
-    assert demo.main(["--law", "eq13", "--timeout", "12"]) == 1
-    assert "NOT all scenarios reached their targets" in capsys.readouterr().out
+    # eq. 13 takes 1.6 s for motor I (paper: about 1.5 s): not within 0.5 s
+    assert demo.main(["--law", "eq13", "--timeout", "0.5"]) == 1
+    out = capsys.readouterr().out
+    assert "NOT all scenarios reached their targets" in out and "no end of the scenario within 0.5 s" in out

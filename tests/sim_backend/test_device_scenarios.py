@@ -138,3 +138,38 @@ def test_duty_limit_faults_and_de_energises() -> None:
     assert_de_energised(tr, link)
     end = link.messages(ScenarioStatus, since=mark)[-1]
     assert end.state == ScenarioState.FAILED and end.result == ScenarioResult.FAULT
+
+
+def test_a_flood_of_bad_commands_is_reported_and_switches_the_coils_off() -> None:
+    from emass.protocol.messages import DeviceState, SetCoil
+
+    tr = open_transport("sim://?clock=virtual")
+    link = HostLink(tr)
+    link.command(Arm())
+    link.command(SetCoil(coil=2, current_ma=2000))
+    mark = link.mark()
+    for _ in range(10):
+        link.command(SetCoil.unchecked(coil=40, current_ma=0, max_on_ms=0))  # NACK OUT_OF_RANGE
+    fault = link.wait_for(lambda m: isinstance(m, Fault) and m.code == FaultCode.BAD_COMMAND, 0.5, since=mark)
+    assert fault is not None and fault.detail == 6  # the last error: OUT_OF_RANGE
+    assert_de_energised(tr, link)
+    assert tr.device.state == DeviceState.ARMED and tr.device.faults == 0  # informational: not latched
+
+
+def test_unidirectional_driver_scenario() -> None:
+    """The prototype's switches (no H-bridge): a coil only ever carries a positive current."""
+    from emass.protocol.messages import CoilState
+
+    tr = open_transport("sim://?clock=virtual&bidirectional=0")
+    link = HostLink(tr)
+    link.command(Arm())
+    mark = link.mark()
+    link.command(RunScenario.predefined(2, law=ControlLaw.IMPROVED))
+    end = link.wait_for(lambda m: isinstance(m, ScenarioStatus) and m.state != ScenarioState.RUNNING, 6.0,
+                        since=mark)
+    assert tr.device.plant.config.drive.driver == "unidirectional"
+    # the improved law copes with one-way switches (a coil pulls magnet 1 and pushes magnet 2)
+    assert end is not None and end.result == ScenarioResult.OK
+    states = link.messages(CoilState, since=mark)
+    assert any(s.energised for s in states)
+    assert all(c > 0 for s in states for c in s.current_ma)
