@@ -65,6 +65,7 @@ typedef struct {
     double settle_tol_m;
     int32_t record_every;      /* 0 = no record */
     double hold_current_a;     /* improved: current of the holding coil (thermal limit, not i_max) */
+    int32_t no_fast_forward;   /* 1: integrate every step even at a fixed point (for tests) */
 } em_run;
 
 typedef struct {
@@ -494,10 +495,30 @@ int64_t em_simulate(const em_tables *T, const em_run *R, em_state *S, double *re
     prev.n = 0;
     for (int c = 0; c < T->n_coils; c++) /* currents left on by a previous call */
         if (S->i[c] != 0.0) prev.c[prev.n++] = c;
+    /* Fixed point: once a step leaves both magnets at rest where they were, with the same hold flags, the
+     * next step computes exactly the same (the law is a function of s, v and the flags; the ideal source
+     * carries what the law asks; a magnet at rest stays at rest), and so does every later one. Then only
+     * time moves: it is advanced step by step (the same additions) without the physics. Not for the
+     * stepping law (it reads t), the RL coil (currents keep changing) or recorded runs. */
+    int can_ff = !rec && R->law != LAW_STEPPING && R->electrical == 0 && !R->no_fast_forward;
     for (int64_t k = 0; k < R->n_steps; k++) {
         int want = rec && R->record_every > 0 && (k % R->record_every) == R->record_every - 1 && rows < rec_rows;
+        double s0 = S->s[0], s1 = S->s[1];
+        int32_t h0 = S->holding[0], h1 = S->holding[1];
+        int was_rest = S->v[0] == 0.0 && S->v[1] == 0.0;
         step(T, R, S, want ? rec + rows * w : 0, req, &A, &prev);
         if (want) rows++;
+        if (can_ff && was_rest && S->v[0] == 0.0 && S->v[1] == 0.0 && S->s[0] == s0 && S->s[1] == s1 &&
+            S->holding[0] == h0 && S->holding[1] == h1) {
+            int out[2];
+            for (int j = 0; j < 2; j++)
+                out[j] = j < R->n_magnets &&
+                         fabs(wrap(S->s[j] - R->target_m[j], T->circ_m)) > R->settle_tol_m;
+            for (int64_t r = k + 1; r < R->n_steps; r++) S->t += R->dt;
+            for (int j = 0; j < 2; j++)
+                if (out[j]) S->last_out_t[j] = S->t;
+            break;
+        }
     }
     return rows;
 }

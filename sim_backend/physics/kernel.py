@@ -57,7 +57,7 @@ class Run(C.Structure):
         ("hold_enter_m", C.c_double), ("hold_enter_v", C.c_double), ("hold_exit_m", C.c_double),
         ("ext_current", C.c_double * MAX_COILS),
         ("dt", C.c_double), ("n_steps", C.c_int64), ("settle_tol_m", C.c_double), ("record_every", C.c_int32),
-        ("hold_current_a", C.c_double),
+        ("hold_current_a", C.c_double), ("no_fast_forward", C.c_int32),
     ]
 
 

@@ -6,7 +6,11 @@ Figures (all printed and written to --out as JSON):
   realtime_factor   2 s / scenario_wall_s                                   (target >= 1000)
   batch_runs_per_s  parameter variants per second, 1000 variants (force scale x friction) of the improved
                     law on motor I, 2 s each, in one call, Python set-up included, best of 3 calls
-                    (the median is reported too)                                (target >= 1000)
+                    (the median is reported too)                                (target >= 1000).
+                    The kernel stops integrating a run that has reached a fixed point (magnets at rest
+                    under an unchanging command; exact, see kernel.c); batch_runs_per_s_every_step is the
+                    same batch with that off. scenario_wall_s is not helped by it: eq. 13 keeps
+                    switching the target coil at the dead band's edge.
   scipy_ratio       wall time of the solve_ivp implementation of the same model and scenario / ours
   warmup_s          building/loading the C kernel and the force tables (outside the timed regions)
   lockstep_sim_s_per_wall_s  Plant driven at 1 kHz through its lockstep API with the improved law
@@ -73,6 +77,12 @@ def main(argv: list[str] | None = None) -> int:
         batch_walls.append(time.perf_counter() - t)
     batch_wall = min(batch_walls)
     settled = sum(1 for r in batch if r.settle_s() is not None)
+    # the same without the kernel's fixed-point fast-forward (every step integrated), for transparency
+    t = time.perf_counter()
+    full = machine.simulate_batch(LawSpec("improved", sc.coils, sc.targets_deg), 2.0,
+                                  [dict(v, no_fast_forward=1) for v in variants])
+    batch_full_wall = time.perf_counter() - t
+    assert [r.final_deg for r in full] == [r.final_deg for r in batch], "fast-forward must change nothing"
 
     scipy_wall = None
     if not args.no_scipy:
@@ -101,6 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         "batch_wall_s": batch_wall,
         "batch_runs_per_s": n / batch_wall,
         "batch_runs_per_s_median": n / statistics.median(batch_walls),
+        "batch_runs_per_s_every_step": n / batch_full_wall,
         "batch_settled": settled,
         "scipy_wall_s": scipy_wall,
         "scipy_ratio": (scipy_wall / scenario_wall) if scipy_wall else None,

@@ -177,3 +177,22 @@ def test_rl_option_tracks_the_command() -> None:
     ideal = Model(CFG).simulate(LawSpec("improved", sc.coils, sc.targets_deg), 2.0)
     rl = model.simulate(LawSpec("improved", sc.coils, sc.targets_deg), 2.0)
     assert rl.settle_s() == pytest.approx(ideal.settle_s(), rel=0.1)
+
+
+@pytest.mark.parametrize("driver", ["bidirectional", "unidirectional"])
+def test_fast_forward_at_a_fixed_point_changes_nothing(driver: str) -> None:
+    """The kernel stops integrating once the magnets rest under a constant command; results are identical."""
+    model = Model(CFG.replace(**{"drive.driver": driver}))
+    variants = [{"force_scale": fs, "mu": mu} for fs in (0.7, 1.0, 1.3) for mu in (0.035, 0.065)]
+    for sc in SCENARIOS.values():
+        for kind in ("improved", "eq13"):
+            law = LawSpec(kind, sc.coils, sc.targets_deg)
+            fast = model.simulate_batch(law, 2.5, variants)
+            full = model.simulate_batch(law, 2.5, [dict(v, no_fast_forward=1) for v in variants])
+            for a, b in zip(fast, full, strict=True):
+                assert (a.final_deg, a.final_velocity_m_s, a.last_out_s, a.max_overshoot_m, a.contacts) == (
+                    b.final_deg, b.final_velocity_m_s, b.last_out_s, b.max_overshoot_m, b.contacts)
+    # an external command that leaves a magnet resting outside its band keeps it "not settled"
+    res = model.simulate(LawSpec("external", targets_deg=(20.0, 0.0)), 3.0, n_magnets=1,
+                         initial_deg=(0.0, 180.0))
+    assert res.last_out_s[0] == pytest.approx(3.0) and res.settle_s() is None
