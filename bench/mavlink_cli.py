@@ -193,6 +193,8 @@ def _run(args: argparse.Namespace) -> int:
                 while not stop.is_set():
                     if deadline is not None and time.monotonic() >= deadline:
                         break
+                    if endpoint.fatal is not None:
+                        raise _cli_error(f"the MAVLink endpoint stopped: {endpoint.fatal!r}")
                     stop.wait(0.1)
             finally:
                 endpoint.stop()

@@ -412,6 +412,7 @@ class TriggerStats:
     neutral_requests: int = 0
     watcher_trips: int = 0
     log_errors: int = 0  # MavlinkRecords the target failed to log
+    link_errors: int = 0  # failed reads of the MAVLink connection (retried)
 
 
 def _header_fields(raw: bytes) -> tuple[int, int, int, bool]:
@@ -482,6 +483,8 @@ class MavlinkTrigger:
         # (source, MAV_RESULT, explanation) of every executed (non-duplicate) trigger: the CLI prints them
         self.on_decision: Callable[[str, int, str], None] | None = None
         self._listening = False
+        self.last_error: str | None = None
+        self.fatal: BaseException | None = None  # set if the endpoint thread died of an unexpected error
 
     # ------------------------------------------------------------ lifecycle
 
@@ -521,7 +524,18 @@ class MavlinkTrigger:
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            self.poll(0.05)
+            try:
+                self.poll(0.05)
+            except MavlinkError as exc:
+                # a link error (serial unplugged, network down): count it, tell the operator, and give the
+                # connection (pymavlink autoreconnect) another chance instead of dying silently
+                self.stats.link_errors += 1
+                self.last_error = str(exc)
+                self._decided("link", MAV_RESULT_FAILED, str(exc))
+                self._stop.wait(0.5)
+            except BaseException as exc:
+                self.fatal = exc  # a bug: the CLI sees it and exits non-zero
+                raise
 
     def _wake(self) -> None:
         if self._closed:

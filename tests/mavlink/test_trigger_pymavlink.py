@@ -350,12 +350,21 @@ def test_serial_link_over_a_pty_pair(tmp_path, target) -> None:
             send_long(peer, MOTOR, OFF, 4)
             assert ack(peer).result == MAV_RESULT_ACCEPTED
             assert [m for m, _ in target.started] == [2]  # motor 4 -> paper II
+            # the cable is pulled: the endpoint counts link errors and keeps running (reconnect attempts)
+            proc.terminate()
+            proc.wait(timeout=5)
+            end = time.monotonic() + 5
+            while time.monotonic() < end and endpoint.stats.link_errors == 0:
+                time.sleep(0.05)
+            assert endpoint.stats.link_errors >= 1 and "failed" in (endpoint.last_error or "")
+            assert endpoint.fatal is None and endpoint._thread is not None and endpoint._thread.is_alive()
         finally:
             peer.close()
             endpoint.stop()
     finally:
-        proc.terminate()
-        proc.wait(timeout=5)
+        if proc.poll() is None:
+            proc.terminate()
+            proc.wait(timeout=5)
 
 
 def test_a_refused_request_is_evaluated_again_on_retry(endpoint_factory, peer_factory, target) -> None:
