@@ -93,6 +93,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-pre-arm", action="store_true",
                    help="do not arm the coil driver at start (the first trigger then waits for ARM, "
                    "adding up to a device heartbeat period of latency)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="coil-driver parameter set after the handshake (protocol/SPEC.md §3.4), repeatable, "
+                   "e.g. --param CONTROL_LAW=12 --param WATCHDOG_TIMEOUT_S=1")
     p.add_argument("--duration", type=float, default=0.0, metavar="S",
                    help="exit after S seconds (default 0: until Ctrl-C / SIGTERM)")
     p.add_argument("--data-dir", metavar="DIR", help="runs, logs and catalogue directory")
@@ -119,6 +122,20 @@ def build_trigger_config(args: argparse.Namespace) -> TriggerConfig:
                          failure_enabled=args.enable_injection, motor_map=MotorMap.parse(args.motor_map),
                          signing_key=key, watchers=watchers, telemetry_rate_hz=args.telemetry_rate,
                          follow_autopilot=args.follow_autopilot)
+
+
+def parse_params(items: list[str]) -> dict[str, float]:
+    """``["CONTROL_LAW=12", ...]`` -> {"CONTROL_LAW": 12.0} (names and ranges checked by the session)."""
+    params: dict[str, float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            params[name.strip().upper()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or not name.strip():
+            raise _cli_error(f"--param {item!r}: expected NAME=VALUE, e.g. --param CONTROL_LAW=12")
+    return params
 
 
 def coil_driver_url(port: str) -> str:
@@ -172,7 +189,7 @@ def _run(args: argparse.Namespace) -> int:
     try:
         port = coil_driver_url(args.port)
         session_cfg = SessionConfig(port=port, data_dir=args.data_dir, operator_note=args.note,
-                                    install_signal_handlers=False)
+                                    params=parse_params(args.param), install_signal_handlers=False)
         with Session(session_cfg) as session:
             target.session = session
             if not args.no_pre_arm:

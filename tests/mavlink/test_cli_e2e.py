@@ -86,15 +86,30 @@ def scenarios_on_the_link(log_path: str) -> tuple[list[int], list[int], list[byt
     return sent, reported, mavlink, events
 
 
+def diagnosis(log_path: str | None) -> list[dict]:
+    """What the device and the session reported (faults, interlock trips, refusals): for failure messages."""
+    if not log_path:
+        return []
+    events = scenarios_on_the_link(log_path)[3]
+    return [e for e in events if e.get("event") in ("fault", "interlock_trip", "mavlink_ack", "run_stop")]
+
+
+# The machine these tests run on is shared (load averages of 5-10 on 2 cores were seen): a 0.5 s host
+# heartbeat gap then trips the simulated device's WATCHDOG, which latches a fault (correctly) and makes every
+# trigger FAILED. These tests are about MAVLink, so they give the device watchdog more slack.
+SLACK = ["--param", "WATCHDOG_TIMEOUT_S=3"]
+
+
 def _msgid(frame: bytes) -> int:
     return frame[7] | frame[8] << 8 | frame[9] << 16 if frame[0] == 0xFD else frame[5]
 
 
 def test_mavproxy_triggers_the_scenario_on_the_simulated_device(tmp_path: Path) -> None:
     port = free_udp_port()
-    app = EmassMavlink(["--mav", f"udpin:127.0.0.1:{port}", "--port", SIM_PORT, "--enable-injection"],
+    app = EmassMavlink(["--mav", f"udpin:127.0.0.1:{port}", "--port", SIM_PORT, "--enable-injection", *SLACK],
                        tmp_path / "runs")
     peer = None
+    failure: AssertionError | None = None
     try:
         ready = app.wait_event("ready")
         assert ready["motor_map"] == "1=I,2=III,3=IV,4=II" and ready["injection_enabled"]
@@ -104,10 +119,14 @@ def test_mavproxy_triggers_the_scenario_on_the_simulated_device(tmp_path: Path) 
         decision = app.wait_event("decision")
         assert decision["result"] == "ACCEPTED" and "scenario IV started" in decision["text"]
         peer.wait_line("AP: EMASS: motor IV RUNNING", timeout_s=10)
+    except AssertionError as exc:
+        failure = exc
     finally:
         if peer is not None:
             peer.close()
         summary = app.stop()
+    if failure is not None:
+        raise AssertionError(f"{failure}\nrun log: {diagnosis(summary.get('log'))}")
     assert summary["scenarios_started"] == 1 and summary["acks"].get("ACCEPTED") == 1
     sent, reported, mavlink, events = scenarios_on_the_link(summary["log"])
     assert sent == [4], sent
@@ -127,7 +146,8 @@ def test_mavsdk_triggers_the_scenario_on_the_simulated_device(tmp_path: Path, mo
     # no autopilot on this bench: `emass mavlink` takes component 1 so that MAVSDK finds it (test_peers.py)
     # `sim://` without a clock option: the CLI runs the simulated device on the wall clock (peers do)
     app = EmassMavlink(["--mav", f"udpout:127.0.0.1:{port}", "--port", "sim://?ideal_sensing=1",
-                        "--enable-injection", "--compid", "1", "--autopilot", "generic"], tmp_path / "runs")
+                        "--enable-injection", "--compid", "1", "--autopilot", "generic", *SLACK],
+                       tmp_path / "runs")
     try:
         assert app.wait_event("ready")["port"] == "sim://?ideal_sensing=1&clock=wall"
         verdict = mavsdk_inject(port, motor=motor)
@@ -135,10 +155,8 @@ def test_mavsdk_triggers_the_scenario_on_the_simulated_device(tmp_path: Path, mo
         summary = app.stop()
     sent, reported, _, events = scenarios_on_the_link(summary["log"])
     # on failure, say what the device and the session reported (faults, interlocks, refusals)
-    diagnosis = [e for e in events
-                 if e.get("event") in ("fault", "interlock_trip", "mavlink_ack", "run_stop")]
-    assert verdict["result"] == "SUCCESS", (verdict, diagnosis)
-    assert sent == [paper] and paper in reported, (sent, diagnosis)
+    assert verdict["result"] == "SUCCESS", (verdict, diagnosis(summary["log"]))
+    assert sent == [paper] and paper in reported, (sent, diagnosis(summary["log"]))
 
 
 def test_signing_and_a_retransmit_storm_through_the_cli(tmp_path: Path) -> None:
@@ -149,8 +167,9 @@ def test_signing_and_a_retransmit_storm_through_the_cli(tmp_path: Path) -> None:
     key_file = tmp_path / "rig.key"
     key_file.write_text("emass-rig-7\n")
     app = EmassMavlink(["--mav", f"udpin:127.0.0.1:{port}", "--port", SIM_PORT, "--enable-injection",
-                        "--signing-key-file", str(key_file)], tmp_path / "runs")
+                        "--signing-key-file", str(key_file), *SLACK], tmp_path / "runs")
     unsigned = signed = None
+    failure: AssertionError | None = None
     try:
         assert app.wait_event("ready")["signing"] is True
         unsigned = Peer(f"udpout:127.0.0.1:{port}", system=201)
@@ -167,11 +186,15 @@ def test_signing_and_a_retransmit_storm_through_the_cli(tmp_path: Path) -> None:
         storm_acks = [reply.result] + [m.result for m in signed.acks()]
         texts = [m.text for m in signed.received if m.get_type() == "STATUSTEXT"]
         assert len(storm_acks) == 100 and set(storm_acks) == {0}, (storm_acks[:3], texts)
+    except AssertionError as exc:
+        failure = exc
     finally:
         for p in (unsigned, signed):
             if p is not None:
                 p.close()
         summary = app.stop()
+    if failure is not None:
+        raise AssertionError(f"{failure}\nrun log: {diagnosis(summary.get('log'))}")
     assert summary["rejected_signature"] >= 1
     assert summary["duplicates"] == 99 and summary["scenarios_started"] == 1
     sent, reported, _, events = scenarios_on_the_link(summary["log"])
