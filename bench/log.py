@@ -43,7 +43,7 @@ _FIXED_V1 = struct.Struct("<BBBBqqq")
 FIXED_LEN_V1 = _FIXED_V1.size  # 28
 MAX_BODY_LEN = 1 << 20  # a record body larger than 1 MiB is corruption, not data
 NO_DEVICE_TIME = -(1 << 63)  # device_us of a record that carries no device time
-DEFAULT_FSYNC_INTERVAL_S = 0.020
+DEFAULT_FSYNC_INTERVAL_S = 0.010
 
 
 class RecordKind(enum.IntEnum):
