@@ -18,9 +18,10 @@ Where the two instants are taken:
   the bytes. Both are CLOCK_MONOTONIC of the same machine, so they are directly comparable across processes.
 
 Each cycle: OFF for motor m (-> RUN_SCENARIO m'), the harness stops the scenario (STOP_SCENARIO, as an
-operator would), OK (-> RUN_SCENARIO 5, neutral), stop again; m cycles 1..4. ``--cycles`` OFF triggers
-(default 1000) and as many OK triggers are measured. The i-th executed trigger is paired with the i-th
-distinct-seq RUN_SCENARIO frame and their scenario ids are checked to agree.
+operator would), OK (-> RUN_SCENARIO 5, neutral), stop again; m cycles 1..4, until ``--cycles`` OFF
+triggers (default 1000) were ACCEPTED (refusals, e.g. after a device fault on a loaded machine, are counted
+and the cycle repeated). Each executed trigger is paired with the first RUN_SCENARIO frame of its scenario
+stamped after its arrival.
 """
 
 from __future__ import annotations
@@ -181,9 +182,13 @@ def run_benchmark(cycles: int, workdir: Path) -> dict[str, Any]:
             # after a few ms (the magnets coast between gates); irrelevant to this latency: off, and logged
             session.disable_interlock("magnet_lost", by="bench_mavlink")
             t0 = time.monotonic()
-            for i in range(cycles):
-                motor = i % 4 + 1
-                if trigger(1, motor) != MAV_RESULT_ACCEPTED:
+            accepted_off = attempts = 0
+            while accepted_off < cycles and attempts < cycles + cycles // 5:
+                motor = attempts % 4 + 1
+                attempts += 1
+                if trigger(1, motor) == MAV_RESULT_ACCEPTED:
+                    accepted_off += 1
+                else:
                     failures += 1
                 stop_and_rearm()
                 if trigger(0, motor) != MAV_RESULT_ACCEPTED:
@@ -210,21 +215,29 @@ def run_benchmark(cycles: int, workdir: Path) -> dict[str, Any]:
             continue  # a retransmission (same seq) of a command already stamped
         seen_seq.add(seq)
         frames.append((t_ns, seq, scen))
-    if len(frames) != len(triggers):
-        raise RuntimeError(f"{len(triggers)} executed triggers but {len(frames)} RUN_SCENARIO frames "
-                           "on the link")
+    # pair each executed trigger with the first RUN_SCENARIO of the expected scenario stamped after it (the
+    # cycles are sequential: a trigger's ACK is awaited before the next one is sent); frames of triggers that
+    # failed after writing (NACK, retries) stay unpaired and are counted
     off_ms: list[float] = []
     ok_ms: list[float] = []
     endpoint_ms: list[float] = []
     session_ms: list[float] = []  # session call -> RUN_SCENARIO on the link (the bench session's share)
-    for (info, action, called_ns), (t_ns, _seq, scen) in zip(triggers, frames, strict=True):
+    j = 0
+    unpaired_frames = 0
+    for info, action, called_ns in triggers:
         expected = 5 if action == "neutral" else {"I": 1, "II": 2, "III": 3, "IV": 4}[action.split()[1]]
-        if scen != expected:
-            raise RuntimeError(f"trigger {action} paired with RUN_SCENARIO {scen}: the pairing is off")
+        while j < len(frames) and (frames[j][0] < info.rx_monotonic_ns or frames[j][2] != expected):
+            j += 1
+            unpaired_frames += 1
+        if j == len(frames):
+            raise RuntimeError(f"no RUN_SCENARIO {expected} on the link after the trigger {action}")
+        t_ns = frames[j][0]
+        j += 1
         (ok_ms if action == "neutral" else off_ms).append((t_ns - info.rx_monotonic_ns) / 1e6)
         # the endpoint's share: datagram readable -> the session's start_scenario/neutral called
         endpoint_ms.append((called_ns - info.rx_monotonic_ns) / 1e6)
         session_ms.append((t_ns - called_ns) / 1e6)
+    unpaired_frames += len(frames) - j
     both = off_ms + ok_ms
     return {
         "trigger_to_command_ms_p50": summary(off_ms)["p50"],
@@ -236,8 +249,9 @@ def run_benchmark(cycles: int, workdir: Path) -> dict[str, Any]:
         "all_triggers": summary(both),
         "endpoint_share_ms": summary(endpoint_ms),
         "session_share_ms": summary(session_ms),
-        "cycles": cycles,
+        "cycles": attempts,
         "failed_triggers": failures,
+        "unpaired_run_scenario_frames": unpaired_frames,
         "rearms_between_triggers": rearms,
         "link_events": link_events,
         "duplicates": stats.duplicates,
