@@ -77,7 +77,9 @@ def test_scenario_and_neutral_over_a_pty(
 ) -> None:
     plan = tmp_path / "two.toml"
     plan.write_text(
-        'name = "pty"\n[defaults]\nlaw = "improved"\n[[step]]\nscenario = 2\n[[step]]\nscenario = "neutral"\n'
+        # a loaded machine can starve the device process: allow 3 s of stream silence before tripping
+        'name = "pty"\n[defaults]\nlaw = "improved"\n[interlocks]\nstream_silence_s = 3.0\n'
+        '[[step]]\nscenario = 2\n[[step]]\nscenario = "neutral"\n'
     )
     # a generous device watchdog: this machine may be loaded, and the pty device runs on the wall clock
     rc = main(["plan", str(plan), "--port", sim_pty, "--json", "--no-rrd", "--param", "WATCHDOG_TIMEOUT_S=2"])
@@ -267,3 +269,17 @@ def test_link_drop_and_reconnect_with_the_simulated_driver(data_dir: Path) -> No
     cleared = [ev for ev in events if ev["event"] == "faults_cleared"]
     assert cleared and cleared[0]["faults"] == ["WATCHDOG"], names
     assert names.index("handshake", names.index("link_lost")) < names.index("link_restored")
+
+
+@pytest.mark.slow
+def test_plan_of_the_four_scenarios_over_a_pty(
+    sim_pty: str, data_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The whole four-scenario plan against `emass sim serve --pty` on the wall clock (make test-slow)."""
+    plan = tmp_path / "four.toml"
+    plan.write_text(PLAN.read_text().replace("[interlocks]", "[interlocks]\nstream_silence_s = 3.0"))
+    rc = main(["plan", str(plan), "--port", sim_pty, "--json", "--no-rrd", "--param", "WATCHDOG_TIMEOUT_S=2"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err + captured.out
+    out = json.loads(captured.out)
+    _check_plan_output(out, data_dir)
