@@ -18,8 +18,10 @@ written, which bounds frame-to-durable latency against power loss too.
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import json
+import mmap
 import os
 import struct
 import threading
@@ -372,6 +374,18 @@ def _scan(buf: bytes, start: int) -> Iterator[tuple[int, Record | None, str | No
         pos = end
 
 
+@contextlib.contextmanager
+def _mapped(path: Path) -> Iterator[Any]:
+    """The file's current contents, memory-mapped (a long log is not read into memory at once)."""
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        if size == 0:
+            yield b""
+            return
+        with mmap.mmap(f.fileno(), size, access=mmap.ACCESS_READ) as m:
+            yield m
+
+
 def _find_next_record(buf: bytes, start: int) -> int | None:
     """The offset of the next position after ``start`` where a valid record begins (for resync)."""
     sync_bytes = struct.pack("<H", SYNC)
@@ -404,7 +418,10 @@ class LogReader:
         self.problems: list[tuple[int, str]] = []
 
     def __iter__(self) -> Iterator[Record]:
-        buf = self.path.read_bytes()
+        with _mapped(self.path) as buf:
+            yield from self._iter(buf)
+
+    def _iter(self, buf: Any) -> Iterator[Record]:
         pos = self._start
         while True:
             damaged = False
@@ -443,19 +460,19 @@ def verify(path: str | Path) -> VerifyReport:
     with open(p, "rb") as f:
         version = read_header(f, str(p))
         start = f.tell()
-    buf = p.read_bytes()
     kinds: dict[str, int] = {}
     records = 0
     good = start
-    for off, rec, why in _scan(buf, start):
-        if rec is None:
-            nxt = _find_next_record(buf, off)
-            return VerifyReport(str(p), version, records, off, len(buf), kinds, why, off, nxt)
-        records += 1
-        name = rec.kind.name if isinstance(rec.kind, RecordKind) else f"KIND_{int(rec.kind)}"
-        kinds[name] = kinds.get(name, 0) + 1
-        good = off + REC_HDR_LEN + struct.unpack_from("<I", buf, off + 2)[0]
-    return VerifyReport(str(p), version, records, good, len(buf), kinds)
+    with _mapped(p) as buf:
+        for off, rec, why in _scan(buf, start):
+            if rec is None:
+                nxt = _find_next_record(buf, off)
+                return VerifyReport(str(p), version, records, off, len(buf), kinds, why, off, nxt)
+            records += 1
+            name = rec.kind.name if isinstance(rec.kind, RecordKind) else f"KIND_{int(rec.kind)}"
+            kinds[name] = kinds.get(name, 0) + 1
+            good = off + REC_HDR_LEN + struct.unpack_from("<I", buf, off + 2)[0]
+        return VerifyReport(str(p), version, records, good, len(buf), kinds)
 
 
 @dataclass(slots=True)
