@@ -77,8 +77,10 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     cfg, label = _load_config(args.config)
     runs, skipped = resolve_runs(args.runs, _data_dir(args))
     resim = Resimulator(cfg)
-    comps = [compare_run(r, resim.simulate(r), args.match_window / 1e3) for r in runs]
-    metrics = write_report(comps, args.out, config_label=label, rrd=not args.no_rrd)
+    comps = [compare_run(r, resim.simulate(r, anchored=not args.open_loop), args.match_window / 1e3)
+             for r in runs]
+    metrics = write_report(comps, args.out, config_label=label, rrd=not args.no_rrd,
+                           replay="open_loop" if args.open_loop else "anchored")
     metrics["skipped"] = skipped
     if args.json:
         json.dump(metrics, sys.stdout, default=str)
@@ -236,6 +238,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--config", metavar="FILE", help=cfg_help)
     p.add_argument("--data-dir", metavar="DIR", help=data_help)
     p.add_argument("--no-rrd", action="store_true", help="do not write analysis.rrd")
+    p.add_argument("--open-loop", action="store_true",
+                   help="replay the logged currents open loop from the segment start, never re-anchored at "
+                   "the measured gate edges (exact while it lasts; long sessions drift apart, see "
+                   "emass.analysis.resim)")
     p.add_argument(
         "--match-window",
         type=float,

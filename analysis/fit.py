@@ -223,7 +223,9 @@ def gate_residuals(
     t_end = run.run_end_s
     if horizon_s is not None:
         t_end = min(t_end, run.run_start_s + horizon_s)
-    trace = resim.simulate(run, p, with_tilt=False, t_end_s=min(run.run_end_s, t_end + 2 * window_s))
+    # open loop: re-anchoring at measured edges would hide the gate latency (it shifts anchor and edge alike)
+    trace = resim.simulate(run, p, with_tilt=False, t_end_s=min(run.run_end_s, t_end + 2 * window_s),
+                           anchored=False)
     in_h = run.gate_t_s <= t_end
     sel = run_window_edges(run, trace)
     sel = sel[trace.edge_t_s[sel] <= t_end + window_s]
@@ -345,7 +347,7 @@ def _metrics(
     for run in runs:
         _, met = gate_residuals(resim, run, p, window_s)
         if tilt and len(run.tilt_t_s):
-            trace = resim.simulate(run, p)
+            trace = resim.simulate(run, p, anchored=False)
             pred = trace.tilt_at(run.tilt_t_s)
             d = run.tilt_deg - pred
             d = d - d.mean(axis=0)

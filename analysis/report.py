@@ -229,8 +229,9 @@ def write_html(
         "td,th{border:1px solid #ccc;padding:3px 6px;font-size:13px}img{max-width:100%}</style></head><body>",
         "<h1>E-MASS bench runs vs simulation</h1>",
         f"<p>Model config: {html.escape(str(metrics.get('config')))}. Re-simulation: the logged coil "
-        "currents replayed open loop through the physics (emass.analysis.resim); gate edges matched per "
-        "gate and direction on the device clock.</p>",
+        "currents replayed through the physics (emass.analysis.resim), "
+        f"{html.escape(str(metrics.get('replay')))}; gate edges matched per gate and direction on the device "
+        "clock.</p>",
         "<table><tr><th>run</th><th>scenario</th><th>status</th><th>edges measured</th><th>matched</th>"
         "<th>missing</th><th>extra</th><th>time error mean (ms)</th><th>rms (ms)</th>"
         "<th>settle measured (s)</th><th>settle simulated (s)</th><th>CoG rms (mm)</th>"
@@ -296,13 +297,18 @@ def write_rrd(comparisons: list[RunComparison], path: Path) -> Path:
 
 
 def write_report(
-    comparisons: list[RunComparison], out_dir: str | Path, *, config_label: str = "default", rrd: bool = True
+    comparisons: list[RunComparison],
+    out_dir: str | Path,
+    *,
+    config_label: str = "default",
+    rrd: bool = True,
+    replay: str = "anchored",
 ) -> dict[str, Any]:
     """``out_dir``/metrics.json, report.html, plots/*.png and (with ``rrd``) analysis.rrd; returns metrics."""
     out = Path(out_dir)
     plots = out / "plots"
     plots.mkdir(parents=True, exist_ok=True)
-    metrics = {"config": config_label, "runs": [c.as_dict() for c in comparisons]}
+    metrics = {"config": config_label, "replay": replay, "runs": [c.as_dict() for c in comparisons]}
     figures = {c.run.run_id: plot_run(c, plots, f"run_{c.run.run_id[:8]}") for c in comparisons}
     files = {
         "metrics": str(out / "metrics.json"),

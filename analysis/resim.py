@@ -21,6 +21,18 @@ The sensors are computed from the replayed path as the plant defines them (``phy
   At the 4 deg swings of the scenarios this differs from the plant's nonlinear pendulum by about 0.01 deg
   (the pendulum's period grows with amplitude), a fifth of the IMU noise (tests/analysis/test_resim.py).
 
+Open loop, and re-anchored. Under a law that switches its coils every millisecond (the improved law brakes
+and drives in turn), the replay is chaotic: a difference in the last bit of a time step grows tenfold every
+quarter of a second (measured against the simulated driver's own plant: 1e-13 deg at the start of a plan,
+1 deg after 3.7 s). A pure open-loop replay (``anchored=False``) is therefore exact to the gates' jitter for
+the first seconds after the magnets start from rest, which is what identification uses (:mod:`.fit`: it
+must see the gate latency, which re-anchoring would hide), and drifts apart later in a long session. The
+default for comparison (``anchored=True``) re-anchors the replay at every measured gate edge: the magnet
+whose face the edge puts on the beam is moved there (its velocity kept), so each edge is predicted from the
+state at the edges before it, as a one-step-ahead prediction error, and the replay follows a session of
+any length. An edge the replay had not made yet when it was measured is then dated by when its face would
+have reached the beam at its speed.
+
 :class:`ModelParams` are the parameters identification works on; everything else comes from the
 :class:`~emass.sim_backend.physics.config.MechanismConfig`.
 """
@@ -45,6 +57,11 @@ TILT_STEP_S = 0.001
 """Grid of the tilt filter (the IMU is sampled at 100 Hz; the pendulum's period is ~0.8 s)."""
 REST_PROBE_STEPS = 20
 """Steps integrated to check that stuck magnets stay stuck before the rest of an interval is skipped."""
+ANCHOR_TOL_DEG = 2.0
+"""A magnet is re-anchored at a gate edge only if the replay has it this close to where the edge puts it."""
+ANCHOR_EPS_DEG = 1e-7
+ANCHOR_MIN_SPEED_DEG_S = 1.0
+ANCHOR_MAX_WAIT_S = 0.05
 CHUNK_STEPS = 250
 """Steps per kernel call within an interval (between two calls the replay checks for stuck magnets)."""
 
@@ -211,6 +228,23 @@ class Resimulator:
         params: ModelParams,
     ) -> tuple[np.ndarray, ...]:
         """(t, s, v) at every integrator step from ``t0_s`` to ``t_end_s``; s, v (N, 2) in m and m/s."""
+        t, s, v, _ = self.integrate_anchored(coil_t_s, coil_a, t0_s, t_end_s, initial_deg, params)
+        return t, s, v
+
+    def integrate_anchored(
+        self,
+        coil_t_s: np.ndarray,
+        coil_a: np.ndarray,
+        t0_s: float,
+        t_end_s: float,
+        initial_deg: tuple[float, float],
+        params: ModelParams,
+        anchors: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[tuple[int, int, float]]]:
+        """Like :meth:`integrate`, re-anchored at ``anchors`` = (true edge times, gate, blocked): at each,
+        the magnet whose face the edge puts on the beam is moved there (velocity kept), if the replay has it
+        within ANCHOR_TOL_DEG. Returns also the corrections as (index of the sample after it, gate, time at
+        which the replay's own face would have reached the beam, for an edge it had not made yet)."""
         if t_end_s <= t0_s:
             raise RunDataError(f"nothing to re-simulate: end {t_end_s:.6f} s is not after start {t0_s:.6f} s")
         if coil_a.ndim != 2 or coil_a.shape[1] < self._n or len(coil_a) != len(coil_t_s):
@@ -224,27 +258,35 @@ class Resimulator:
         h_max = self.config.simulation.dt_s
         ideal = self.config.drive.electrical == "ideal"
         width = K.REC_FIXED + self._n
-        # interval boundaries: t0, every coil change inside (t0, t_end), t_end; currents before the first
-        # logged COIL_STATE are zero (coils are off until the device reports otherwise)
-        idx = np.searchsorted(coil_t_s, t0_s, side="right") - 1
-        cur = coil_a[idx, : self._n] if idx >= 0 else np.zeros(self._n)
-        inner = (coil_t_s > t0_s) & (coil_t_s < t_end_s)
-        times = np.concatenate([[t0_s], coil_t_s[inner], [t_end_s]])
-        currents = np.vstack([cur[None, :], coil_a[inner, : self._n]]) if inner.any() else cur[None, :]
+        # interval boundaries: t0, every coil change and anchor inside (t0, t_end), t_end; the currents of an
+        # interval are the last logged ones at its start (zero before the first COIL_STATE)
+        inner = coil_t_s[(coil_t_s > t0_s) & (coil_t_s < t_end_s)]
+        if anchors is not None and len(anchors[0]):
+            in_a = (anchors[0] > t0_s) & (anchors[0] < t_end_s)
+            a_t, a_gate, a_blocked = anchors[0][in_a], anchors[1][in_a], anchors[2][in_a]
+            order = np.argsort(a_t, kind="stable")
+            a_t, a_gate, a_blocked = a_t[order], a_gate[order], a_blocked[order]
+        else:
+            a_t, a_gate, a_blocked = np.zeros(0), np.zeros(0, int), np.zeros(0, bool)
+        times = np.unique(np.concatenate([[t0_s], inner, a_t, [t_end_s]]))
+        row = np.searchsorted(coil_t_s, times, side="right") - 1
         spans = np.diff(times)
         steps = np.maximum(1, np.ceil(spans / h_max - 1e-9).astype(np.int64))
-        steps[spans <= 0] = 0
-        out = _PathBuffer(int(steps.sum()) + len(times) + 1)
+        out = _PathBuffer(int(steps.sum()) + 2 * len(times) + 1)
         out.add_point(t0_s, st.s[0], st.s[1], 0.0, 0.0)
         scratch = np.zeros((CHUNK_STEPS, width))
         ptr = scratch.ctypes.data_as(C.POINTER(C.c_double))
+        zeros = np.zeros(self._n)
+        last_row = -2
+        ai = 0
+        jumps: list[tuple[int, int, float]] = []
         for k in range(len(times) - 1):
             n = int(steps[k])
-            if n == 0:
-                continue
-            c = currents[k]
-            for i in range(self._n):
-                run.ext_current[i] = float(c[i])
+            c = coil_a[row[k], : self._n] if row[k] >= 0 else zeros
+            if row[k] != last_row:
+                for i in range(self._n):
+                    run.ext_current[i] = float(c[i])
+                last_row = row[k]
             run.dt = spans[k] / n
             # With an ideal current source the currents are constant over the interval, so once both
             # magnets are stuck (v = 0 and a probe of a few steps moves nothing: the applied force is within
@@ -265,12 +307,53 @@ class Resimulator:
                 chunk = min(remaining, CHUNK_STEPS)
                 out.add(scratch, lib.em_simulate(tables, run_ref(run, chunk), st_ref, ptr, chunk))
                 remaining -= chunk
-        return out.arrays()
+            st.t = times[k + 1]  # exactly on the boundary (the steps' sum may differ in the last bit)
+            while ai < len(a_t) and a_t[ai] <= times[k + 1]:
+                jump = self._anchor(st, int(a_gate[ai]), bool(a_blocked[ai]))
+                if jump is not None:
+                    out.add_point(st.t, st.s[0], st.s[1], st.v[0], st.v[1])
+                    jumps.append((out.n - 1, int(a_gate[ai]), st.t + jump))
+                ai += 1
+        t, s_out, v_out = out.arrays()
+        return t, s_out, v_out, jumps
+
+    def _anchor(self, st: K.State, gate: int, blocked: bool) -> float | None:
+        """Move the magnet that made this edge to where the edge says it is; returns the time its replayed
+        face still needed to reach the beam (0 if it was past it), None if no magnet is near enough."""
+        r = self._r
+        beam = (gate + 0.5) * self._pitch
+        best: tuple[float, int, float, float] | None = None
+        for j in range(2):
+            a = math.degrees(st.s[j] / r)
+            beam_u = a + ((beam - a + 180.0) % 360.0 - 180.0)  # the beam on the magnet's unwrapped scale
+            for side in (-1.0, 1.0):  # the centre half a body below / above the beam
+                c = beam_u + side * self._half
+                d = abs(a - c)
+                if best is None or d < best[0]:
+                    best = (d, j, c, side)
+        assert best is not None
+        d, j, c, side = best
+        if d > ANCHOR_TOL_DEG:
+            return None
+        a = math.degrees(st.s[j] / r)
+        # covered iff the centre is inside the half body of the beam: put it just on the measured side
+        inside = -side
+        target = c + (inside if blocked else -inside) * ANCHOR_EPS_DEG
+        v_deg = abs(math.degrees(st.v[j] / r))
+        # the replay had not made this edge yet when its face is still on the far side of the beam
+        was_covered = abs(a - (c - side * self._half)) < self._half
+        late = was_covered != blocked
+        wait = min(abs(target - a) / max(v_deg, ANCHOR_MIN_SPEED_DEG_S), ANCHOR_MAX_WAIT_S) if late else 0.0
+        st.s[j] = math.radians(target) * r
+        return wait
 
     # ---------------------------------------------------------------- sensors
 
-    def gate_edges(self, t: np.ndarray, angle_deg: np.ndarray) -> tuple[np.ndarray, ...]:
-        """True edges (t, gate, blocked, magnet) along a path of unwrapped angles (N, 2), time order."""
+    def gate_edges(self, t: np.ndarray, angle_deg: np.ndarray,
+                   jumps: list[tuple[int, int, float]] | None = None) -> tuple[np.ndarray, ...]:
+        """True edges (t, gate, blocked, magnet) along a path of unwrapped angles (N, 2), time order. A
+        re-anchoring (``jumps`` from :meth:`integrate_anchored`) that moves a face across its beam is the
+        replay's edge, at the time its face would have got there."""
         pitch, half = self._pitch, self._half
         g0 = 0.5 * pitch
         cand_k: list[np.ndarray] = []
@@ -317,6 +400,14 @@ class Resimulator:
         f1 = angle_deg[k + 1, mag] + face_sign * half
         w = np.where(f1 != f0, (beam - f0) / np.where(f1 != f0, f1 - f0, 1.0), 1.0)
         te = t[k] + np.clip(w, 0.0, 1.0) * (t[k + 1] - t[k])
+        if jumps:
+            j_idx = np.array([x[0] for x in jumps])
+            j_gate = np.array([x[1] for x in jumps])
+            j_time = np.array([x[2] for x in jumps])
+            pos = np.searchsorted(j_idx, k + 1)
+            hit = (pos < len(j_idx)) & (j_idx[np.minimum(pos, len(j_idx) - 1)] == k + 1)
+            hit &= j_gate[np.minimum(pos, len(j_idx) - 1)] == gate
+            te = np.where(hit, j_time[np.minimum(pos, len(j_idx) - 1)], te)
         # two faces crossing the same beam in one step report one change (as the plant does)
         order = np.lexsort((gate, te))
         te, gate, after, mag = te[order], gate[order], after[order], mag[order]
@@ -383,14 +474,20 @@ class Resimulator:
         *,
         with_tilt: bool = True,
         t_end_s: float | None = None,
+        anchored: bool = True,
     ) -> SimTrace:
-        """Replay ``run`` from its segment start to its replay end (or ``t_end_s``) with ``params``."""
+        """Replay ``run`` from its segment start to its replay end (or ``t_end_s``) with ``params``;
+        ``anchored``: re-anchored at every measured gate edge (module docstring), else purely open loop."""
         p = params or self.base
         t0 = run.segment_start_s
         t1 = run.replay_end_s if t_end_s is None else t_end_s
-        t, s, v = self.integrate(run.coil_t_s, run.coil_a, t0, t1, run.initial_deg, p)
+        anchors = None
+        if anchored and len(run.anchor_t_s):
+            anchors = (run.anchor_t_s - p.gate_latency_s, run.anchor_gate, run.anchor_blocked)
+        t, s, v, jumps = self.integrate_anchored(run.coil_t_s, run.coil_a, t0, t1, run.initial_deg, p,
+                                                 anchors)
         ang = np.degrees(s / self._r)
-        te, gate, blocked, mag = self.gate_edges(t, ang)
+        te, gate, blocked, mag = self.gate_edges(t, ang, jumps)
         te = te + p.gate_latency_s
         hold = float(run.params.get("GATE_DEBOUNCE_US", 0.0)) * 1e-6
         keep = self.debounce(te, gate, blocked, mag, hold)

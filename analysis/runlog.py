@@ -77,6 +77,11 @@ class RunLog:
     """(N, 2) the device's gate-based estimates of the magnet angles (deg)."""
     magnet_flags: np.ndarray
     coil_state_gaps: int = 0
+    anchor_t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """Every GATE_EVENT of the segment up to the replay end (device time), with ``anchor_gate`` and
+    ``anchor_blocked``: where the replay is re-anchored to what the gates saw (resim, ``anchored``)."""
+    anchor_gate: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    anchor_blocked: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     """COIL_STATE frames lost on the link in the segment (counter gaps): the replay may miss a change."""
     notes: list[str] = field(default_factory=list)
 
@@ -369,6 +374,10 @@ def _cut_run(
     if len(coil_t) and coil_t[0] < segment_start_s:
         segment_start_s = float(coil_t[0])
     gates = of_run(t["gate_events"])
+    seg_gates = seg(t["gate_events"])
+    seg_gate_t = _dev_s(seg_gates)
+    keep_g = seg_gate_t <= replay_end_s + 1e-9
+    seg_gates, seg_gate_t = seg_gates[keep_g], seg_gate_t[keep_g]
     tilt = of_run(t["tilt"])
     mags = of_run(t["magnet_states"])
     gaps = _counter_gaps(coils["counter"].to_numpy()) if len(coils) else 0
@@ -398,5 +407,8 @@ def _cut_run(
         magnet_deg=mags[["angle1_deg", "angle2_deg"]].to_numpy(float) if len(mags) else np.zeros((0, 2)),
         magnet_flags=mags["flags"].to_numpy(int) if len(mags) else np.zeros(0, int),
         coil_state_gaps=gaps,
+        anchor_t_s=seg_gate_t,
+        anchor_gate=seg_gates["gate"].to_numpy(int) if len(seg_gates) else np.zeros(0, int),
+        anchor_blocked=seg_gates["blocked"].to_numpy(bool) if len(seg_gates) else np.zeros(0, bool),
         notes=notes,
     )

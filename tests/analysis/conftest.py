@@ -14,11 +14,10 @@ from analysis_helpers import TRUTH, record_run, write_config
 def _quiet_env(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
     # rerun writes analytics settings under the XDG dirs on first use: keep them out of $HOME
     base = tmp_path_factory.mktemp("xdg")
-    saved = {k: os.environ.get(k) for k in ("XDG_CONFIG_HOME", "XDG_DATA_HOME", "XDG_CACHE_HOME",
-                                             "RERUN_ANALYTICS", "EMASS_DATA_DIR")}
+    # (every command in these tests names its --data-dir, so EMASS_DATA_DIR is left alone)
+    saved = {k: os.environ.get(k) for k in ("XDG_CONFIG_HOME", "XDG_DATA_HOME", "RERUN_ANALYTICS")}
     os.environ.update(XDG_CONFIG_HOME=str(base / "config"), XDG_DATA_HOME=str(base / "data"),
-                      XDG_CACHE_HOME=str(base / "cache"), RERUN_ANALYTICS="0",
-                      EMASS_DATA_DIR=str(base / "emass_default"))
+                      RERUN_ANALYTICS="0")
     yield
     for k, v in saved.items():
         if v is None:

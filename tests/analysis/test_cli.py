@@ -22,7 +22,7 @@ def test_analyze_writes_metrics_report_and_rrd(
     data, runs = nominal_runs
     out = tmp_path / "out"
     # one run by catalogue number, one by its log file
-    rc = main(["analyze", "1", runs[1]["log"], "--out", str(out), "--data-dir", str(data)])
+    rc = main(["analyze", "1", runs[1]["log"], "--out", str(out), "--data-dir", str(data), "--open-loop"])
     text = capsys.readouterr().out
     assert rc == 0, text
     assert "MOTOR_II" in text and "MOTOR_I " in text
@@ -152,3 +152,30 @@ def test_summary_filters_by_scenario_backend_status_and_date(
     assert "no runs match" in capsys.readouterr().out
     assert main(["summary", "--data-dir", str(data), "--since", "2000-01-01"]) == 0
     assert "IMPROVED" in capsys.readouterr().out
+
+
+def test_analyze_a_plan_of_the_four_scenarios(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The four malfunctions and the returns to neutral in one session (what a demo or a lab plan makes):
+    one replay of the whole link segment carries the magnets from run to run."""
+    plan = Path(__file__).resolve().parents[1] / "data" / "plans" / "four_scenarios.toml"
+    data = tmp_path / "data"
+    assert main(["plan", str(plan), "--port", "sim://?clock=virtual&seed=1", "--data-dir", str(data),
+                 "--no-rrd", "--json"]) in (0, 1)
+    log = json.loads(capsys.readouterr().out)["log"]
+    out = tmp_path / "out"
+    assert main(["analyze", log, "--out", str(out), "--no-rrd", "--json"]) == 0
+    metrics = json.loads(capsys.readouterr().out)
+    assert metrics["replay"] == "anchored" and len(metrics["runs"]) >= 4
+    scenarios = [m["run"]["scenario"] for m in metrics["runs"]]
+    assert scenarios[:4] == ["MOTOR_I", "NEUTRAL", "MOTOR_II", "NEUTRAL"]
+    for m in metrics["runs"]:
+        # re-anchored at every measured edge, the replay cannot drift away over the session: every edge
+        # is predicted, each from the state at the one before (the error includes two edges' jitter)
+        g = m["gates"]
+        assert g["missing"] == 0 and g["extra"] == 0 and g["matched"] == g["measured"] > 0, m["run"]
+        assert g["time_error"]["rms_ms"] < 1.0
+    # the first runs of the session, open loop: exact to the gates' jitter (later ones drift apart, the
+    # replay being chaotic at the level of floating-point rounding under the improved law's chattering)
+    assert main(["analyze", log, "--out", str(tmp_path / "ol"), "--no-rrd", "--json", "--open-loop"]) == 0
+    first = json.loads(capsys.readouterr().out)["runs"][0]["gates"]
+    assert first["matched"] == first["measured"] and first["time_error"]["rms_ms"] < 0.04

@@ -18,7 +18,7 @@ def test_replay_of_a_nominal_run_matches_every_gate_edge(nominal_runs: tuple[Pat
     _, runs = nominal_runs
     for rec in runs:
         run = load_runs(rec["log"])[0]
-        c = compare_run(run, Resimulator().simulate(run))
+        c = compare_run(run, Resimulator().simulate(run, anchored=False))
         d = c.as_dict()
         assert d["gates"]["measured"] > 20
         assert d["gates"]["missing"] == 0 and d["gates"]["extra"] == 0
@@ -36,7 +36,7 @@ def test_replay_without_jitter_is_exact_to_the_microsecond(tmp_path: Path) -> No
                                                                 "imu_bias_deg": [0.0, 0.0]}})
     rec = record_run(tmp_path / "data", "3", "improved", 4, cfg)
     run = load_runs(rec["log"])[0]
-    c = compare_run(run, Resimulator(load_config(cfg)).simulate(run))
+    c = compare_run(run, Resimulator(load_config(cfg)).simulate(run, anchored=False))
     err = c.match.errors_s(run, c.trace)
     assert len(err) == len(run.gate_t_s) > 20
     assert np.max(np.abs(err)) <= 1.01e-6  # the wire carries microseconds
@@ -49,8 +49,8 @@ def test_replay_without_jitter_is_exact_to_the_microsecond(tmp_path: Path) -> No
 def test_a_perturbed_model_is_seen_in_the_metrics(nominal_runs: tuple[Path, list[dict]]) -> None:
     run = load_runs(nominal_runs[1][0]["log"])[0]
     rs = Resimulator()
-    good = compare_run(run, rs.simulate(run)).gate_stats["time_error"]["rms_ms"]
-    bad_trace = rs.simulate(run, rs.base.with_values(force_scale=0.9))
+    good = compare_run(run, rs.simulate(run, anchored=False)).gate_stats["time_error"]["rms_ms"]
+    bad_trace = rs.simulate(run, rs.base.with_values(force_scale=0.9), anchored=False)
     bad = compare_run(run, bad_trace).as_dict()["gates"]
     assert bad["missing"] + bad["extra"] > 0 or bad["time_error"]["rms_ms"] > 20 * good
 
@@ -58,8 +58,9 @@ def test_a_perturbed_model_is_seen_in_the_metrics(nominal_runs: tuple[Path, list
 def test_latency_shifts_every_predicted_edge(nominal_runs: tuple[Path, list[dict]]) -> None:
     run = load_runs(nominal_runs[1][0]["log"])[0]
     rs = Resimulator()
-    a = rs.simulate(run, with_tilt=False)
-    b = rs.simulate(run, rs.base.with_values(gate_latency_s=rs.base.gate_latency_s + 0.001), with_tilt=False)
+    a = rs.simulate(run, with_tilt=False, anchored=False)
+    b = rs.simulate(run, rs.base.with_values(gate_latency_s=rs.base.gate_latency_s + 0.001), with_tilt=False,
+                    anchored=False)
     assert len(a.edge_t_s) == len(b.edge_t_s)
     assert np.allclose(b.edge_t_s - a.edge_t_s, 0.001, atol=1e-12)
 
@@ -108,7 +109,7 @@ def test_a_synthetic_log_is_replayed_edge_for_edge(tmp_path: Path) -> None:
     assert info.tilt_samples > 1900 and info.gate_events > 200
     (run,) = load_runs(info.path)
     assert run.run_id == info.run_id and len(run.gate_t_s) == info.gate_events
-    d = compare_run(run, Resimulator().simulate(run)).as_dict()
+    d = compare_run(run, Resimulator().simulate(run, anchored=False)).as_dict()
     assert d["gates"]["matched"] >= info.gate_events - 2  # the generator's jitter can flip a debounce
     assert d["gates"]["time_error"]["rms_ms"] < 0.04
     assert max(d["tilt"]["rms_deg"]) < 0.07
