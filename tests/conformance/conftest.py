@@ -56,16 +56,25 @@ class _PtyServers:
 
     def __init__(self) -> None:
         self._spare: subprocess.Popen[str] | None = None
+        self._retired: list[subprocess.Popen[str]] = []
 
     def take(self) -> tuple[subprocess.Popen[str], str]:
         proc = self._spare or _start_pty_server()
         self._spare = _start_pty_server()
         return proc, _pty_path(proc)
 
+    def retire(self, proc: subprocess.Popen[str]) -> None:
+        """Stop a used server without waiting for it to exit (reaped at the end)."""
+        proc.terminate()
+        self._retired.append(proc)
+
     def close(self) -> None:
         if self._spare is not None:
-            _stop(self._spare)
+            self.retire(self._spare)
             self._spare = None
+        for proc in self._retired:
+            _stop(proc)
+        self._retired.clear()
 
 
 @pytest.fixture(scope="session")
@@ -81,10 +90,12 @@ def pty_servers() -> Iterator[_PtyServers]:
 def device(request: pytest.FixtureRequest) -> Iterator[Device]:
     """A fresh device (just reset: disarmed, magnets parked) and a host link to it."""
     proc = None
+    servers: _PtyServers | None = None
     if request.param == "sim":
         url = "sim://?clock=virtual"
     elif request.param == "sim-pty":
-        proc, url = request.getfixturevalue("pty_servers").take()
+        servers = request.getfixturevalue("pty_servers")
+        proc, url = servers.take()
     else:
         url = request.param
     transport = open_transport(url)
@@ -98,5 +109,5 @@ def device(request: pytest.FixtureRequest) -> Iterator[Device]:
             link.send(Disarm())
         finally:
             transport.close()
-            if proc is not None:
-                _stop(proc)
+            if proc is not None and servers is not None:
+                servers.retire(proc)

@@ -63,16 +63,15 @@ def test_hello_reply_follows_its_ack(device: Device) -> None:
 
 def test_device_heartbeat_at_5_hz_and_idle_after_reset(device: Device) -> None:
     first = device.heartbeat()
-    t0 = device.now()
     beats = [first]
-    while device.now() - t0 < 2.0:
+    while len(beats) < 8:
         beats.append(device.heartbeat())
-    assert 9 <= len(beats) - 1 <= 11  # 5 Hz over 2 s
     assert all(b.state == DeviceState.IDLE for b in beats)
     assert first.faults == 0
-    # device time advances with the link's clock (SPEC §5), within the beat period
-    dt_us = (beats[-1].device_time_us - first.device_time_us) & 0xFFFF_FFFF
-    assert abs(dt_us / 1e6 - (len(beats) - 1) * 0.2) < 0.25
+    # 5 Hz on the device's clock, and that clock is monotonic in microseconds (SPEC §4, §5)
+    steps_us = [(b.device_time_us - a.device_time_us) & 0xFFFF_FFFF
+                for a, b in zip(beats, beats[1:], strict=False)]
+    assert all(abs(d - 200_000) <= 2_000 for d in steps_us), steps_us
 
 
 # ------------------------------------------------------------------ §3.4 parameters
@@ -127,11 +126,15 @@ def test_coils_need_arm_and_respect_limits(device: Device) -> None:
 
 def test_coil_switches_off_at_its_max_on_time(device: Device) -> None:
     device.ack(Arm())
-    t0 = device.now()
+    mark = device.link.mark()
     device.ack(SetCoil(coil=10, current_ma=2000, max_on_ms=200))
-    off = device.next(lambda m: isinstance(m, CoilState) and not m.energised >> 10 & 1, 1.5)
-    assert off is not None
-    assert device.now() - t0 < 0.45
+    on = device.link.wait_for(lambda m: isinstance(m, CoilState) and m.energised >> 10 & 1, 1.0, since=mark)
+    off = device.link.wait_for(lambda m: isinstance(m, CoilState) and not m.energised >> 10 & 1, 1.5,
+                               since=mark)
+    assert on is not None and off is not None
+    # measured on the device's clock (its COIL_STATE timestamps): on for max_on_ms, within a loop or two
+    on_s = ((off.device_time_us - on.device_time_us) & 0xFFFF_FFFF) / 1e6
+    assert 0.19 <= on_s <= 0.22
 
 
 def test_estop_latches_until_disarm(device: Device) -> None:
@@ -328,16 +331,20 @@ def test_set_estimate_only_while_not_running(device: Device) -> None:
 def test_streams_rates_and_counters(device: Device) -> None:
     caps = device.hello().capabilities
     mark = device.link.mark()
-    t0 = device.now()
     device.link.pump(1.0)
-    dt = device.now() - t0
+
+    def rate_hz(msgs: list) -> float:
+        """Messages per second of the device's own clock (a real-time peer may lag the host's clock)."""
+        span_us = (msgs[-1].device_time_us - msgs[0].device_time_us) & 0xFFFF_FFFF
+        return (len(msgs) - 1) / (span_us / 1e6)
+
     mags = device.link.messages(MagnetState, since=mark)
-    assert abs(len(mags) - 20 * dt) <= 3  # MAGNET_STATE_RATE_HZ = 20
+    assert len(mags) >= 10 and abs(rate_hz(mags) - 20.0) <= 1.0  # MAGNET_STATE_RATE_HZ = 20
     assert all((b.counter - a.counter) & 0xFFFF == 1 for a, b in zip(mags, mags[1:], strict=False))
     assert all(m.flags & 0b11 == 0b11 for m in mags)  # both estimates valid after reset
     tilts = device.link.messages(TiltSample, since=mark)
     if caps & Capability.IMU:
-        assert abs(len(tilts) - 100 * dt) <= 10  # TILT_RATE_HZ = 100
+        assert len(tilts) >= 50 and abs(rate_hz(tilts) - 100.0) <= 5.0  # TILT_RATE_HZ = 100
         assert all((b.counter - a.counter) & 0xFFFF == 1 for a, b in zip(tilts, tilts[1:], strict=False))
         device.set_param(Param.TILT_RATE_HZ, 0)
         mark = device.link.mark()
