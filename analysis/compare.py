@@ -135,12 +135,12 @@ def settle_time_s(
     # start of each inside stretch, and whether it lasts hold_s
     starts = np.nonzero(inside & ~np.concatenate([[False], inside[:-1]]))[0]
     ends = np.nonzero(inside & ~np.concatenate([inside[1:], [False]]))[0]
-    for s, e in zip(starts, ends, strict=True):
-        # the device decides at its loop ticks: a stretch that ends with the record (the run stops the moment
-        # it is settled) counts when it is within one loop period of the hold time
-        if t_s[e] - t_s[s] >= hold_s - DEVICE_LOOP_S - 1e-9:
-            return float(t_s[s] + hold_s - run_start_s)
-    return None
+    # the device decides at its loop ticks: a stretch that ends with the record (the run stops the moment
+    # it is settled) counts when it is within one loop period of the hold time
+    long_enough = np.nonzero(t_s[ends] - t_s[starts] >= hold_s - DEVICE_LOOP_S - 1e-9)[0]
+    if len(long_enough) == 0:
+        return None
+    return float(t_s[starts[long_enough[0]]] + hold_s - run_start_s)
 
 
 def _wrap(a: np.ndarray | float) -> np.ndarray | float:

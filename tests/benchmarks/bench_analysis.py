@@ -11,8 +11,8 @@
   ``--minutes`` shortens the log (the figure is scaled to an hour and says so).
 * ``fit_s``: the self-check of tests/analysis/test_fit.py: four runs recorded from the simulated driver with
   mu = 0.08, b = 0.2, force scale 0.8, gate latency 2 ms, pendulum 0.2 m / 0.08, identified from the default
-  config (six parameters, no leave-one-out refits); also ``fit_with_ci_s`` with them, and the relative
-  errors of both.
+  config (six parameters, no leave-one-out refits), and its relative errors; with ``--with-ci`` also
+  ``fit_with_ci_s`` (the leave-one-run-out intervals too) and whether the truth is inside them.
 """
 
 from __future__ import annotations
@@ -148,7 +148,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("build/bench/analysis.json"))
     ap.add_argument("--minutes", type=float, default=60.0, help="length of the synthetic log (default 60)")
-    ap.add_argument("--no-ci", action="store_true", help="skip the fit with leave-one-out intervals")
+    ap.add_argument("--with-ci", action="store_true",
+                    help="also time the fit with leave-one-out confidence intervals (5 fits; minutes)")
     args = ap.parse_args(argv)
     os.environ.setdefault("RERUN_ANALYTICS", "0")
     with tempfile.TemporaryDirectory(prefix="emass_bench_analysis_") as tmp:
@@ -156,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
         os.environ.setdefault("XDG_CONFIG_HOME", str(work / "xdg"))
         result: dict[str, Any] = {"machine": machine()}
         result.update(bench_analyze(work, args.minutes))
-        result.update(bench_fit(work, not args.no_ci))
+        result.update(bench_fit(work, args.with_ci))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     ok = result["analyze_s_per_hour_of_log"] <= TARGET_ANALYZE_S_PER_HOUR
