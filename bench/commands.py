@@ -641,7 +641,6 @@ def cmd_replay(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------------------------------- register
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the bench commands to ``emass``."""
-    fmt = argparse.ArgumentDefaultsHelpFormatter
 
     p = subparsers.add_parser(
         "devices",
@@ -654,7 +653,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "run",
         help="run one malfunction scenario",
-        formatter_class=fmt,
         description="Connect, handshake (version check), arm, run a scenario, show progress, wait for the "
         "result, then ESTOP + DISARM. SCENARIO: 1..4 = malfunction of motor I..IV (paper Table 2), "
         "'neutral' (park positions), or 'custom' with --targets. Exit status 0 on success, 1 if "
@@ -684,26 +682,28 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--coils2", type=int, nargs="+", metavar="I", help="custom scenario: coil sequence for magnet 2"
     )
     p.add_argument("--ideal-sensing", action="store_true", help="simulated driver only: use true positions")
-    p.add_argument("--timeout", type=float, default=60.0, metavar="S", help="host-side limit for the run")
+    p.add_argument(
+        "--timeout", type=float, default=60.0, metavar="S", help="host-side limit for the run (default 60 s)"
+    )
     _add_session_options(p)
     p.set_defaults(func=cmd_run)
 
     p = subparsers.add_parser(
         "step",
         help="step one magnet by N coils",
-        formatter_class=fmt,
         description="Arm and move one magnet by N coils (STEP_MAGNET), then disarm.",
     )
     p.add_argument("magnet", type=int, choices=[1, 2], help="magnet 1 or 2")
     p.add_argument("steps", type=int, help="coils to move (negative: towards smaller angles), -128..127")
-    p.add_argument("--settle", type=float, default=2.0, metavar="S", help="time to wait after the command")
+    p.add_argument(
+        "--settle", type=float, default=2.0, metavar="S", help="time to wait after the command (default 2 s)"
+    )
     _add_session_options(p)
     p.set_defaults(func=cmd_step)
 
     p = subparsers.add_parser(
         "coil",
         help="energise one coil (manual jog, with limits)",
-        formatter_class=fmt,
         description="Arm and energise one coil at a current for a limited time, then "
         "switch it off and disarm. The current is limited by I_MAX_A and the "
         "on-time by COIL_MAX_ON_S (the device also enforces both).",
@@ -714,16 +714,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=float,
         default=1.0,
         metavar="A",
-        help="coil current (negative needs an H-bridge driver)",
+        help="coil current in A (default 1; negative needs an H-bridge driver)",
     )
-    p.add_argument("--on-time", type=float, default=0.5, metavar="S", help="how long the coil stays on")
+    p.add_argument(
+        "--on-time", type=float, default=0.5, metavar="S", help="how long the coil stays on (default 0.5 s)"
+    )
     _add_session_options(p)
     p.set_defaults(func=cmd_coil)
 
     p = subparsers.add_parser(
         "monitor",
         help="show and log the live streams",
-        formatter_class=fmt,
         description="Handshake, then log and show the device streams without commanding "
         "anything, until --duration or Ctrl-C.",
     )
@@ -734,7 +735,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "plan",
         help="run a TOML test plan (each scenario step becomes a run)",
-        formatter_class=fmt,
         description="Run a test plan: scenarios, repeats, parameter changes, waits and "
         "abort conditions (format: bench/plan.py, example: "
         "tests/data/plans/four_scenarios.toml).",
@@ -795,13 +795,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "replay",
         help="replay a run through the live view or to a port",
-        formatter_class=fmt,
         description="Replay the device->host traffic of a run as recorded (python-can "
         "style player): into the rerun view (--view, --rrd) and/or written "
         "to a port (--to URL) as if the device were there.",
     )
     p.add_argument("id", metavar="ID|FILE", help="run number / UUID prefix, or a .emlog file")
-    p.add_argument("--speed", type=float, default=1.0, help="playback speed factor")
+    p.add_argument(
+        "--speed", type=float, default=1.0, help="playback speed factor (default 1.0: as recorded)"
+    )
     p.add_argument("--fast", action="store_true", help="as fast as possible")
     p.add_argument("--to", metavar="URL", help="write the recorded device bytes to this port")
     p.add_argument("--view", action="store_true", help="open the rerun viewer")

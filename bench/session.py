@@ -22,7 +22,8 @@ be called from any thread except the session's own I/O thread (i.e. not from ins
 * ``wait_for_run(run_id, timeout_s) -> RunResult``.
 * ``add_status_callback(cb)``: ``cb(snapshot)`` on every SCENARIO_STATUS and run start/end;
   ``add_event_callback(cb)``: ``cb(name, fields)`` on session events (run_start, run_stop, link_lost,
-  link_restored, interlock_trip, fault). Callbacks run on the I/O thread: keep them short, never block,
+  link_restored, interlock_trip, fault). Callbacks run on the I/O thread (run start/stop also on the thread
+  that started or stopped the run): keep them short, never block,
   never call back into blocking session methods (hand work to your own thread or queue).
 * ``log_external(channel, direction, data)``: put another link's traffic (MAVLink) into the same run log.
 
