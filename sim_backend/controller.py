@@ -136,11 +136,17 @@ class CoilLimiter:
 
     count: int = COIL_COUNT
     buckets: int = 50
-    on_since_s: list[float | None] = field(default_factory=lambda: [None] * COIL_COUNT)
-    _bucket_on_s: list[list[float]] = field(default_factory=lambda: [[0.0] * 50 for _ in range(COIL_COUNT)])
-    _bucket_index: int = 0
-    _bucket_start_s: float = 0.0
+    """The duty window is kept as this many buckets of on-time per coil."""
     trimmed: int = 0
+    """How often a request had more coils on than MAX_COILS_ON."""
+    on_since_s: list[float | None] = field(init=False)
+    _bucket_on_s: list[list[float]] = field(init=False)
+    _bucket_index: int = field(default=0, init=False)
+    _bucket_start_s: float = field(default=0.0, init=False)
+
+    def __post_init__(self) -> None:
+        self.on_since_s = [None] * self.count
+        self._bucket_on_s = [[0.0] * self.buckets for _ in range(self.count)]
 
     def select(self, currents_a: list[float], angles_deg: tuple[float, float], max_on: int) -> list[float]:
         """Keep at most ``max_on`` energised coils, the nearest to a magnet first, alternating magnets."""
