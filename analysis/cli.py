@@ -90,7 +90,8 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         print(f"skipped: {s}")
     print(
         f"{'run':22s} {'scenario':10s} {'status':8s} {'edges':>5s} {'match':>5s} {'miss':>4s} {'extra':>5s} "
-        f"{'err mean':>9s} {'err rms':>8s} {'settle meas':>11s} {'settle sim':>10s}"
+        f"{'err mean':>9s} {'err rms':>8s} {'settle meas':>11s} {'settle sim':>10s} {'entry meas':>10s} "
+        f"{'entry sim':>9s}"
     )
     for c, m in zip(comps, metrics["runs"], strict=True):
         g, te, st = m["gates"], m["gates"]["time_error"], m["settle"]
@@ -98,7 +99,8 @@ def cmd_analyze(args: argparse.Namespace) -> int:
             f"{c.run.label:22s} {str(m['run']['scenario']):10s} {str(m['run']['status']):8s} "
             f"{g['measured']:5d} {g['matched']:5d} {g['missing']:4d} {g['extra']:5d} "
             f"{_ms(te['mean_ms']):>9s} {_ms(te['rms_ms']):>8s} {_s(st.get('measured_s')):>11s} "
-            f"{_s(st.get('simulated_s')):>10s}"
+            f"{_s(st.get('simulated_s')):>10s} {_s(st.get('measured_entry_s')):>10s} "
+            f"{_s(st.get('simulated_entry_s')):>9s}"
         )
     print(f"report {metrics['files']['html']}\nmetrics {metrics['files']['metrics']}")
     if metrics["files"].get("rrd"):

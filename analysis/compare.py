@@ -143,6 +143,20 @@ def settle_time_s(
     return float(t_s[starts[long_enough[0]]] + hold_s - run_start_s)
 
 
+def last_entry_s(t_s: np.ndarray, angles_deg: np.ndarray, targets_deg: tuple[float, float],
+                 tol_deg: float) -> float | None:
+    """When both magnets last entered the ``tol_deg`` band around their targets and stayed in it to the end
+    of the samples (None if they are not in it at the end)."""
+    if len(t_s) == 0:
+        return None
+    d = (angles_deg - np.asarray(targets_deg)[None, :] + 180.0) % 360.0 - 180.0
+    inside = np.all(np.abs(d) <= tol_deg, axis=1)
+    if not inside[-1]:
+        return None
+    out = np.nonzero(~inside)[0]
+    return float(t_s[out[-1] + 1] if len(out) else t_s[0])
+
+
 def _wrap(a: np.ndarray | float) -> np.ndarray | float:
     return (np.asarray(a) + 180.0) % 360.0 - 180.0
 
@@ -240,6 +254,13 @@ def compare_run(run: RunLog, trace: SimTrace, window_s: float = DEFAULT_MATCH_WI
         settle["simulated_s"] = sim_settle
         if settle["measured_s"] is not None and sim_settle is not None:
             settle["difference_s"] = sim_settle - float(settle["measured_s"])
+        # entry into the band for good (within the run): comparable even when the next run of a plan moves
+        # the magnets before the replay has held them there for SETTLE_TIME_S
+        in_run = (trace.t_s >= run.run_start_s) & (trace.t_s <= run.run_end_s)
+        entry = last_entry_s(trace.t_s[in_run], trace.angle_deg[in_run] % 360.0, targets, tol)
+        settle["simulated_entry_s"] = None if entry is None else entry - run.run_start_s
+        settle["measured_entry_s"] = (None if settle["measured_s"] is None
+                                      else float(settle["measured_s"]) - hold)
     else:
         settle["simulated_s"] = None
     # CoG trajectory: the device's gate-based estimates vs the replay (eqs. 1-2, M of Table 1)

@@ -100,6 +100,8 @@ class RunLog:
         t = sc.get("targets_deg")
         if isinstance(t, list | tuple) and len(t) == 2:
             return float(t[0]), float(t[1])
+        if str(sc.get("scenario", "")).upper() == "NEUTRAL":  # back to the park positions (SPEC §3.3)
+            return float(self.params.get("PARK_DEG_1", 90.0)), float(self.params.get("PARK_DEG_2", 270.0))
         return None
 
     @property
