@@ -371,6 +371,17 @@ uint8_t Device::cmd_step_magnet(const uint8_t* p, uint8_t len, uint32_t now) {
   if (state_ != kDeviceArmed || running_) return kErrBadState;
   if (!est_.usable(m.magnet)) return kErrBadState;
   if (m.steps == 0) return 0;
+  {
+    // onto or past the other magnet is refused (magnets cannot pass each other)
+    uint8_t here = slot_of(est_.magnet(m.magnet).angle_e4);
+    uint8_t other = slot_of(est_.magnet(static_cast<uint8_t>(1 - m.magnet)).angle_e4);
+    int8_t step = m.steps > 0 ? 1 : -1;
+    uint8_t c = here;
+    for (int8_t k = 0; k < (m.steps > 0 ? m.steps : -m.steps); ++k) {
+      c = static_cast<uint8_t>((c + kCoils + step) & (kCoils - 1));
+      if (c == other) return kErrOutOfRange;
+    }
+  }
   int32_t target[2];
   bool active[2] = {false, false};
   active[m.magnet] = true;
@@ -630,6 +641,17 @@ uint32_t Device::limit_coils(uint32_t mask) const {
   return mask;
 }
 
+void Device::drop_stale_coil_state() {
+  // A COIL_STATE built but not yet sent describes outputs that are about to change: it would reach the host
+  // after the command that changed them, carrying the old state. It is withdrawn (its counter value reused)
+  // and the new state is sent instead.
+  if (out_valid_ && out_type_ == kCoilState) {
+    out_valid_ = false;
+    --coil_counter_;
+    coils_dirty_ = true;
+  }
+}
+
 void Device::set_outputs(uint32_t mask, uint32_t negative, uint32_t now) {
   if (state_ != kDeviceArmed && state_ != kDeviceRunning) mask = 0;  // never on unless armed
   if (popcount32(mask) > params_.max_coils_on) {
@@ -639,6 +661,7 @@ void Device::set_outputs(uint32_t mask, uint32_t negative, uint32_t now) {
   }
   negative &= mask;
   if (mask == energised_ && negative == negative_) return;
+  drop_stale_coil_state();
   hal_.write_coils(mask, negative);
   est_.set_drive(mask, (caps_ & kCapBidirectional) ? 0x03 : 0x01);
   guard_.set_energised(mask, now, max_on_us_);
@@ -657,6 +680,7 @@ void Device::set_outputs(uint32_t mask, uint32_t negative, uint32_t now) {
 
 void Device::all_coils_off(uint32_t now) {
   hal_.write_coils(0, 0);  // unconditionally, even if we believe they are off
+  if (energised_) drop_stale_coil_state();
   est_.set_drive(0, (caps_ & kCapBidirectional) ? 0x03 : 0x01);
   if (energised_) coils_dirty_ = true;
   energised_ = negative_ = 0;
@@ -666,8 +690,15 @@ void Device::all_coils_off(uint32_t now) {
 }
 
 void Device::raise_fault(uint8_t code, uint8_t detail, uint32_t now) {
-  // Every fault de-energises every coil before its FAULT frame (SPEC 3.6), latching or not.
+  // Every fault de-energises every coil before its FAULT frame (SPEC 3.6), latching or not; if any was on,
+  // the COIL_STATE that shows them off goes out before the FAULT.
+  bool were_on = energised_ != 0;
   all_coils_off(now);
+  if (were_on) {
+    send_coil_state(now);
+    coils_dirty_ = false;
+    last_coil_us_ = now;
+  }
   if (running_) end_scenario(kScenarioFailed, code == kFaultMagnetLost ? kResultMagnetLost : kResultFault, now);
   if (latches(code)) {
     faults_ = static_cast<uint16_t>(faults_ | fault_bit(code));

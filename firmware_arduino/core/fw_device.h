@@ -125,6 +125,7 @@ class Device {
   // Drives the outputs (current_ma_ holds the set-points); refuses anything while not armed.
   void set_outputs(uint32_t mask, uint32_t negative, uint32_t now);
   void all_coils_off(uint32_t now);
+  void drop_stale_coil_state();
   uint32_t limit_coils(uint32_t mask) const;
   void raise_fault(uint8_t code, uint8_t detail, uint32_t now);
   void safety_tick(uint32_t now);

@@ -68,7 +68,7 @@ class Estimator {
   static const uint32_t kVelocityDecayUs = 150000;  // speed decay time constant between edges
   static const int32_t kRestSpeedMdegS = 2000;      // below it the estimate relaxes to the coil centre
   static const uint32_t kRestRelaxUs = 200000;
-  static const int32_t kMaxSpeedMdegS = 600000;     // 600 deg/s, far above what the coils reach
+  static const int32_t kMaxSpeedMdegS = 2000000;    // 2000 deg/s (7 m/s): the physics model reaches ~1100
 
   Estimator() { reset(0, kTurn / 2, 0); }
 

@@ -486,3 +486,36 @@ TEST_F(DeviceTest, SetEstimateIsCheckedAndRefusedWhileRunning) {
   ASSERT_EQ(cmd_msg(scenario(5)), 0);
   EXPECT_EQ(cmd_msg(se), kErrBadState);
 }
+
+TEST_F(DeviceTest, StepMagnetOntoOrPastTheOtherMagnetIsRefused) {
+  ASSERT_EQ(cmd(kArm), 0);
+  StepMagnet sm;
+  sm.magnet = 0;
+  sm.steps = 16;  // 90 + 16 * 11.25 = 270: onto magnet 2
+  EXPECT_EQ(cmd_msg(sm), kErrOutOfRange);
+  sm.steps = -17;  // down through 0 degrees and on round to 270: onto magnet 2 the other way
+  EXPECT_EQ(cmd_msg(sm), kErrOutOfRange);
+  sm.magnet = 1;
+  sm.steps = -16;
+  EXPECT_EQ(cmd_msg(sm), kErrOutOfRange);
+  sm.steps = -15;  // next to magnet 1: allowed
+  EXPECT_EQ(cmd_msg(sm), 0);
+}
+
+TEST_F(DeviceTest, AFaultSendsTheCoilsOffStateBeforeItsFaultFrame) {
+  ASSERT_EQ(cmd(kArm), 0);
+  ASSERT_EQ(cmd_msg(coil(8, 4000)), 0);
+  streamed.clear();
+  run_for(700000, false);  // no heartbeats: FAULT WATCHDOG
+  size_t i_fault = streamed.size(), i_off = streamed.size();
+  for (size_t i = 0; i < streamed.size(); ++i) {
+    if (streamed[i].type == kFault && i_fault == streamed.size()) i_fault = i;
+    if (streamed[i].type == kCoilState && i_off == streamed.size()) {
+      CoilState c;
+      ASSERT_TRUE(c.decode(streamed[i].payload.data(), static_cast<uint8_t>(streamed[i].payload.size())));
+      if (c.energised == 0) i_off = i;
+    }
+  }
+  ASSERT_LT(i_fault, streamed.size());
+  EXPECT_LT(i_off, i_fault);
+}
