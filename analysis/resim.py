@@ -191,7 +191,7 @@ class _PathBuffer:
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         r = self.rows[: self.n]
-        return r[:, 0].copy(), r[:, 1:3].copy(), r[:, 3:5].copy()
+        return r[:, 0], r[:, 1:3], r[:, 3:5]  # views: an hour of replay is 18 million rows
 
 
 class Resimulator:
