@@ -129,9 +129,11 @@ def test_coil_switches_off_at_its_max_on_time(device: Device) -> None:
     mark = device.link.mark()
     device.ack(SetCoil(coil=10, current_ma=2000, max_on_ms=200))
     on = device.link.wait_for(lambda m: isinstance(m, CoilState) and m.energised >> 10 & 1, 1.0, since=mark)
+    assert on is not None
+    after_on = next(i for i, r in enumerate(device.link.received) if r.frame.message is on) + 1
     off = device.link.wait_for(lambda m: isinstance(m, CoilState) and not m.energised >> 10 & 1, 1.5,
-                               since=mark)
-    assert on is not None and off is not None
+                               since=after_on)
+    assert off is not None
     # measured on the device's clock (its COIL_STATE timestamps): on for max_on_ms, within a loop or two
     on_s = ((off.device_time_us - on.device_time_us) & 0xFFFF_FFFF) / 1e6
     assert 0.19 <= on_s <= 0.22
