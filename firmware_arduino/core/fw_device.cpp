@@ -95,7 +95,7 @@ void Device::reset_state(const DeviceConfig& config, uint32_t now) {
   tx_dropped_ = 0;
   nack_burst_ = 0;
   nack_window_us_ = now;
-  coils_dirty_ = true;
+  coils_dirty_ = false;  // all off since .init3: the first COIL_STATE is the periodic one (or a change)
   running_ = false;
   sc_id_ = sc_law_ = 0;
   sc_state_ = kScenarioIdle;

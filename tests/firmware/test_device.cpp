@@ -310,8 +310,19 @@ TEST_F(DeviceTest, TheTransmitterNeverBlocksAndCountsWhatItDropped) {
   hal.capacity = 20;  // less than most frames: RecordingHal throws if the firmware writes beyond tx_free
   hal.auto_drain = false;
   dev.begin(fwtest::default_config(), now);
-  ASSERT_NO_THROW(run_for(1000000, false));
+  // gate edges (GATE_EVENT is sent at once, not held back for a quiet transmitter) into a buffer that never
+  // drains: they must be dropped and counted, never block
+  uint32_t level = 0;
+  ASSERT_NO_THROW({
+    for (int k = 0; k < 100; ++k) {
+      level ^= 1u << 8;
+      dev.on_gate_sample(level, now);
+      run_for(10000, false);
+    }
+  });
   EXPECT_GT(dev.tx_dropped(), 0);
+  // every one of the 100 edges was either sent or counted as dropped
+  EXPECT_GE(fwtest::of_type(streamed, kGateEvent).size() + dev.tx_dropped(), 100u);
 }
 
 TEST_F(DeviceTest, DeviceHeartbeatAtFiveHertzCarriesStateAndCounters) {
