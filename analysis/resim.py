@@ -486,6 +486,7 @@ class Resimulator:
             anchors = (run.anchor_t_s - p.gate_latency_s, run.anchor_gate, run.anchor_blocked)
         t, s, v, jumps = self.integrate_anchored(run.coil_t_s, run.coil_a, t0, t1, run.initial_deg, p,
                                                  anchors)
+        t = np.ascontiguousarray(t)  # searched and interpolated many times by the comparison
         ang = np.degrees(s / self._r)
         te, gate, blocked, mag = self.gate_edges(t, ang, jumps)
         te = te + p.gate_latency_s
