@@ -31,6 +31,7 @@ from emass.protocol.messages import (
     PARAM_SPECS,
     PROTOCOL_MINOR,
     PROTOCOL_VERSION,
+    STREAM_TYPES,
     Ack,
     Board,
     Capability,
@@ -91,6 +92,8 @@ PLANT_BATCH_S = 0.01
 """Longest deferral of the plant while it rests with every coil off (see SimDevice._advance_plant)."""
 TX_BUFFER_BYTES = 512
 """Transmit ring of the simulated firmware (the real one has a comparable ring per UART)."""
+STREAM_TX_SHARE_BYTES = 256
+"""Stream frames are queued only while the ring holds less than this (see SimDevice._send)."""
 FINAL_STATUS_REPEATS = 2
 """Extra copies of a scenario's final SCENARIO_STATUS (at STATUS_RATE_HZ): the end is sent only on a
 state change, and a host on a lossy link must not miss it."""
@@ -554,7 +557,11 @@ class SimDevice:
         seq = self._seq
         wire = encode_message(msg, seq)
         self._seq = (self._seq + 1) & 0xFFFF
-        if self.link.to_host.backlog_bytes(self.t_s) + len(wire) > TX_BUFFER_BYTES:
+        # streams may fill only part of the ring: on a slow link (an HC-05 at 9600 baud carries 960 bytes/s,
+        # TILT_SAMPLE at 100 Hz alone needs 1600) they are dropped first, and replies, statuses, faults and
+        # heartbeats still get through
+        room = STREAM_TX_SHARE_BYTES if msg.TYPE in STREAM_TYPES else TX_BUFFER_BYTES
+        if self.link.to_host.backlog_bytes(self.t_s) + len(wire) > room:
             self.counters.tx_dropped += 1
             return
         self.counters.frames_sent += 1

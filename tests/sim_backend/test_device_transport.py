@@ -179,3 +179,18 @@ def test_fault_reset_is_sent_after_start() -> None:
         link._ingest(data)
         faults = link.messages(Fault)
         assert faults and faults[0].code == FaultCode.RESET and faults[0].detail == 1
+
+
+def test_a_scenario_completes_at_9600_baud_with_streams_saturating_the_line() -> None:
+    from emass.protocol.messages import ControlLaw, RunScenario, ScenarioResult, ScenarioState, ScenarioStatus
+
+    with open_transport("sim://?clock=virtual&baud=9600") as tr:
+        link = HostLink(tr, reply_timeout_s=0.5)
+        assert isinstance(link.command(Arm()), Ack)
+        mark = link.mark()
+        assert isinstance(link.command(RunScenario.predefined(1, law=ControlLaw.IMPROVED)), Ack)
+        end = link.wait_for(lambda m: isinstance(m, ScenarioStatus) and m.state != ScenarioState.RUNNING, 5.0,
+                            since=mark)
+        # stream frames are dropped first when the ring fills: replies and statuses get through
+        assert end is not None and end.result == ScenarioResult.OK
+        assert tr.device.counters.tx_dropped > 0
