@@ -14,6 +14,22 @@ Bytes: the device reads what the host → device channel of an :class:`~emass.si
 delivers and writes into the device → host channel, whose (paced) backlog stands for the firmware's transmit
 ring: a frame that does not fit is dropped and counted in ``tx_dropped``. A dropped frame still consumes its
 ``seq``, so the host's seq-gap count covers it.
+
+Choices where SPEC.md leaves room (the firmware may differ; the conformance suite accepts either where the
+SPEC does):
+
+* SET_COIL while disarmed is NACKed ``NOT_ARMED``, while a scenario runs ``BAD_STATE`` (the scenario owns
+  the coils); RUN_SCENARIO / STEP_MAGNET while not armed ``BAD_STATE`` (SPEC §3.3).
+* A law asking for more than ``MAX_COILS_ON`` coils gets the ones nearest a magnet (controller.CoilLimiter);
+  the improved law uses two per magnet, eq. 13 asks for every coil ahead of the magnet.
+* Duty (``COIL_DUTY_LIMIT``) is booked as PWM duty ``|I| / I_MAX_A``; a coil at it latches
+  ``OVER_TEMPERATURE``, one on for longer than ``COIL_MAX_ON_S`` in a row ``COIL_ON_TIME``. A SET_COIL
+  pulse simply ends at its ``max_on_ms``.
+* STEP_MAGNET runs the improved law to the centre of the coil ``steps`` away (eq. 13 at I_MAX_A overshoots
+  a short step by several coils) and refuses a step onto or past the other magnet (``OUT_OF_RANGE``).
+* ``BAD_COMMAND``: after 10 NACKs within 1 s (at most one a second), coils off first like every fault.
+* The final SCENARIO_STATUS is repeated twice at ``STATUS_RATE_HZ``; stream frames may fill only half of
+  the transmit ring, so that replies, statuses, faults and heartbeats get through a saturated link.
 """
 
 from __future__ import annotations
