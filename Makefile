@@ -97,9 +97,22 @@ fuzz: $(FUZZ_BIN)
 	$(FUZZ_BIN) -max_total_time=$${FUZZ_SECONDS:-1800} -max_len=512 $(BUILD)/fuzz/corpus protocol/vectors/corpus
 
 # ---------------------------------------------------------------- demo
+# The main job on the simulated backend: the paper's four malfunctions through the protocol (table), then
+# the same as a logged, catalogued test plan through the bench session, then the offline comparison of
+# those logged runs with the simulation.
+DEMO_DIR := $(BUILD)/demo
+DEMO_PORT := sim://?clock=virtual&seed=1
 demo: deps
-	@if $(PY) -c "import emass.sim_backend.demo" 2>/dev/null; then $(PY) -m emass.sim_backend.demo; \
-	 else $(VENV)/bin/emass --help; fi
+	@$(PY) -m emass.sim_backend.demo
+	@rm -rf $(DEMO_DIR); mkdir -p $(DEMO_DIR)
+	@echo; echo "== test plan through the bench session (logged to $(DEMO_DIR))"
+	@$(VENV)/bin/emass plan tests/data/plans/four_scenarios.toml --port '$(DEMO_PORT)' --data-dir $(DEMO_DIR) \
+	  --note "make demo" --json > $(DEMO_DIR)/plan.json || { cat $(DEMO_DIR)/plan.json; exit 1; }
+	@$(VENV)/bin/emass runs list --data-dir $(DEMO_DIR)
+	@echo; echo "== offline comparison of the logged runs with the simulation"
+	@$(VENV)/bin/emass analyze --data-dir $(DEMO_DIR) --out $(DEMO_DIR)/analysis \
+	  $$($(PY) -c 'import json; print(" ".join(r["run_id"] for r in json.load(open("$(DEMO_DIR)/plan.json"))["runs"]))')
+	@echo; echo "demo done: logs, catalogue and rerun files in $(DEMO_DIR); report in $(DEMO_DIR)/analysis/report.html"
 
 # ---------------------------------------------------------------- benchmarks
 BENCHES := $(patsubst tests/benchmarks/bench_%.py,%,$(wildcard tests/benchmarks/bench_*.py))
