@@ -119,7 +119,9 @@ LATCHING_FAULTS = {1, 2, 3, 4, 6, 7}  # SPEC §3.6
 READ_TIMEOUT_S = 0.02
 HANDSHAKE_ATTEMPTS = 3
 REPLY_DATA_TIMEOUT_S = 0.5  # data that follows an ACK (HELLO_REPLY, PARAM_VALUE) is due within this
+CATALOGUE_WAIT_S = 30.0  # a new run's catalogue row (SQLite may wait this long for another writer)
 _TERMINAL = {ScenarioState.SETTLED, ScenarioState.ABORTED, ScenarioState.FAILED}
+_ENDED_ARMED = {ScenarioState.SETTLED, ScenarioState.ABORTED}  # the device is ARMED again (SPEC §3.3)
 _STATE_AFTER_ACK = {
     MsgType.ARM: DeviceState.ARMED,
     MsgType.DISARM: DeviceState.IDLE,
@@ -265,7 +267,7 @@ class _Pending:
 @dataclass(slots=True)
 class _Run:
     run_id: str
-    number: int
+    number: int | None  # the catalogue's run number, once its row is written (``catalogued``)
     kind: str
     scenario: int | None
     law: int | None
@@ -277,6 +279,13 @@ class _Run:
     acked: bool = False  # the device ACKed the run's command: its SCENARIO_STATUS now belongs to this run
     max_settle_time_s: float | None = None
     cmd: Message | None = None
+    catalogued: threading.Event = field(default_factory=threading.Event)
+    catalogue_error: BaseException | None = None
+    # what _announce_run does once the run's command is on the wire: the catalogue row, the live view and
+    # the listeners (none of it may delay the command)
+    start: dict[str, Any] = field(default_factory=dict)
+    catalogue_row: dict[str, Any] = field(default_factory=dict)
+    announced: bool = False
 
 
 _live_sessions: weakref.WeakSet[Session] = weakref.WeakSet()
@@ -333,6 +342,14 @@ class Session:
         self._rx_partial = b""
         self._outbox: collections.deque[_Pending] = collections.deque()
         self._inflight: dict[tuple[int, int], _Pending] = {}
+        # Frames go out from two threads: the I/O thread (heartbeats, retransmissions, replies to the
+        # handshake) and, on a free-running wall clock, the thread that submits a command (it writes at
+        # once instead of when the I/O thread's read returns: the MAVLink trigger's budget is 5 ms).
+        # This lock makes "log the record, then write the bytes" one step and guards the in-flight table,
+        # so the log's TX order is the wire order. Order: _tx_lock, then _cond, then the log's lock.
+        self._tx_lock = threading.RLock()
+        self._direct_tx = False  # set in open(): free-running on a wall clock
+        self._tx_failure: str | None = None  # a write failed; handled on the I/O thread (_take_tx_failure)
         self._cond = threading.Condition()
         self._waiters = 0
         self._unmet: list[Callable[[], bool]] = []
@@ -383,6 +400,8 @@ class Session:
         self._free_run = (
             cfg.free_run if cfg.free_run is not None else not isinstance(self.clock, VirtualClock)
         )
+        # lockstep on a virtual clock keeps every write on the I/O thread: its behaviour must not change
+        self._direct_tx = self._free_run and not isinstance(self.clock, VirtualClock)
         stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%d-%H%M%S")
         self.log_path = (
             Path(cfg.log_path)
@@ -533,6 +552,18 @@ class Session:
         Raises :class:`CommandRejected` on a NACK (unless ``check=False``), :class:`DeviceTimeout` if no reply
         came after the retries, :class:`LinkLost` if the link went down meanwhile.
         """
+        return self._command(msg, check=check, priority=priority, timeout_s=timeout_s)
+
+    def _command(
+        self,
+        msg: Message,
+        *,
+        check: bool = True,
+        priority: bool = False,
+        timeout_s: float | None = None,
+        on_sent: Callable[[], None] | None = None,
+    ) -> Ack | Nack:
+        """:meth:`command`; ``on_sent()`` runs once the command is submitted (written, on a wall clock)."""
         if threading.current_thread() is self._thread:
             raise SessionError(
                 "session.command() called from the session's I/O thread (a callback); "
@@ -551,6 +582,8 @@ class Session:
                 check_link=False,
             )
         p = self._submit(msg, priority)
+        if on_sent is not None:
+            on_sent()  # bookkeeping that must not delay the command; its reply may be on its way already
         budget = (
             timeout_s
             if timeout_s is not None
@@ -650,10 +683,11 @@ class Session:
         )
         run.max_settle_time_s = max_settle_time_s
         try:
-            self.command(msg)
+            self._command(msg, on_sent=lambda: self._announce_run(run))
         except BaseException as exc:
             self._finish_run("fail", f"RUN_SCENARIO not accepted: {exc}")
             raise
+        self._await_catalogue(run)
         return run.run_id
 
     def _claim_and_begin(
@@ -773,7 +807,10 @@ class Session:
 
     def begin_monitor_run(self, note: str | None = None) -> str:
         """A run with no command: streams only (``emass monitor``)."""
-        return self._claim_and_begin("monitor", None, None, None, note=note).run_id
+        run = self._claim_and_begin("monitor", None, None, None, note=note)
+        self._announce_run(run)
+        self._await_catalogue(run)
+        return run.run_id
 
     def end_run(self, status: str = "success", reason: str = "ended by the operator") -> RunResult | None:
         """End the active manual/monitor run."""
@@ -859,10 +896,11 @@ class Session:
     def _manual_run(self, kind: str, msg: Message) -> str:
         run = self._claim_and_begin(kind, None, None, msg, extra={"command": msg.to_fields()})
         try:
-            self.command(msg)
+            self._command(msg, on_sent=lambda: self._announce_run(run))
         except BaseException as exc:
             self._finish_run("fail", f"{msg.NAME} not accepted: {exc}")
             raise
+        self._await_catalogue(run)
         return run.run_id
 
     def _begin_run(
@@ -899,8 +937,11 @@ class Session:
             "interlocks_disabled": sorted(self.interlocks.cfg.disabled),
             **(extra or {}),
         }
-        self._event("run_start", **start)
-        number = self.catalogue.begin_run(
+        # the start record goes into the log now, before the run's command (log readers give a run every
+        # record after its run_start); its listeners hear of it in _announce_run, after the command
+        self._event("run_start", False, **start)
+        run = _Run(run_id, None, kind, scenario, law, now_s, offset, start=start)
+        run.catalogue_row = dict(
             run_id=run_id,
             session_id=self.session_id,
             kind=kind,
@@ -919,7 +960,6 @@ class Session:
             plan_step=plan_step,
             rrd_path=str(self.rrd_path) if self.rrd_path else None,
         )
-        run = _Run(run_id, number, kind, scenario, law, now_s, offset)
         self._last_fault = None
         self._run = run
         self.interlocks.scenario_running = kind in ("scenario", "neutral", "custom")
@@ -930,16 +970,71 @@ class Session:
         if self.params.get("MAGNET_STATE_RATE_HZ", 0) > 0:
             expected.add("MagnetState")
         self.interlocks.expected_streams = expected
-        if self._view is not None:
-            self._view.submit("run", now_s, {"run_id": run_id, "kind": kind, "scenario": scenario})
-        self._notify_status()
         return run
+
+    def _announce_run(self, run: _Run) -> None:
+        """Queue the run's catalogue row, tell the live view and the listeners; once per run.
+
+        Called right after the run's command was submitted (on a wall clock: written), or before the run
+        ends if that comes first. The catalogue row is written on the catalogue thread: an SQLite commit
+        takes milliseconds, and the queue is FIFO, so the row exists before the run's stop is written.
+        """
+        with self._run_lock:
+            if run.announced:
+                return
+            run.announced = True
+            self._cat_jobs.put(functools.partial(self._catalogue_begin, run, run.catalogue_row))
+        if self._view is not None:
+            self._view.submit(
+                "run", run.started_mono_s, {"run_id": run.run_id, "kind": run.kind, "scenario": run.scenario}
+            )
+        self._announce_event("run_start", run.started_mono_s, run.start)
+        self._notify_status()
+
+    def _catalogue_begin(self, run: _Run, row: dict[str, Any]) -> None:
+        """On the catalogue thread: insert the run's row; its number goes to the run (and its result)."""
+        assert self.catalogue is not None
+        try:
+            number = self.catalogue.begin_run(**row)
+        except BaseException as exc:
+            run.catalogue_error = exc
+            raise  # the worker logs it (catalogue_error)
+        else:
+            with self._run_lock:  # _finish_run reads the number under this lock
+                run.number = number
+                if run.result is not None:
+                    run.result.number = number
+        finally:
+            run.catalogued.set()
+
+    def _await_catalogue(self, run: _Run) -> None:
+        """Before a run id is handed out: its catalogue row must exist (``emass runs show ID`` works).
+
+        Waited for after the run's command went out, so the SQLite commit overlaps the device's reply
+        instead of delaying the command. A run the catalogue cannot record does not go on: coils off, the
+        run fails, the error is raised (the run log has its start and stop records).
+        """
+        timeout_s = CATALOGUE_WAIT_S
+        if run.catalogued.wait(timeout_s) and run.catalogue_error is None:
+            return
+        err = run.catalogue_error or SessionError(
+            f"the run catalogue under {self.data_dir} did not record run {run.run_id[:8]} within "
+            f"{timeout_s:g} s (another process holding it?)"
+        )
+        if run.cmd is not None and run.result is None:
+            try:
+                self.command(StopScenario(), check=False, priority=True)
+            except Exception as exc:  # noqa: BLE001 - the run fails either way; record why
+                self._event("stop_error", error=str(exc))
+        self._finish_run("fail", f"the run catalogue could not record the run: {err}")
+        raise err
 
     def _finish_run(self, status: str, reason: str, st: ScenarioStatus | None = None) -> None:
         with self._run_lock:
             run = self._run
             if run is None or run.result is not None:
                 return
+            self._announce_run(run)  # ended before its command went out: its start comes first everywhere
             st = st or self.last_status
             angles = self.angles_deg
             if st is not None and run.saw_running:
@@ -1089,7 +1184,20 @@ class Session:
             else:
                 self._outbox.append(p)
         self._wake.set()
+        if self._direct_tx and self._thread is not None and threading.current_thread() is not self._thread:
+            # write it now rather than when the I/O thread's read returns (up to READ_TIMEOUT_S later)
+            self._service_from_caller()
         return p
+
+    def _service_from_caller(self) -> None:
+        """Send queued commands from a caller's thread; only while the link is up (checked under the lock).
+
+        A write failure is left to the I/O thread (``_tx_failure``): link-loss handling runs there only.
+        """
+        with self._tx_lock:
+            if self.link_state != LinkState.UP or self._stop.is_set():
+                return  # the I/O thread owns the link while it connects, reconnects or closes
+            self._service_locked(self.clock.monotonic())
 
     # ------------------------------------------------------------------------------------------ I/O thread
     def _io_main(self) -> None:
@@ -1116,7 +1224,9 @@ class Session:
             return
         for msg in (Estop(), Disarm()):
             try:
-                self._write_frame(encode_message(msg, self._next_seq()), 0)
+                with self._tx_lock:
+                    self._write_frame(encode_message(msg, self._next_seq()), 0)
+                self._take_tx_failure()
             except Exception:  # noqa: BLE001 - the link is failing; nothing more can be sent
                 return
         self._event("coils_off", why=why, acknowledged=False)
@@ -1156,6 +1266,9 @@ class Session:
             return
         if data:
             self._ingest(data, time.perf_counter())
+        self._take_tx_failure()  # a caller's direct write may have failed meanwhile
+        if self.link_state != LinkState.UP:
+            return
         now = self.clock.monotonic()
         if now - self._last_rx_s > self.config.link_timeout_s:
             self._on_link_lost(
@@ -1177,7 +1290,18 @@ class Session:
             )
 
     def _service(self, now: float) -> None:
-        """Send queued commands, retransmit overdue ones, send a heartbeat when due."""
+        """On the I/O thread: send queued commands, retransmit overdue ones, send a heartbeat when due."""
+        with self._tx_lock:
+            self._service_locked(now)
+        self._take_tx_failure()
+
+    def _take_tx_failure(self) -> None:
+        """On the I/O thread: a failed write (from any thread) means the link is lost."""
+        reason, self._tx_failure = self._tx_failure, None
+        if reason is not None:
+            self._on_link_lost(reason)
+
+    def _service_locked(self, now: float) -> None:
         cfg = self.config
         while self._outbox and len(self._inflight) < 4:
             with self._cond:
@@ -1226,7 +1350,11 @@ class Session:
         try:
             self.transport.write(wire)
         except (TransportError, OSError) as exc:
-            self._on_link_lost(f"write failed: {exc}")
+            # not handled here: the caller may be another thread holding _tx_lock (link loss ends runs,
+            # fails pending commands and closes the transport, which is the I/O thread's job)
+            if self._tx_failure is None:
+                self._tx_failure = f"write failed: {exc}"
+            self._wake.set()
 
     def _device_us_estimate(self, host_s: float) -> int | None:
         m = self.clock_est.mapping()
@@ -1286,7 +1414,8 @@ class Session:
     def _dispatch(self, msg: Any, now: float) -> None:
         t = type(msg)
         if t is Ack or t is Nack:
-            p = self._inflight.pop((int(msg.acked_seq), int(msg.acked_type)), None)
+            with self._tx_lock:  # the in-flight table is shared with callers' direct writes
+                p = self._inflight.pop((int(msg.acked_seq), int(msg.acked_type)), None)
             if p is None:
                 self.counters["late_or_duplicate_reply"] += 1
                 return
@@ -1298,6 +1427,10 @@ class Session:
                 implied = _STATE_AFTER_ACK.get(int(msg.acked_type))
                 if implied is not None:
                     self.device_state = implied
+                elif msg.acked_type == MsgType.STOP_SCENARIO and self.device_state == DeviceState.RUNNING:
+                    # SPEC §3.1: the scenario ends, the device stays armed. Known now rather than at the next
+                    # 5 Hz HEARTBEAT, so a run started right after a stop needs no ARM round trip first
+                    self.device_state = DeviceState.ARMED
             p.reply = msg
             p.done.set()
             return
@@ -1324,6 +1457,8 @@ class Session:
 
     def _on_status(self, st: ScenarioStatus, now: float) -> None:
         self.last_status = st
+        if st.state in _ENDED_ARMED and self.device_state == DeviceState.RUNNING:
+            self.device_state = DeviceState.ARMED  # the scenario is over, the device stays armed (SPEC §3.1)
         self.angles_deg = (st.angle1_cdeg / 100.0, st.angle2_cdeg / 100.0)
         run = self._run
         if run is not None and run.scenario is not None and int(st.scenario) == run.scenario and run.acked:
@@ -1383,7 +1518,8 @@ class Session:
             self._finish_run("abort", f"interlock {trip.name}: {trip.reason}")
 
     def _fail_pending(self, exc: BaseException) -> None:
-        with self._cond:
+        # _tx_lock first: a caller's write in progress finishes before its command is failed
+        with self._tx_lock, self._cond:
             pend = list(self._inflight.values()) + list(self._outbox)
             self._inflight.clear()
             self._outbox.clear()
@@ -1397,6 +1533,7 @@ class Session:
         cfg = self.config
         self.decoder.reset()
         self._rx_partial = b""
+        self._tx_failure = None  # a new transport: a failure on the old one was handled already
         self.unwrapper.reset()
         self.clock_est.reset()
         self.link.reset()
@@ -1601,11 +1738,16 @@ class Session:
             )
 
     # ------------------------------------------------------------------------------------------ helpers
-    def _event(self, event_name: str, /, **fields: Any) -> None:
+    def _event(self, event_name: str, announce: bool = True, /, **fields: Any) -> None:
+        """Log an event; ``announce``: also tell the live view and the event listeners now."""
         if self.log is None or not self._log_open:
             return
         now = self.clock.monotonic()
         self.log.event(event_name, int(now * 1e9), self._device_us_estimate(now), **fields)
+        if announce:
+            self._announce_event(event_name, now, fields)
+
+    def _announce_event(self, event_name: str, now: float, fields: dict[str, Any]) -> None:
         if event_name in ("run_start", "run_stop", "link_lost", "link_restored", "interlock_trip"):
             if self._view is not None:
                 self._view.submit(
