@@ -93,7 +93,6 @@ from emass.sim_backend.estimator import (
     EstimatorConfig,
     GateEstimator,
     PhysicsMotionModel,
-    drive_sign,
     wrap_deg,
 )
 from emass.sim_backend.link import TIME_EPS_S, ImpairedLink
@@ -377,10 +376,8 @@ class SimDevice:
             t_edge = self._gate_raw_since[g]
             self._send_stream(GateEvent(counter=0, device_time_us=self.device_time_us(t_edge), gate=g,
                                         blocked=int(blocked)))
-            angles = self.estimator.angles_deg()
-            signs = (drive_sign(angles[0], POLARITY[0], self._coil_a),
-                     drive_sign(angles[1], POLARITY[1], self._coil_a))
-            lost = self.estimator.on_edge(g, blocked, t_edge, signs)
+            # the estimator knows the coil commands (_apply), so it tells a pass from a reversal itself
+            lost = self.estimator.on_edge(g, blocked, t_edge)
             ideal_run = self._running() and self._run is not None and self._run.ideal
             if lost is not None and not ideal_run:  # an ideal-sensing run does not use the estimate
                 self._fault(FaultCode.MAGNET_LOST, lost.magnet)

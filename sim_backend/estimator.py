@@ -50,6 +50,10 @@ def wrap_deg(angle_deg: float) -> float:
     return a + 360.0 if a < 0 else a
 
 
+def _sign(x: float) -> int:
+    return 1 if x > 0 else (-1 if x < 0 else 0)
+
+
 def signed_diff_deg(a_deg: float, b_deg: float) -> float:
     """Shortest signed arc a − b in (−180, 180]."""
     d = math.fmod(a_deg - b_deg, 360.0)
@@ -78,6 +82,13 @@ class EstimatorConfig:
     model_step_s: float = 0.0005
     # how late a gate edge may arrive after the prediction reached the gate (latency + jitter + debounce)
     edge_grace_s: float = 0.002
+    # no estimate is faster than this (the physics model reaches ~1100 deg/s; firmware kMaxSpeedMdegS)
+    max_speed_deg_s: float = 2000.0
+    # a coasting or braked magnet took for a pass only if entry speed x blocked time lies within
+    # [pass_min_bodies, 2] body lengths (see GateEstimator._decide_pass)
+    pass_min_bodies: float = 0.7
+    # with a measured entry speed, entry speed x blocked time beyond this many body lengths is a reversal
+    reversal_min_bodies: float = 2.5
 
     @property
     def pitch_deg(self) -> float:
@@ -114,8 +125,17 @@ class MagnetEstimate:
     last_block_gate: int | None = None
     last_block_time_s: float = -math.inf
     last_update_s: float = 0.0
-    # the last clear was taken for a pass although a reversal was possible
-    ambiguous_clear: bool = False
+    # entry speed measured from the slot (or pitch) just crossed, not a guess
+    entry_known: bool = False
+    # while in a beam: seconds the device's coils pushed it along (+) / against (−) its entry direction
+    drive_s: float = 0.0
+    # last gate this magnet cleared (None once it blocked one since), the side it was taken to leave it
+    # to, and when
+    last_clear_gate: int | None = None
+    last_clear_dir: int = 0
+    last_clear_time_s: float = -math.inf
+    # the other side of the last cleared gate, while the pass/reversal guess may still be proved wrong
+    alt_angle_deg: float | None = None
     # since when the prediction has been held at a gate it should have reached (None: not held)
     clamped_since_s: float | None = None
 
@@ -127,6 +147,8 @@ class EstimatorStats:
     edges: int = 0
     passes: int = 0
     reversals: int = 0
+    corrected: int = 0
+    """Pass/reversal guesses a later block proved wrong (and corrected)."""
     inconsistent: int = 0
 
 
@@ -155,9 +177,34 @@ class GateEstimator:
         self.reset(initial_deg, time_s)
 
     def set_coil_currents(self, currents_a: list[float], time_s: float) -> None:
-        """The currents the device commands from ``time_s`` on (used by the model's prediction)."""
+        """The currents the device commands from ``time_s`` on (the model's prediction, and the
+        pass/reversal decision of a magnet in a beam)."""
         self.predict(time_s)
-        self._currents = list(currents_a)
+        self._book_drive(time_s)
+        self._currents = [float(c) for c in currents_a]
+
+    def _book_drive(self, time_s: float) -> None:
+        """Add the time since the last booking to the drive of each magnet in a beam (the currents held)."""
+        dt = time_s - self._drive_t
+        if dt <= 0.0:
+            return
+        self._drive_t = time_s
+        for j, m in enumerate(self.magnets):
+            if m.in_gate is not None:
+                m.drive_s += self._gate_drive_sign(j) * dt
+
+    def _gate_drive_sign(self, j: int) -> int:
+        """Sign of the force along its entry direction on magnet ``j`` in gate g's beam, from the two coils
+        beside the gate (g below, g+1 above; farther coils are "too far", paper Section 3.3.3): a coil pulls
+        a magnet with polarity·current > 0 towards its centre and pushes one with < 0 away."""
+        m = self.magnets[j]
+        assert m.in_gate is not None
+        n = self.config.coil_count
+        p = POLARITIES[j]
+        below = p * self._currents[m.in_gate % n]
+        above = p * self._currents[(m.in_gate + 1) % n]
+        f = _sign(_sign(above) - _sign(below))
+        return f if m.entry_dir >= 0 else -f
 
     # ------------------------------------------------------------------ state
 
@@ -165,6 +212,7 @@ class GateEstimator:
         """Set both estimates (park positions at start, or SET_ESTIMATE): valid, at rest, not lost."""
         self.magnets = [MagnetEstimate(angle_deg=wrap_deg(a), last_update_s=time_s) for a in angles_deg]
         self._t = time_s
+        self._drive_t = time_s
 
     def angles_deg(self) -> tuple[float, float]:
         return (self.magnets[0].angle_deg, self.magnets[1].angle_deg)
@@ -282,62 +330,88 @@ class GateEstimator:
                 drive_signs: tuple[int, int] = (0, 0)) -> LostEvent | None:
         """Feed one debounced gate edge; returns a :class:`LostEvent` if no magnet can explain it.
 
-        ``drive_signs`` is, per magnet, the sign of the force the device's own coil commands exert on it
-        (+1 towards increasing angle, 0 none / unknown): see :func:`drive_sign`.
+        The pass/reversal decision at a clear uses the coil currents the device commanded while the magnet
+        was in the beam (:meth:`set_coil_currents`). ``drive_signs`` serves a caller that never tells the
+        currents: per magnet, the sign of the force its coils exert at the clear (+1 towards increasing
+        angle, 0 none / unknown, see :func:`drive_sign`), taken as held during the whole stay in the beam.
         """
         self.predict(time_s)
+        self._book_drive(time_s)
         self.stats.edges += 1
         if blocked:
             return self._on_blocked(gate, time_s)
-        owner = next((i for i, m in enumerate(self.magnets) if m.in_gate == gate % self.config.coil_count), 0)
-        return self._on_cleared(gate, time_s, drive_signs[owner])
+        return self._on_cleared(gate, time_s, drive_signs)
 
-    def _candidates(self, gate: int) -> list[tuple[float, int, int]]:
-        """Magnets that can block ``gate`` now: (distance, magnet index, direction of approach)."""
+    def _candidates(self, gate: int, alternative: bool) -> list[tuple[float, int, int]]:
+        """Magnets that can block ``gate`` now: (distance, magnet index, direction of approach).
+
+        With ``alternative`` the other side of each magnet's last cleared gate is tried instead of the
+        estimate (see :meth:`_on_blocked`)."""
         cfg = self.config
         g_deg = cfg.gate_deg(gate)
         out: list[tuple[float, int, int]] = []
         for i, m in enumerate(self.magnets):
             if m.lost or m.in_gate is not None:
                 continue
-            slot = cfg.slot_of(m.angle_deg)
+            if alternative and m.alt_angle_deg is None:
+                continue
+            a = m.alt_angle_deg if alternative and m.alt_angle_deg is not None else m.angle_deg
+            slot = cfg.slot_of(a)
             # slot k is bounded by gate k−1 (below) and gate k (above)
             if slot == gate % cfg.coil_count:
                 direction = +1
             elif slot == (gate + 1) % cfg.coil_count:
                 direction = -1
-            elif m.ambiguous_clear and m.last_block_gate is not None and (
-                    (gate - m.last_block_gate) % cfg.coil_count in (1, cfg.coil_count - 1)):
-                # we took the last clear for a pass but it turned back: it comes from the slot between
-                # the two gates
-                direction = +1 if (gate - m.last_block_gate) % cfg.coil_count == 1 else -1
             else:
                 continue
-            out.append((abs(signed_diff_deg(m.angle_deg, g_deg)), i, direction))
+            out.append((abs(signed_diff_deg(a, g_deg)), i, direction))
         out.sort()
         return out
 
     def _on_blocked(self, gate: int, time_s: float) -> LostEvent | None:
         cfg = self.config
-        cands = self._candidates(gate)
+        n = cfg.coil_count
+        cands = self._candidates(gate, alternative=False)
         if not cands:
-            return self._inconsistent(gate, time_s)
+            # The pass/reversal guess at the last clear may have been wrong: a block that only the other
+            # side of that gate explains (its neighbouring gate there) proves it, and corrects it, where a
+            # lost magnet would otherwise be declared (firmware refinement 1, see DESIGN.md).
+            cands = self._candidates(gate, alternative=True)
+            if not cands:
+                return self._inconsistent(gate, time_s)
+            m = self.magnets[cands[0][1]]
+            assert m.alt_angle_deg is not None
+            self.stats.corrected += 1
+            m.angle_deg = m.alt_angle_deg
+            m.last_clear_dir = -m.last_clear_dir
+            # its speed is unknown (the wrong guess gave it the wrong sign)
+            m.velocity_deg_s = 0.0
         _, i, direction = cands[0]
         m = self.magnets[i]
         g_deg = cfg.gate_deg(gate)
-        speed = abs(m.velocity_deg_s)
-        n = cfg.coil_count
-        if m.last_block_gate is not None and (m.last_block_gate + direction) % n == gate % n:
-            # blocked the neighbouring gate before: one gate pitch since then
+        speed = abs(m.velocity_deg_s) if m.velocity_deg_s * direction > 0 else 0.0
+        m.entry_known = True
+        if (m.last_clear_gate is not None and m.last_clear_dir == direction
+                and (m.last_clear_gate + direction) % n == gate % n):
+            # it crossed the slot from the neighbouring gate's beam to this one: a pitch less a body length
+            # (11.25 − 8.594 = 2.656°); a measurement, where the model's speed is a prediction that drifts
+            # (firmware refinement 2)
+            dt = time_s - m.last_clear_time_s
+            if dt > 0:
+                speed = (cfg.pitch_deg - 2.0 * cfg.half_body_deg) / dt
+        elif (m.last_clear_gate is None and m.last_block_gate is not None
+              and (m.last_block_gate + direction) % n == gate % n):
+            # blocked the neighbouring gate before without a clear seen since (a missed edge): one pitch
             dt = time_s - m.last_block_time_s
             if dt > 0:
                 speed = cfg.pitch_deg / dt
-        if self.model is not None and m.velocity_deg_s * direction > 0:
-            # the model's speed is current; the transit time is an average over the last pitch
-            speed = abs(m.velocity_deg_s)
-        m.in_gate = gate % cfg.coil_count
-        m.ambiguous_clear = False
+        else:
+            # a re-entry after turning back in the slot, or the first move from rest: the prediction's speed
+            m.entry_known = False
+        speed = min(speed, cfg.max_speed_deg_s)
+        m.in_gate = gate % n
         m.clamped_since_s = None
+        m.drive_s = 0.0
         m.entry_dir = direction
         m.entry_time_s = time_s
         m.entry_speed_deg_s = speed
@@ -348,9 +422,49 @@ class GateEstimator:
         m.last_block_gate = m.in_gate
         m.last_block_time_s = time_s
         m.last_update_s = time_s
+        m.alt_angle_deg = None
+        m.last_clear_gate = None
         return None
 
-    def _on_cleared(self, gate: int, time_s: float, drive_sign: int) -> LostEvent | None:
+    def _decide_pass(self, m: MagnetEstimate, blocked_s: float, drive_along_s: float,
+                     model_passed: bool | None) -> bool:
+        """Did ``m`` go through the beam it just cleared (True) or turn back inside it?
+
+        In this order (the guess stays revisable, see :meth:`_on_blocked`):
+
+        1. a coil that pushed it along its entry direction for more than a quarter of the stay cannot have
+           turned it back, and friction alone cannot either (a magnet that stopped inside the beam would
+           keep it blocked): it passed;
+        2. with a constant deceleration a pass travels one body length L in the blocked time T with
+           L <= v·T <= 2L (v = entry speed), while a reversal that went d deep takes v·T = 4d: with a
+           measured entry speed, v·T > 2.5 L is a reversal (the margin: the entry speed is measured over
+           the slot before the beam, so a pass that nearly stops in the beam can show v·T a little over
+           2L; the model decides there);
+        3. with a motion model, the side the model followed it to (it knows the other magnet's repulsion,
+           which bounces a magnet back without any coil);
+        4. otherwise the firmware's rule: with a measured entry speed a pass for v·T in [0.7 L, 2 L] (0.7:
+           the entry speed is an average over the slot before, and a magnet may speed up in the beam); a
+           re-entry of unknown speed against a braking coil turned back; else v·T <= 2L is a pass.
+
+        1, 2 and 4 are refinement 3 of firmware_arduino/docs/DESIGN.md.
+        """
+        cfg = self.config
+        body_deg = 2.0 * cfg.half_body_deg
+        vt = m.entry_speed_deg_s * blocked_s
+        quarter = blocked_s / 4.0
+        if drive_along_s > quarter:
+            return True
+        if m.entry_known and vt > cfg.reversal_min_bodies * body_deg:
+            return False
+        if model_passed is not None:
+            return model_passed
+        if m.entry_known:
+            return cfg.pass_min_bodies * body_deg <= vt
+        if drive_along_s < -quarter:
+            return False
+        return vt <= 2.0 * body_deg
+
+    def _on_cleared(self, gate: int, time_s: float, drive_signs: tuple[int, int]) -> LostEvent | None:
         cfg = self.config
         owner = next((i for i, m in enumerate(self.magnets) if m.in_gate == gate % cfg.coil_count), None)
         if owner is None:
@@ -361,23 +475,13 @@ class GateEstimator:
         g_deg = cfg.gate_deg(gate)
         blocked_s = max(time_s - m.entry_time_s, 1e-6)
         body_deg = 2.0 * cfg.half_body_deg
-        # Went through, or turned back inside the beam? Friction alone cannot turn a magnet back (a magnet
-        # that stopped inside the beam would keep it blocked), so unless the coils brake it (drive opposite
-        # to the entry direction) it went through. Under a braking force, with constant deceleration a pass
-        # travels one body length L in T with L <= v*T <= 2L (v = entry speed), while a reversal that went
-        # d deep takes v*T = 4d; v*T < L is therefore a reversal and v*T > 2L too; in between we take the
-        # pass and keep the decision marked ambiguous so the next edge may correct it.
-        late = 0.0
-        if self.model is not None:
-            # the model followed the magnet through the beam: which side is it on now?
-            passed = signed_diff_deg(m.angle_deg, g_deg) * m.entry_dir > 0
-            m.ambiguous_clear = False
-            late = max(0.0, self._t - time_s)
-        else:
-            vt = m.entry_speed_deg_s * blocked_s
-            braking = drive_sign != 0 and drive_sign == -m.entry_dir
-            passed = (not braking) or (body_deg <= vt <= 2.0 * body_deg)
-            m.ambiguous_clear = braking and passed
+        drive_along_s = m.drive_s
+        if drive_along_s == 0.0 and drive_signs[owner] != 0:
+            drive_along_s = drive_signs[owner] * m.entry_dir * blocked_s
+        # the model followed the magnet through the beam: which side is it on now?
+        model_passed = None if self.model is None else signed_diff_deg(m.angle_deg, g_deg) * m.entry_dir > 0
+        passed = self._decide_pass(m, blocked_s, drive_along_s, model_passed)
+        late = max(0.0, self._t - time_s) if self.model is not None else 0.0
         direction = m.entry_dir if passed else -m.entry_dir
         if self.model is not None and not passed:
             # It turned back inside the beam. Two lower bounds of its exit speed, each poor where the other
@@ -400,6 +504,7 @@ class GateEstimator:
         else:
             # constant deceleration: the exit speed equals the entry speed
             speed = m.entry_speed_deg_s
+        speed = min(speed, cfg.max_speed_deg_s)
         if passed:
             self.stats.passes += 1
         else:
@@ -410,6 +515,10 @@ class GateEstimator:
         # slot_of() is unambiguous
         travel = min(speed * late, cfg.pitch_deg / 2.0 - cfg.half_body_deg)
         m.angle_deg = wrap_deg(g_deg + direction * (cfg.half_body_deg + 1e-6 + travel))
+        m.alt_angle_deg = wrap_deg(g_deg - direction * (cfg.half_body_deg + 1e-6))
+        m.last_clear_gate = gate % cfg.coil_count
+        m.last_clear_dir = direction
+        m.last_clear_time_s = time_s
         m.last_update_s = time_s
         return None
 
