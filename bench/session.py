@@ -350,6 +350,8 @@ class Session:
         self._tx_lock = threading.RLock()
         self._direct_tx = False  # set in open(): free-running on a wall clock
         self._tx_failure: str | None = None  # a write failed; handled on the I/O thread (_take_tx_failure)
+        self._tx_owner: int | None = None  # thread ident of a caller inside _service_from_caller
+        self._deferred_signal: int | None = None  # a signal that arrived during that (handled right after)
         self._cond = threading.Condition()
         self._waiters = 0
         self._unmet: list[Callable[[], bool]] = []
@@ -530,6 +532,11 @@ class Session:
         self._old_handlers.clear()
 
     def _on_signal(self, signum: int, _frame: Any) -> None:
+        if self._tx_owner == threading.get_ident():
+            # the main thread was interrupted while writing a frame (it may hold the log's lock, which is
+            # not reentrant): coils off as soon as that write is complete, in _service_from_caller
+            self._deferred_signal = signum
+            return
         name = signal.Signals(signum).name
         self._event("signal", signal=name)
         self.close()  # ESTOP + DISARM before anything else happens
@@ -1021,12 +1028,14 @@ class Session:
             f"the run catalogue under {self.data_dir} did not record run {run.run_id[:8]} within "
             f"{timeout_s:g} s (another process holding it?)"
         )
-        if run.cmd is not None and run.result is None:
+        still_running = run.cmd is not None and run.result is None
+        # the run ends first, so that the device's ABORTED status (the stop's echo) is not taken for its end
+        self._finish_run("fail", f"the run catalogue could not record the run: {err}")
+        if still_running:
             try:
                 self.command(StopScenario(), check=False, priority=True)
-            except Exception as exc:  # noqa: BLE001 - the run fails either way; record why
+            except Exception as exc:  # noqa: BLE001 - the run has failed either way; record why
                 self._event("stop_error", error=str(exc))
-        self._finish_run("fail", f"the run catalogue could not record the run: {err}")
         raise err
 
     def _finish_run(self, status: str, reason: str, st: ScenarioStatus | None = None) -> None:
@@ -1197,7 +1206,14 @@ class Session:
         with self._tx_lock:
             if self.link_state != LinkState.UP or self._stop.is_set():
                 return  # the I/O thread owns the link while it connects, reconnects or closes
-            self._service_locked(self.clock.monotonic())
+            self._tx_owner = threading.get_ident()
+            try:
+                self._service_locked(self.clock.monotonic())
+            finally:
+                self._tx_owner = None
+        if self._deferred_signal is not None and threading.current_thread() is threading.main_thread():
+            signum, self._deferred_signal = self._deferred_signal, None
+            self._on_signal(signum, None)
 
     # ------------------------------------------------------------------------------------------ I/O thread
     def _io_main(self) -> None:

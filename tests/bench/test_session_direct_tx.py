@@ -10,17 +10,22 @@ the I/O thread was inside ``read()`` at that moment. They assert causality, neve
 * with several threads issuing commands at once, the log's TX records are the wire's byte stream in the same
   order, every command is executed exactly once, and the log verifies;
 * on a virtual clock (lockstep) every frame is still written by the I/O thread and a run gives the same
-  result each time.
+  result each time;
+* the run's catalogue row, written after its command, exists when the run id is handed out, and a run the
+  catalogue cannot record (another process holds its write lock) is stopped and fails.
 """
 
 from __future__ import annotations
 
+import sqlite3
 import sys
 import threading
 from pathlib import Path
 from typing import Any
 
 import pytest
+from emass.bench.catalogue import Catalogue
+from emass.bench.errors import CatalogueError
 from emass.bench.log import LogReader, RecordKind, verify
 from emass.bench.session import Session, SessionConfig
 from emass.protocol.frames import Decoder
@@ -28,7 +33,7 @@ from emass.protocol.messages import TO_DEVICE, TO_HOST, Ack, GetParam, MsgType, 
 from emass.protocol.transport import open_transport, register_scheme
 
 sys.path.insert(0, str(Path(__file__).parent))
-from fake_device import FakeDevice  # noqa: E402
+from fake_device import FakeConfig, FakeDevice  # noqa: E402
 
 IO_THREAD = "emass-session-io"
 READ_HOLD_LIMIT_S = 10.0  # a held read returns after this at the latest (a broken session must not hang)
@@ -213,3 +218,38 @@ def _is(data: bytes, t: MsgType) -> bool:
 def _acks(data: bytes, seq: int) -> bool:
     fr = Decoder(TO_HOST).feed(data)
     return bool(fr) and isinstance(fr[0].message, Ack) and fr[0].message.acked_seq == seq
+
+
+def test_a_run_the_catalogue_cannot_record_is_stopped_and_fails(data_dir: Path) -> None:
+    """The catalogue row is written after RUN_SCENARIO (off the trigger's path), but never lost silently:
+    another process holding the catalogue's write lock makes the run stop (coils off) and fail."""
+    device = FakeDevice(FakeConfig(speed_deg_s=2.0))  # slow magnets: the run is still going meanwhile
+    try:
+        with Session(_cfg(device.url, data_dir)) as s:
+            s.arm()
+            assert s.catalogue is not None
+            other = sqlite3.connect(s.catalogue.path, timeout=0.1, isolation_level=None)
+            other.execute("BEGIN EXCLUSIVE")  # another writer holds the database (SQLite's own locking)
+            try:
+                with pytest.raises(CatalogueError, match="locked"):
+                    s.start_scenario(1)
+            finally:
+                other.execute("ROLLBACK")
+                other.close()
+            assert s.active_run_id is None
+            types = [t for t, _ in device.received]
+            assert MsgType.STOP_SCENARIO in types[types.index(MsgType.RUN_SCENARIO):]  # coils off
+            # the catalogue is free again: the next run is recorded before its id is handed out
+            run_id = s.start_scenario(1)
+            row = Catalogue(data_dir, readonly=True).get_run(run_id)
+            assert row.status == "running" and row.number is not None
+            s.stop_scenario()
+            result = s.wait_for_run(run_id, timeout_s=5.0)
+            assert (result.status, result.number) == ("abort", row.number)
+            log_path = s.log_path
+    finally:
+        device.close()
+    stops = [ev for _, ev in LogReader(log_path).events("run_stop")]
+    assert [ev["status"] for ev in stops] == ["fail", "abort"]
+    assert "catalogue" in stops[0]["reason"]
+    assert len(list(LogReader(log_path).events("run_start"))) == 2

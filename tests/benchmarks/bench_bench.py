@@ -91,7 +91,9 @@ def _measure(mode: str, rate_bytes_s: float, seconds: float, data_dir: Path) -> 
         "frames_per_s": (frames1 - frames0) / wall,
         "cpu_percent": 100.0 * (c1 - c0) / wall,
         "durable_ms_p50": pct(50),
+        "durable_ms_p90": pct(90),
         "durable_ms_p99": pct(99),
+        "durable_ms_p99_9": pct(99.9),
         "durable_ms_max": lat[-1] * 1e3 if lat else None,
         "durability_samples": len(lat),
         "frames_lost": lost,
@@ -108,6 +110,7 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=5.0, help="measurement window of each case")
     args = ap.parse_args()
     os.environ.setdefault("RERUN_ANALYTICS", "0")
+    load_before = os.getloadavg()  # other work on the machine shifts every figure: recorded with them
     with tempfile.TemporaryDirectory() as tmp:
         os.environ.setdefault("XDG_CONFIG_HOME", str(Path(tmp) / "xdg"))
         ingest = _measure("max", 0, args.seconds, Path(tmp) / "max")
@@ -128,6 +131,8 @@ def main() -> int:
             "python": platform.python_version(),
             "cpus": os.cpu_count(),
             "platform": platform.platform(),
+            "load_average_1_5_15_before": [round(x, 2) for x in load_before],
+            "load_average_1_5_15_after": [round(x, 2) for x in os.getloadavg()],
         },
         "command": "make bench-bench",
     }
@@ -145,6 +150,8 @@ def main() -> int:
         f"dropped "
         f"{ingest['view_dropped']}; at 115200: {paced['frames_per_s']:.0f} frames/s)"
     )
+    print(f"load average (1/5/15 min) before {result['machine']['load_average_1_5_15_before']}, "
+          f"after {result['machine']['load_average_1_5_15_after']} on {os.cpu_count()} CPUs")
     print(f"written {args.out}")
     return 0
 

@@ -102,10 +102,21 @@ def percentile(values: list[float], q: float) -> float:
 
 def summary(values_ms: list[float]) -> dict[str, float]:
     return {"n": len(values_ms), "p50": round(percentile(values_ms, 50), 4),
-            "p90": round(percentile(values_ms, 90), 4), "p99": round(percentile(values_ms, 99), 4),
+            "p90": round(percentile(values_ms, 90), 4), "p95": round(percentile(values_ms, 95), 4),
+            "p99": round(percentile(values_ms, 99), 4), "p99_9": round(percentile(values_ms, 99.9), 4),
             "max": round(max(values_ms), 4), "mean": round(statistics.fmean(values_ms), 4),
             "min": round(min(values_ms), 4),
             "share_over_target": round(sum(v > TARGET_P99_MS for v in values_ms) / len(values_ms), 4)}
+
+
+def _cpu_times() -> tuple[float, float]:
+    """(busy, total) jiffies of the whole machine, from /proc/stat (0, 0 where there is none)."""
+    try:
+        fields = [float(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except (OSError, ValueError):
+        return 0.0, 0.0
+    idle = fields[3] + (fields[4] if len(fields) > 4 else 0.0)  # idle + iowait
+    return sum(fields) - idle, sum(fields)
 
 
 def run_benchmark(cycles: int, workdir: Path) -> dict[str, Any]:
@@ -181,6 +192,8 @@ def run_benchmark(cycles: int, workdir: Path) -> dict[str, Any]:
             # the simulated mechanism's host-side magnet-lost interlock trips when a scenario is stopped
             # after a few ms (the magnets coast between gates); irrelevant to this latency: off, and logged
             session.disable_interlock("magnet_lost", by="bench_mavlink")
+            load_before = os.getloadavg()  # other work on the machine shifts the tail: recorded with it
+            busy0, total0 = _cpu_times()
             t0 = time.monotonic()
             accepted_off = attempts = 0
             while accepted_off < cycles and attempts < cycles + cycles // 5:
@@ -195,6 +208,8 @@ def run_benchmark(cycles: int, workdir: Path) -> dict[str, Any]:
                     failures += 1
                 stop_and_rearm()
             wall_s = time.monotonic() - t0
+            busy1, total1 = _cpu_times()
+            load_after = os.getloadavg()
             endpoint.stop()
             gcs.close()
             triggers = list(endpoint.trigger_log)
@@ -241,6 +256,7 @@ def run_benchmark(cycles: int, workdir: Path) -> dict[str, Any]:
     both = off_ms + ok_ms
     return {
         "trigger_to_command_ms_p50": summary(off_ms)["p50"],
+        "trigger_to_command_ms_p90": summary(off_ms)["p90"],
         "trigger_to_command_ms_p99": summary(off_ms)["p99"],
         "target_p99_ms": TARGET_P99_MS,
         "meets_target": summary(off_ms)["p99"] <= TARGET_P99_MS,
@@ -259,7 +275,12 @@ def run_benchmark(cycles: int, workdir: Path) -> dict[str, Any]:
         "wall_s": round(wall_s, 2),
         "path": "pymavlink GCS -UDP-> MavlinkTrigger -> Session -TCP-> relay (stamp) -TCP-> emass sim serve",
         "machine": {"python": platform.python_version(), "platform": platform.platform(),
-                    "cpus": os.cpu_count()},
+                    "cpus": os.cpu_count(),
+                    "load_average_1_5_15_before": [round(x, 2) for x in load_before],
+                    "load_average_1_5_15_after": [round(x, 2) for x in load_after],
+                    # all processes, this benchmark's included, while the triggers ran
+                    "cpu_busy_percent_during": round(100.0 * (busy1 - busy0) / (total1 - total0), 1)
+                    if total1 > total0 else None},
     }
 
 
@@ -279,8 +300,8 @@ def main(argv: list[str] | None = None) -> int:
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     off, ok = result["off_triggers"], result["ok_triggers"]
     print(f"trigger -> RUN_SCENARIO on the coil-driver link, {off['n']} OFF triggers: "
-          f"p50 {off['p50']:.3f} ms, p99 {off['p99']:.3f} ms, max {off['max']:.3f} ms "
-          f"(target p99 <= {TARGET_P99_MS} ms)")
+          f"p50 {off['p50']:.3f} ms, p90 {off['p90']:.3f} ms, p99 {off['p99']:.3f} ms, "
+          f"max {off['max']:.3f} ms (target p99 <= {TARGET_P99_MS} ms)")
     if ok:
         print(f"  {ok['n']} OK triggers (-> RUN_SCENARIO neutral): p50 {ok['p50']:.3f} ms, "
               f"p99 {ok['p99']:.3f} ms")
@@ -290,6 +311,10 @@ def main(argv: list[str] | None = None) -> int:
     ss = result["session_share_ms"]
     print(f"  and the bench session (start_scenario called -> frame on the link): p50 {ss['p50']:.3f} ms, "
           f"p99 {ss['p99']:.3f} ms")
+    m = result["machine"]
+    print(f"  machine: load average (1/5/15 min) {m['load_average_1_5_15_before']} before, "
+          f"{m['load_average_1_5_15_after']} after, on {m['cpus']} CPUs; all CPUs "
+          f"{m['cpu_busy_percent_during']} % busy during the run")
     print(f"  triggers not ACCEPTED {result['failed_triggers']}, re-arms between triggers "
           f"{result['rearms_between_triggers']}, wall {result['wall_s']} s; written {args.out}")
     return 0
