@@ -99,13 +99,30 @@ def cmd_analyze(args: argparse.Namespace) -> int:
             f"{c.run.label:22s} {str(m['run']['scenario']):10s} {str(m['run']['status']):8s} "
             f"{g['measured']:5d} {g['matched']:5d} {g['missing']:4d} {g['extra']:5d} "
             f"{_ms(te['mean_ms']):>9s} {_ms(te['rms_ms']):>8s} {_s(st.get('measured_s')):>11s} "
-            f"{_s(st.get('simulated_s')):>10s} {_s(st.get('measured_entry_s')):>10s} "
+            f"{_settle_sim(st):>10s} {_s(st.get('measured_entry_s')):>10s} "
             f"{_s(st.get('simulated_entry_s')):>9s}"
         )
+    print(SETTLE_LEGEND)
     print(f"report {metrics['files']['html']}\nmetrics {metrics['files']['metrics']}")
     if metrics["files"].get("rrd"):
         print(f"rrd {metrics['files']['rrd']}")
     return 0
+
+
+SETTLE_LEGEND = (
+    "settle: the device's rule (SPEC 3.3: both magnets in the SETTLE_TOL_DEG band for SETTLE_TIME_S), "
+    "meas = the device's report, sim = the same rule on the replay; 'cut' = the replay entered the band "
+    "later than the device and the next run moved the magnets before SETTLE_TIME_S had passed.\n"
+    "entry: the last entry into the band within the run window, meas = the device's report minus "
+    "SETTLE_TIME_S (or its MAGNET_STATE estimates), sim = the replay; metrics.json has both rules in full.")
+
+
+def _settle_sim(st: dict[str, Any]) -> str:
+    """The simulated settle time, or 'cut' when what followed the run censored it (settle_metrics)."""
+    status = str((st.get("device_rule") or {}).get("simulated_status", ""))
+    if st.get("simulated_s") is None and status.startswith("cut"):
+        return "cut"
+    return _s(st.get("simulated_s"))
 
 
 def _ms(v: float | None) -> str:
@@ -257,7 +274,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "fit",
         help="identify friction, damping, force scale, gate latency, pendulum from runs",
-        description="Least-squares identification of model parameters from runs (scipy.optimize), with 95%% "
+        description="Least-squares identification of model parameters from runs (scipy.optimize), with 95% "
         "confidence intervals and validation on held-out runs; writes a complete physics config TOML that "
         "`sim://?config=FILE` and the simulation accept, and FILE.fit.json with the details.",
     )

@@ -11,8 +11,10 @@ Metrics (``compare_run`` -> :class:`RunComparison`, ``as_dict`` for metrics.json
 
 * gate event time error (predicted - measured) statistics, overall and per gate; gates seen vs predicted;
 * final angles (device estimate at the run's end, and the replay's true angles) and their difference;
-* settle times as SPEC §3.3 defines the device's result (both magnets within SETTLE_TOL_DEG of their
-  targets for SETTLE_TIME_S), measured = the device's report, predicted = the replay;
+* settle times by two rules, each for measured and simulated (:func:`settle_metrics`): the device's
+  (SPEC §3.3: both magnets within SETTLE_TOL_DEG of their targets for SETTLE_TIME_S; measured = the
+  device's report) and the last entry into the band within the run window (the physics simulation's
+  last-exit rule, which also asks for 1 s in band after it);
 * the CoG trajectory (eqs. 1-2) from the device's gate-based estimates vs the replay, RMS and max in mm;
 * the tilt: measured vs predicted, with the constant IMU bias / tare estimated as the mean difference.
 """
@@ -157,6 +159,83 @@ def last_entry_s(t_s: np.ndarray, angles_deg: np.ndarray, targets_deg: tuple[flo
     return float(t_s[out[-1] + 1] if len(out) else t_s[0])
 
 
+SETTLE_WINDOW_S = 1.0
+"""The physics simulation's settle rule (sim_backend.physics.dynamics.SETTLE_WINDOW_S): a last exit from
+the band counts only if the record continues this long after it."""
+DEVICE_RULE = ("SPEC §3.3, the device's: the first instant both magnets have been within SETTLE_TOL_DEG "
+               "of their targets for SETTLE_TIME_S without a break, counted from the run start")
+ENTRY_RULE = ("the last entry of both magnets into the SETTLE_TOL_DEG band within the run window [run "
+              "start, run end] (they stay in it to the window's end); the physics simulation's settle rule "
+              f"(last exit) when in band for >= {SETTLE_WINDOW_S} s after it (qualifies_physics_rule)")
+
+
+def settle_metrics(run: RunLog, trace: SimTrace, reported_s: float | None) -> dict[str, Any]:
+    """Settle times by two rules, each for measured and simulated on the same window (module docstring).
+
+    * ``device_rule``: measured = what the device reported (it judges its 1 kHz gate estimates); simulated =
+      the same rule on the replay's true angles from the run start to the replay end. A replay that
+      entered the band later than the device, and that the next run (or the session's ESTOP) moved before
+      SETTLE_TIME_S had passed, is ``cut`` (censored by what followed), not "not settled".
+    * ``entry_rule``: both sides' last entry into the band within the run window; measured = the device's
+      report minus SETTLE_TIME_S (by its rule the band held from then to the run's end), or, for a run the
+      device did not settle, the logged MAGNET_STATE estimates (at their rate); with the time in band after
+      it, and whether that meets the physics simulation's rule (>= SETTLE_WINDOW_S in band after the last
+      exit), which runs of a plan, ended by the device the moment they settle, never do."""
+    targets = run.targets_deg
+    tol = float(run.params.get("SETTLE_TOL_DEG", 0.573))
+    hold = float(run.params.get("SETTLE_TIME_S", 0.3))
+    window_s = run.run_end_s - run.run_start_s
+    out: dict[str, Any] = {
+        "measured_s": reported_s, "simulated_s": None, "tolerance_deg": tol, "hold_s": hold,
+        "window_s": window_s,
+    }
+    dev: dict[str, Any] = {"rule": DEVICE_RULE, "measured_s": reported_s,
+                           "measured_source": "the device's SCENARIO result (its gate estimates)",
+                           "simulated_s": None, "simulated_status": "no targets"}
+    ent: dict[str, Any] = {"rule": ENTRY_RULE, "measured_s": None, "measured_source": None,
+                           "simulated_s": None}
+    out["device_rule"], out["entry_rule"] = dev, ent
+    if targets is None:
+        return out
+    ang = trace.angle_deg % 360.0
+    sim = settle_time_s(trace.t_s, ang, targets, tol, hold, run.run_start_s)
+    in_run = (trace.t_s >= run.run_start_s) & (trace.t_s <= run.run_end_s)
+    sim_entry = last_entry_s(trace.t_s[in_run], ang[in_run], targets, tol)
+    if sim is not None:
+        dev["simulated_status"] = "settled"
+    elif sim_entry is not None:
+        dev["simulated_status"] = (
+            f"cut: the replay is in the band from {sim_entry - run.run_start_s:.3f} s to the run's end at "
+            f"{window_s:.3f} s; what followed the run moved the magnets before SETTLE_TIME_S had passed")
+    else:
+        dev["simulated_status"] = "not settled"
+    dev["simulated_s"] = sim
+    if reported_s is not None and sim is not None:
+        dev["difference_s"] = sim - float(reported_s)
+    if reported_s is not None:
+        ent["measured_s"] = float(reported_s) - hold
+        ent["measured_source"] = "the device's settle report minus SETTLE_TIME_S"
+    elif len(run.magnet_t_s):
+        keep = (run.magnet_t_s >= run.run_start_s) & (run.magnet_t_s <= run.run_end_s)
+        e = last_entry_s(run.magnet_t_s[keep], run.magnet_deg[keep] % 360.0, targets, tol)
+        ent["measured_s"] = None if e is None else e - run.run_start_s
+        ent["measured_source"] = "the logged MAGNET_STATE estimates"
+    ent["simulated_s"] = None if sim_entry is None else sim_entry - run.run_start_s
+    for side in ("measured", "simulated"):
+        v = ent[f"{side}_s"]
+        ent[f"{side}_in_band_after_s"] = None if v is None else window_s - v
+        ent[f"{side}_qualifies_physics_rule"] = v is not None and window_s - v >= SETTLE_WINDOW_S
+    if ent["measured_s"] is not None and ent["simulated_s"] is not None:
+        ent["difference_s"] = ent["simulated_s"] - ent["measured_s"]
+    # the flat keys of earlier metrics.json files (device rule; entry rule)
+    out["simulated_s"] = sim
+    if "difference_s" in dev:
+        out["difference_s"] = dev["difference_s"]
+    out["simulated_entry_s"] = ent["simulated_s"]
+    out["measured_entry_s"] = ent["measured_s"]
+    return out
+
+
 def _wrap(a: np.ndarray | float) -> np.ndarray | float:
     return (np.asarray(a) + 180.0) % 360.0 - 180.0
 
@@ -244,25 +323,7 @@ def compare_run(run: RunLog, trace: SimTrace, window_s: float = DEFAULT_MATCH_WI
     }
     if dev_final:
         final["difference_deg"] = [float(_wrap(s - d)) for s, d in zip(sim_final, dev_final, strict=True)]
-    # settle (SPEC §3.3), with the device's parameters of this run
-    targets = run.targets_deg
-    tol = float(run.params.get("SETTLE_TOL_DEG", 0.573))
-    hold = float(run.params.get("SETTLE_TIME_S", 0.3))
-    settle: dict[str, Any] = {"measured_s": stop.get("settle_time_s"), "tolerance_deg": tol, "hold_s": hold}
-    if targets is not None:
-        sim_settle = settle_time_s(trace.t_s, trace.angle_deg % 360.0, targets, tol, hold, run.run_start_s)
-        settle["simulated_s"] = sim_settle
-        if settle["measured_s"] is not None and sim_settle is not None:
-            settle["difference_s"] = sim_settle - float(settle["measured_s"])
-        # entry into the band for good (within the run): comparable even when the next run of a plan moves
-        # the magnets before the replay has held them there for SETTLE_TIME_S
-        in_run = (trace.t_s >= run.run_start_s) & (trace.t_s <= run.run_end_s)
-        entry = last_entry_s(trace.t_s[in_run], trace.angle_deg[in_run] % 360.0, targets, tol)
-        settle["simulated_entry_s"] = None if entry is None else entry - run.run_start_s
-        settle["measured_entry_s"] = (None if settle["measured_s"] is None
-                                      else float(settle["measured_s"]) - hold)
-    else:
-        settle["simulated_s"] = None
+    settle = settle_metrics(run, trace, stop.get("settle_time_s"))
     # CoG trajectory: the device's gate-based estimates vs the replay (eqs. 1-2, M of Table 1)
     cog: dict[str, Any] = {"samples": int(len(run.magnet_t_s))}
     if len(run.magnet_t_s):
@@ -293,6 +354,13 @@ def compare_run(run: RunLog, trace: SimTrace, window_s: float = DEFAULT_MATCH_WI
         notes.append(
             f"{len(m.missing)} measured gate edge(s) not predicted, {len(m.extra)} predicted edge(s) "
             "not measured"
+        )
+    notes.extend(run.driver.notes)
+    if len(run.gate_t_s) >= 10 and len(m.measured) < 0.9 * len(run.gate_t_s):
+        notes.append(
+            f"the replay follows only {len(m.measured)} of {len(run.gate_t_s)} measured gate edges: the "
+            "logged COIL_STATEs may not be the coils' input (stamped late, or states never reported: see "
+            "emass.analysis.resim), or the model config is far off"
         )
     if not math.isfinite(run.duration_s) or run.duration_s <= 0:
         notes.append("the run has no duration on the device clock")

@@ -199,7 +199,8 @@ class _Problem:
         key = run.run_id
         if key not in self._paths:
             t, s, _ = self.resim.integrate(
-                run.coil_t_s, run.coil_a, run.segment_start_s, run.run_end_s, run.initial_deg, p
+                run.coil_t_s, run.coil_a, run.segment_start_s, run.run_end_s, run.initial_deg, p,
+                driver=self.resim.driver_of(run),
             )
             self._paths[key] = (t, np.degrees(s / self.resim.config.geometry.radius_m))
         t, ang = self._paths[key]
@@ -422,6 +423,10 @@ def fit_runs(
         msgs.append(info["message"])
     try:
         fitted_cfg = p.to_config(cfg)
+        # the fitted config describes the mechanism the runs were made on, so it takes their driver
+        drivers = {resim.driver_of(r) for r in runs}
+        if len(drivers) == 1:
+            fitted_cfg = fitted_cfg.replace(**{"drive.driver": drivers.pop()})
     except ConfigError as exc:
         raise FitError(f"the fitted parameters are not a valid config: {exc}") from exc
     has_tilt = any(n in PENDULUM for n in names)

@@ -184,6 +184,13 @@ def _save(fig: Any, path: Path) -> Path:
     return path
 
 
+def _settle_sim(st: dict[str, Any]) -> Any:
+    """The simulated settle time, or the reason it has none ('cut', 'not settled'; settle_metrics)."""
+    if st.get("simulated_s") is not None:
+        return st["simulated_s"]
+    return str((st.get("device_rule") or {}).get("simulated_status", "-")).split(":")[0]
+
+
 def _fmt(v: Any) -> str:
     if v is None:
         return "-"
@@ -216,7 +223,9 @@ def write_html(
                     te["mean_ms"],
                     te["rms_ms"],
                     m["settle"].get("measured_s"),
-                    m["settle"].get("simulated_s"),
+                    _settle_sim(m["settle"]),
+                    m["settle"].get("measured_entry_s"),
+                    m["settle"].get("simulated_entry_s"),
                     m["cog"].get("rms_mm"),
                     (m["tilt"].get("rms_deg") or [None, None]),
                 )
@@ -234,10 +243,17 @@ def write_html(
         "clock.</p>",
         "<table><tr><th>run</th><th>scenario</th><th>status</th><th>edges measured</th><th>matched</th>"
         "<th>missing</th><th>extra</th><th>time error mean (ms)</th><th>rms (ms)</th>"
-        "<th>settle measured (s)</th><th>settle simulated (s)</th><th>CoG rms (mm)</th>"
+        "<th>settle measured (s)</th><th>settle simulated (s)</th><th>band entry measured (s)</th>"
+        "<th>band entry simulated (s)</th><th>CoG rms (mm)</th>"
         "<th>tilt rms roll, pitch (deg)</th></tr>",
         *rows,
         "</table>",
+        "<p>Settle, the device's rule (SPEC §3.3: both magnets within SETTLE_TOL_DEG of their targets for "
+        "SETTLE_TIME_S): measured = the device's report, simulated = the same rule on the replay; 'cut' = "
+        "the replay entered the band later than the device and the next run moved the magnets before "
+        "SETTLE_TIME_S had passed. Band entry: the last entry into the band within the run window, "
+        "measured = the device's report minus SETTLE_TIME_S (or its MAGNET_STATE estimates), simulated = "
+        "the replay.</p>",
     ]
     for c, m in zip(comparisons, metrics["runs"], strict=True):
         parts.append(f"<h2>{html.escape(c.run.label)} - {html.escape(str(m['run']['scenario']))}</h2>")

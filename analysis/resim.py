@@ -33,6 +33,21 @@ state at the edges before it, as a one-step-ahead prediction error, and the repl
 any length. An edge the replay had not made yet when it was measured is then dated by when its face would
 have reached the beam at its speed.
 
+The driver. The replay models the coil driver the device has, read from the run's logged HELLO_REPLY
+(:func:`emass.analysis.runlog.driver_info`: capability BIDIRECTIONAL absent = one-way switches), not the
+model config's ``drive.driver``: the kernel then carries the logged currents as that driver can (one-way:
+>= 0; with the RL coil model the freewheel diode stops a current at 0). On one-way switches the COIL_STATE
+currents are positive and, the magnets having opposite polarities (ARCHITECTURE.md), a positive current
+pulls magnet 1 and pushes magnet 2, which the physics does by itself.
+
+What the replay needs of the log: a COIL_STATE stamped with the time its outputs changed, for every state
+the coils were in. The simulated driver does that. The firmware (emulated, tests/analysis/test_emu.py;
+build 734aa14) stamps a COIL_STATE when its frame is built, up to ~7 ms after the change on a busy link,
+and withdraws a built frame whose state is replaced before it went out, so a third of the states the
+coils were in never reach the log: replayed from such a log, the run cannot be followed (26 of 191 gate
+edges), while the same replay driven by the emulator's pin record matches all 191. ``compare`` says so in
+the run's notes rather than reporting a model error.
+
 :class:`ModelParams` are the parameters identification works on; everything else comes from the
 :class:`~emass.sim_backend.physics.config.MechanismConfig`.
 """
@@ -51,7 +66,7 @@ from emass.sim_backend.physics.dynamics import LawSpec, Model
 from scipy import linalg, signal
 
 from .errors import ConfigError, RunDataError
-from .runlog import RunLog
+from .runlog import DRIVERS, RunLog
 
 TILT_STEP_S = 0.001
 """Grid of the tilt filter (the IMU is sampled at 100 Hz; the pendulum's period is ~0.8 s)."""
@@ -209,8 +224,14 @@ class Resimulator:
 
     # ---------------------------------------------------------------- integration
 
-    def _run_struct(self, params: ModelParams) -> K.Run:
+    def _run_struct(self, params: ModelParams, driver: str | None = None) -> K.Run:
         run = self.model.run_struct(LawSpec("external"), duration_s=self.config.simulation.dt_s, n_magnets=2)
+        if driver is not None:
+            # the device's driver, not the config's (runlog.driver_info): the kernel clips the logged
+            # currents as that driver can carry them (one-way: >= 0) and a one-way RL coil freewheels to 0
+            if driver not in DRIVERS:
+                raise ConfigError(f"unknown coil driver {driver!r} (known: {', '.join(DRIVERS)})")
+            run.driver = DRIVERS.index(driver)
         run.mu = params.mu
         run.b = params.b
         run.force_scale = params.force_scale
@@ -226,9 +247,12 @@ class Resimulator:
         t_end_s: float,
         initial_deg: tuple[float, float],
         params: ModelParams,
+        driver: str | None = None,
     ) -> tuple[np.ndarray, ...]:
-        """(t, s, v) at every integrator step from ``t0_s`` to ``t_end_s``; s, v (N, 2) in m and m/s."""
-        t, s, v, _ = self.integrate_anchored(coil_t_s, coil_a, t0_s, t_end_s, initial_deg, params)
+        """(t, s, v) at every integrator step from ``t0_s`` to ``t_end_s``; s, v (N, 2) in m and m/s;
+        ``driver`` (``bidirectional`` / ``unidirectional``) overrides the config's drive.driver."""
+        t, s, v, _ = self.integrate_anchored(coil_t_s, coil_a, t0_s, t_end_s, initial_deg, params,
+                                             driver=driver)
         return t, s, v
 
     def integrate_anchored(
@@ -240,6 +264,7 @@ class Resimulator:
         initial_deg: tuple[float, float],
         params: ModelParams,
         anchors: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+        driver: str | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[tuple[int, int, float]]]:
         """Like :meth:`integrate`, re-anchored at ``anchors`` = (true edge times, gate, blocked): at each,
         the magnet whose face the edge puts on the beam is moved there (velocity kept), if the replay has it
@@ -251,7 +276,7 @@ class Resimulator:
             raise RunDataError(f"coil currents must be (K, {self._n}) with K times, got {coil_a.shape}")
         lib = self.model.lib
         tables = C.byref(self.model.handle.struct)
-        run = self._run_struct(params)
+        run = self._run_struct(params, driver)
         st = self.model.initial_state(initial_deg)
         st.t = t0_s
         st_ref = C.byref(st)
@@ -467,6 +492,10 @@ class Resimulator:
 
     # ---------------------------------------------------------------- the whole replay
 
+    def driver_of(self, run: RunLog) -> str:
+        """The driver the replay of ``run`` models: the device's (runlog.driver_info), else the config's."""
+        return run.driver.driver or self.config.drive.driver
+
     def simulate(
         self,
         run: RunLog,
@@ -485,7 +514,7 @@ class Resimulator:
         if anchored and len(run.anchor_t_s):
             anchors = (run.anchor_t_s - p.gate_latency_s, run.anchor_gate, run.anchor_blocked)
         t, s, v, jumps = self.integrate_anchored(run.coil_t_s, run.coil_a, t0, t1, run.initial_deg, p,
-                                                 anchors)
+                                                 anchors, driver=self.driver_of(run))
         t = np.ascontiguousarray(t)  # searched and interpolated many times by the comparison
         ang = np.degrees(s / self._r)
         te, gate, blocked, mag = self.gate_edges(t, ang, jumps)

@@ -28,21 +28,92 @@ from binascii import crc_hqx
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 import pandas as pd
 from cobs import cobs
 from emass.bench.log import FIXED_LEN_V1, REC_HDR_LEN, SYNC, LogReader, RecordFlag, RecordKind, read_header
 from emass.bench.tables import read_tables
+from emass.protocol.errors import ConfigError
 from emass.protocol.messages import TO_HOST, message_class
+from emass.sim_backend.physics.config import load_config
 
 from .errors import RunDataError
 
 N_COILS = 32
+DRIVERS = ("bidirectional", "unidirectional")
 _TABLES = ("gate_events", "tilt", "coil_states", "magnet_states", "scenario_status", "events", "faults")
 NO_DEVICE_TIME = -(2**63)
 TAIL_S = 1.0
 """How much of the segment after a run's end is replayed with it."""
+
+
+@dataclass(frozen=True, slots=True)
+class DriverInfo:
+    """The coil driver a run was made with, as the log tells it (never assumed).
+
+    ``driver`` is ``"bidirectional"`` (H-bridges: HELLO_REPLY capability BIDIRECTIONAL) or
+    ``"unidirectional"`` (one-way switches: a coil can only be switched on, so a positive current pulls
+    magnet 1 and pushes magnet 2, ARCHITECTURE.md), or None when the log does not say (then the model
+    config's ``drive.driver`` is used and :attr:`source` says so)."""
+
+    driver: str | None
+    source: str
+    board: str | None = None
+    capabilities: tuple[str, ...] = ()
+    plant_config: str | None = None
+    """The physics config the port URL named for a simulated/emulated plant (``config=PATH``), if any."""
+    notes: tuple[str, ...] = ()
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"driver": self.driver, "source": self.source, "board": self.board,
+                "capabilities": list(self.capabilities), "plant_config": self.plant_config}
+
+
+def _url_options(port: str) -> tuple[str, dict[str, str]]:
+    parts = urlsplit(port)
+    return parts.scheme, {k: v[-1] for k, v in parse_qs(parts.query, keep_blank_values=True).items()}
+
+
+def driver_info(start: dict[str, Any]) -> DriverInfo:
+    """The driver of a run from its ``run_start`` record: the HELLO_REPLY it logged (board, capabilities:
+    BIDIRECTIONAL present or absent), cross-checked with the port URL's options (``sim://...
+    bidirectional=0``, ``config=PATH`` whose ``drive.driver`` the plant used)."""
+    dev = start.get("device") or {}
+    port = str(start.get("port") or (start.get("config") or {}).get("port") or "")
+    scheme, opts = _url_options(port) if "://" in port else ("", {})
+    board = dev.get("board")
+    caps = tuple(str(c) for c in dev.get("capabilities") or ())
+    plant_cfg = opts.get("config") or None
+    notes: list[str] = []
+    url_driver: str | None = None
+    if scheme == "sim" and "bidirectional" in opts:
+        url_driver = "bidirectional" if opts["bidirectional"].lower() in ("1", "true", "yes", "on") \
+            else "unidirectional"
+    if plant_cfg:
+        try:
+            cfg_driver = load_config(plant_cfg).drive.driver
+        except ConfigError as exc:  # a moved or edited file: the device's word decides
+            notes.append(f"the plant config {plant_cfg} named by the port URL cannot be read ({exc})")
+        else:
+            if scheme == "sim" and url_driver is None:
+                url_driver = cfg_driver
+            elif scheme != "sim" and cfg_driver != "bidirectional":
+                # an emulated board's plant: the firmware's pins decide, the config only clips
+                notes.append(f"the plant config {plant_cfg} has drive.driver = {cfg_driver}")
+    if dev and "capabilities" in dev:
+        driver = "bidirectional" if "BIDIRECTIONAL" in caps else "unidirectional"
+        source = (f"HELLO_REPLY of {board or 'the device'}: capability BIDIRECTIONAL "
+                  f"{'present' if driver == 'bidirectional' else 'absent'}")
+        if url_driver is not None and url_driver != driver:
+            notes.append(f"the port URL ({port}) implies a {url_driver} driver, HELLO_REPLY a {driver} one: "
+                         "HELLO_REPLY is used")
+        return DriverInfo(driver, source, board, caps, plant_cfg, tuple(notes))
+    if url_driver is not None:
+        return DriverInfo(url_driver, f"port URL {port}", board, caps, plant_cfg, tuple(notes))
+    return DriverInfo(None, "not in the log (no HELLO_REPLY recorded): the model config's drive.driver",
+                      board, caps, plant_cfg, tuple(notes))
 
 
 @dataclass
@@ -105,6 +176,11 @@ class RunLog:
         return None
 
     @property
+    def driver(self) -> DriverInfo:
+        """The coil driver the run was made with (:func:`driver_info`)."""
+        return driver_info(self.start)
+
+    @property
     def duration_s(self) -> float:
         return self.run_end_s - self.run_start_s
 
@@ -122,6 +198,7 @@ class RunLog:
             "coil_states": int(len(self.coil_t_s)),
             "tilt_samples": int(len(self.tilt_t_s)),
             "coil_state_gaps": self.coil_state_gaps,
+            "driver": self.driver.as_dict(),
         }
 
 

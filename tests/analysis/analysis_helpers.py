@@ -32,9 +32,9 @@ def write_config(path: Path, sections: dict[str, dict[str, float]]) -> Path:
 
 
 def record_run(data_dir: Path, scenario: str, law: str, seed: int, config: Path | None = None,
-               capsys: pytest.CaptureFixture[str] | None = None) -> dict:
+               capsys: pytest.CaptureFixture[str] | None = None, url_extra: str = "") -> dict:
     """`emass run SCENARIO --law LAW` against sim:// (in-process); returns its JSON result."""
-    url = f"sim://?clock=virtual&seed={seed}" + (f"&config={config}" if config else "")
+    url = f"sim://?clock=virtual&seed={seed}" + (f"&config={config}" if config else "") + url_extra
     import contextlib
     import io
 
