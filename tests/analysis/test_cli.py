@@ -174,8 +174,40 @@ def test_analyze_a_plan_of_the_four_scenarios(tmp_path: Path, capsys: pytest.Cap
         g = m["gates"]
         assert g["missing"] == 0 and g["extra"] == 0 and g["matched"] == g["measured"] > 0, m["run"]
         assert g["time_error"]["rms_ms"] < 1.0
+        # settle, like for like: a run the device settled has a simulated value by its rule, or is "cut"
+        # (the replay entered the band later and the next run moved the magnets), and a band entry on both
+        st = m["settle"]
+        assert st["device_rule"]["measured_s"] == st["measured_s"] is not None
+        status = st["device_rule"]["simulated_status"]
+        assert status == "settled" or status.startswith("cut"), status
+        assert (st["simulated_s"] is None) == status.startswith("cut")
+        ent = st["entry_rule"]
+        assert abs(ent["simulated_s"] - ent["measured_s"]) < 0.1, ent
     # the first runs of the session, open loop: exact to the gates' jitter (later ones drift apart, the
     # replay being chaotic at the level of floating-point rounding under the improved law's chattering)
     assert main(["analyze", log, "--out", str(tmp_path / "ol"), "--no-rrd", "--json", "--open-loop"]) == 0
     first = json.loads(capsys.readouterr().out)["runs"][0]["gates"]
     assert first["matched"] == first["measured"] and first["time_error"]["rms_ms"] < 0.04
+
+
+def test_every_help_text_is_printed_as_written() -> None:
+    """argparse %-formats argument help but not descriptions: a '%%' or a stray '%(' shows up verbatim."""
+    import argparse
+
+    from emass.bench.cli import build_parser
+
+    def walk(p: argparse.ArgumentParser, path: str):  # noqa: ANN202 - a local generator
+        yield path, p
+        for a in p._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                for name, sub in a.choices.items():
+                    yield from walk(sub, f"{path} {name}")
+
+    seen = []
+    for path, p in walk(build_parser(), "emass"):
+        text = p.format_help()
+        seen.append(path)
+        assert "%%" not in text and "%(" not in text, (path, [ln for ln in text.splitlines() if "%" in ln])
+    assert {"emass analyze", "emass fit", "emass summary"} <= set(seen)
+    fit = dict(walk(build_parser(), "emass"))["emass fit"].format_help()
+    assert "95% confidence" in " ".join(fit.split())
