@@ -27,6 +27,13 @@ be called from any thread except the session's own I/O thread (i.e. not from ins
   never call back into blocking session methods (hand work to your own thread or queue).
 * ``log_external(channel, direction, data)``: put another link's traffic (MAVLink) into the same run log.
 
+On a wall clock a command is written by the thread that issues it, at once, under a transmit lock that makes
+"log the TX record, write the bytes" one step (the log's TX order is the wire order); the I/O thread writes
+heartbeats and retransmissions under the same lock and handles every link loss, whichever thread saw the
+write fail. A run's bookkeeping that is not needed to send its command (catalogue row, live view, listeners)
+comes after the command; the run id is returned once the catalogue row exists. On a virtual clock every
+frame is written by the I/O thread, as in lockstep it must be.
+
 Timing: every protocol timeout, heartbeat and retry uses ``transport.clock`` (ARCHITECTURE.md "Time"), so
 the session runs in lockstep with ``sim://?clock=virtual``. On a virtual clock time moves only while some
 caller waits in the session (``wait_for_run``, ``wait``, a command) unless ``free_run=True``; on a real
@@ -121,7 +128,8 @@ HANDSHAKE_ATTEMPTS = 3
 REPLY_DATA_TIMEOUT_S = 0.5  # data that follows an ACK (HELLO_REPLY, PARAM_VALUE) is due within this
 CATALOGUE_WAIT_S = 30.0  # a new run's catalogue row (SQLite may wait this long for another writer)
 _TERMINAL = {ScenarioState.SETTLED, ScenarioState.ABORTED, ScenarioState.FAILED}
-_ENDED_ARMED = {ScenarioState.SETTLED, ScenarioState.ABORTED}  # the device is ARMED again (SPEC §3.3)
+# a scenario that ended like this leaves the device ARMED (SPEC §3.2: RUNNING = "armed, scenario active")
+_ENDED_ARMED = {ScenarioState.SETTLED, ScenarioState.ABORTED}
 _STATE_AFTER_ACK = {
     MsgType.ARM: DeviceState.ARMED,
     MsgType.DISARM: DeviceState.IDLE,
@@ -487,7 +495,8 @@ class Session:
             self._restore_signal_handlers()
             if self.transport is not None:
                 try:
-                    self.transport.close()
+                    with self._tx_lock:  # not under a caller's frame write that got past the checks
+                        self.transport.close()
                 except Exception:  # noqa: BLE001 - closing a broken link must not hide the real error
                     pass
             self._cat_jobs.put(None)  # pending catalogue writes first: they may still log an error
@@ -1445,7 +1454,7 @@ class Session:
                     self.device_state = implied
                 elif msg.acked_type == MsgType.STOP_SCENARIO and self.device_state == DeviceState.RUNNING:
                     # SPEC §3.1: the scenario ends, the device stays armed. Known now rather than at the next
-                    # 5 Hz HEARTBEAT, so a run started right after a stop needs no ARM round trip first
+                    # 5 Hz HEARTBEAT, so that a run started right after a stop needs no ARM round trip first
                     self.device_state = DeviceState.ARMED
             p.reply = msg
             p.done.set()
@@ -1474,7 +1483,7 @@ class Session:
     def _on_status(self, st: ScenarioStatus, now: float) -> None:
         self.last_status = st
         if st.state in _ENDED_ARMED and self.device_state == DeviceState.RUNNING:
-            self.device_state = DeviceState.ARMED  # the scenario is over, the device stays armed (SPEC §3.1)
+            self.device_state = DeviceState.ARMED  # as the next HEARTBEAT will say: no ARM before a new run
         self.angles_deg = (st.angle1_cdeg / 100.0, st.angle2_cdeg / 100.0)
         run = self._run
         if run is not None and run.scenario is not None and int(st.scenario) == run.scenario and run.acked:
