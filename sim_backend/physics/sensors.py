@@ -49,6 +49,40 @@ def gates_blocked(angles_deg: np.ndarray, cfg: MechanismConfig) -> np.ndarray:
     return np.any(np.abs(diff) < half, axis=-2)
 
 
+def gate_states(angles_deg: np.ndarray, cfg: MechanismConfig) -> np.ndarray:
+    """Per row and magnet of ``angles_deg`` (n, n_magnets): the gate the magnet body covers, or -1.
+
+    The body (8.594 deg) is shorter than half the pitch (11.25 deg) between gates, so a magnet can only
+    cover the gate nearest to it, gate floor(angle / pitch) (gate g sits at the middle of [g, g+1) pitches);
+    the test is gates_blocked's, on that gate alone. Equal rows mean no gate edge between them.
+    """
+    g = cfg.geometry
+    gates = _gate_angles(g.n_coils)
+    half = 0.5 * g.magnet_arc_deg
+    a = np.asarray(angles_deg)
+    k = np.floor(a / (360.0 / g.n_coils)).astype(np.intp) % g.n_coils
+    diff = (a - gates[k] + 180.0) % 360.0 - 180.0
+    return np.where(np.abs(diff) < half, k, -1)
+
+
+def gate_states_rows(rows: list[list[float]], cfg: MechanismConfig) -> list[list[int]]:
+    """:func:`gate_states` on plain floats (a few rows cost less than the numpy calls), same results."""
+    g = cfg.geometry
+    gates = _gate_angles(g.n_coils).tolist()
+    half = 0.5 * g.magnet_arc_deg
+    pitch = 360.0 / g.n_coils
+    n = g.n_coils
+    out: list[list[int]] = []
+    for row in rows:
+        st: list[int] = []
+        for a in row:
+            k = int(math.floor(a / pitch)) % n
+            d = (a - gates[k] + 180.0) % 360.0 - 180.0
+            st.append(k if abs(d) < half else -1)
+        out.append(st)
+    return out
+
+
 def gate_edges(t_prev: float, angles_prev: np.ndarray, times: np.ndarray, angles: np.ndarray,
                cfg: MechanismConfig) -> list[tuple[float, int, bool, int]]:
     """True edges (t, gate, blocked, magnet) along a sampled path; ``angles`` is (n, n_magnets)."""

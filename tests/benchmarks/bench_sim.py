@@ -14,6 +14,10 @@ Figures (all printed and written to --out as JSON):
   scipy_ratio       wall time of the solve_ivp implementation of the same model and scenario / ours
   warmup_s          building/loading the C kernel and the force tables (outside the timed regions)
   lockstep_sim_s_per_wall_s  Plant driven at 1 kHz through its lockstep API with the improved law
+  plant_advance_us_100us, plant_advance_us_1ms
+                    mean wall time of one Plant.advance call at 100 us steps (the emulator co-simulation)
+                    and 1 ms steps (the simulated driver's loop), improved law on motor I, 0.5 s simulated,
+                    the law's time excluded (before the caching of issue 4's follow-up: ~345 and ~318 us)
 """
 
 from __future__ import annotations
@@ -29,6 +33,25 @@ import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
+
+
+def plant_advance_us(step_s: float, sim_s: float = 0.5) -> float:
+    """Mean wall time (us) of Plant.advance(step_s) in the lockstep loop of the simulated driver."""
+    from emass.sim_backend.physics.config import SCENARIOS, load_config
+    from emass.sim_backend.physics.laws import scenario_law
+    from emass.sim_backend.physics.plant import Plant
+
+    cfg = load_config()
+    plant = Plant(cfg, seed=0)
+    law = scenario_law("improved", SCENARIOS[1], cfg)
+    calls = int(round(sim_s / step_s))
+    spent = 0.0
+    for _ in range(calls):
+        plant.set_coil_currents(law.currents(plant.time_s, plant.angles_deg, plant.velocities_deg_s))
+        t = time.perf_counter()
+        plant.advance(step_s)
+        spent += time.perf_counter() - t
+    return spent / calls * 1e6
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -98,6 +121,8 @@ def main(argv: list[str] | None = None) -> int:
         plant.set_coil_currents(plaw.currents(plant.time_s, plant.angles_deg, plant.velocities_deg_s))
         plant.advance(0.001)
     lockstep_wall = time.perf_counter() - t
+    advance_100us = plant_advance_us(1e-4)
+    advance_1ms = plant_advance_us(1e-3)
 
     out = {
         "scenario": "malfunction 1 (motor I), eq. 13, paper coupling, 2 s simulated, 2 magnets, 32 coils",
@@ -117,6 +142,8 @@ def main(argv: list[str] | None = None) -> int:
         "scipy_ratio": (scipy_wall / scenario_wall) if scipy_wall else None,
         "warmup_s": warmup,
         "lockstep_sim_s_per_wall_s": 1.0 / lockstep_wall,
+        "plant_advance_us_100us": advance_100us,
+        "plant_advance_us_1ms": advance_1ms,
         "targets": {"realtime_factor": 1000, "batch_runs_per_s": 1000},
         "load_average_at_end": os.getloadavg(),
         "python": sys.version.split()[0],
