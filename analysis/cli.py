@@ -155,7 +155,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
         runs = runs[: -args.holdout]
     if not runs:
         raise _cli_error("every run given is a validation run: nothing left to fit")
-    result = fit_runs(runs, names, cfg, validation=validation, jackknife=not args.no_jackknife)
+    result = fit_runs(runs, names, cfg, validation=validation, jackknife=not args.no_jackknife,
+                      replay=args.replay.replace("-", "_"))
     out = Path(args.out)
     sources = [f"{r.path.name}:{r.run_id[:8]}" for r in runs]
     write_config_toml(result, out, sources)
@@ -303,6 +304,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--config", metavar="FILE", help=cfg_help + "; the start values and all other parameters")
     p.add_argument("--data-dir", metavar="DIR", help=data_help)
+    p.add_argument(
+        "--replay",
+        choices=["open-loop", "anchored"],
+        default="open-loop",
+        help="open-loop: every parameter from the open-loop replay (exact while it lasts: runs that start "
+        "from rest); anchored: for long sessions, friction, damping and force scale from the replay "
+        "re-anchored at every measured gate edge, the gate latency (which re-anchoring hides) from the "
+        "first 0.4 s of the runs that start from rest, open loop (default open-loop)",
+    )
     p.add_argument(
         "--no-jackknife",
         action="store_true",

@@ -12,6 +12,13 @@ Two stages, because the parameters act on different sensors:
 2. *Pendulum* (``pivot_to_cog_m``, ``tilt_damping_ratio``), on the tilt samples with the mechanics fixed;
    the constant offset of each run's tilt (IMU bias minus tare) is removed analytically.
 
+Long sessions (``replay="anchored"``, ``emass fit --replay anchored``): the open-loop replay of a plan
+drifts apart on its later runs (resim module docstring), so stage 1 is split: the gate latency (with the
+other mechanical parameters as a start) from the open-loop replay of the first EARLY_HORIZON_S of the runs
+that start from rest at their segment start, then friction, damping and force scale from the replay
+re-anchored at every measured gate edge, with the latency held at that value (re-anchoring shifts anchor
+and predicted edge alike, so it cannot see the latency).
+
 Each stage is ``scipy.optimize.least_squares`` (trust-region reflective, within the physics config's ranges)
 in parameters scaled to order 1, from the config's values, with a forward-difference Jacobian. Confidence
 intervals: covariance s^2 (J^T J)^-1 at the optimum, s^2 = sum(r^2) / (m - n) (the residual variance, so
@@ -49,6 +56,10 @@ TILT_SIGMA_DEG = 0.05
 """Nominal IMU noise used to weight tilt residuals."""
 HORIZONS_S = (0.05, 0.1, 0.2, 0.4, 0.8, 1.6, 3.2)
 """Run-time horizons of the growing-horizon stage (module docstring); the last stage is the whole run."""
+REPLAYS = ("open_loop", "anchored")
+EARLY_HORIZON_S = 0.4
+"""With ``replay="anchored"``: the open-loop stage that estimates the gate latency uses this much of each
+run that starts from rest (the open-loop replay is exact there; later it drifts in a long session)."""
 MECHANICAL = ("mu", "b", "force_scale", "gate_latency_s", "mu_static_ratio")
 PENDULUM = ("pivot_to_cog_m", "tilt_damping_ratio")
 SCALE = {
@@ -178,6 +189,10 @@ class _Problem:
         return self.base.with_values(**{n: float(v) for n, v in zip(self.names, z * self.scale, strict=True)})
 
     horizon_s: float | None = None
+    anchored: bool = False
+    """Gate residuals from the replay re-anchored at every measured edge (one-step-ahead predictions)."""
+    max_horizon_s: float | None = None
+    """The last solve's horizon (None: the whole run)."""
 
     def residuals(self, z: np.ndarray) -> np.ndarray:
         self.nfev += 1
@@ -188,7 +203,7 @@ class _Problem:
             if self.tilt:
                 r, met = self._tilt_residuals(run, p)
             else:
-                r, met = gate_residuals(self.resim, run, p, self.window_s, self.horizon_s)
+                r, met = gate_residuals(self.resim, run, p, self.window_s, self.horizon_s, self.anchored)
             out.append(r)
             self.last.append(met)
         return np.concatenate(out) if out else np.zeros(0)
@@ -218,15 +233,17 @@ def gate_residuals(
     p: ModelParams,
     window_s: float = DEFAULT_MATCH_WINDOW_S,
     horizon_s: float | None = None,
+    anchored: bool = False,
 ) -> tuple[np.ndarray, RunFitMetrics]:
     """Residual vector of one run (length = measured edges + 1) and its summary metrics; with
     ``horizon_s`` only the first ``horizon_s`` of the run count (the other entries are 0)."""
     t_end = run.run_end_s
     if horizon_s is not None:
         t_end = min(t_end, run.run_start_s + horizon_s)
-    # open loop: re-anchoring at measured edges would hide the gate latency (it shifts anchor and edge alike)
+    # open loop by default: re-anchoring at measured edges hides the gate latency (it shifts anchor and
+    # edge alike), so the anchored form is used only with the latency held fixed (fit_runs, replay)
     trace = resim.simulate(run, p, with_tilt=False, t_end_s=min(run.run_end_s, t_end + 2 * window_s),
-                           anchored=False)
+                           anchored=anchored)
     in_h = run.gate_t_s <= t_end
     sel = run_window_edges(run, trace)
     sel = sel[trace.edge_t_s[sel] <= t_end + window_s]
@@ -251,6 +268,13 @@ def gate_residuals(
     r[-1] = math.sqrt(len(m.extra)) * window_s / GATE_SIGMA_S
     rms = float(np.sqrt(np.mean(err * err)) * 1e3) if len(err) else None
     return r, RunFitMetrics(run.run_id, rms, int(len(m.measured)), int(len(m.missing)), int(len(m.extra)))
+
+
+def starts_from_rest(run: RunLog) -> bool:
+    """True if no coil was on in the run's link segment before the run: the magnets start at rest where
+    the device believed them, so the open-loop replay is exact at the run's start."""
+    before = run.coil_t_s < run.run_start_s
+    return not bool(np.any(run.coil_a[before] != 0.0))
 
 
 def _solve(problem: _Problem, start: ModelParams) -> tuple[Any, dict[str, Any]]:
@@ -299,19 +323,19 @@ def _fit_group(prob: _Problem, start: ModelParams) -> tuple[Any, dict[str, Any]]
     """One stage from ``start``; the gate stage with a growing horizon (the last solve is the whole run)."""
     p = start
     nfev = 0
-    if not prob.tilt:
+    if not prob.tilt and not prob.anchored:
         # growing horizon: an open-loop replay from parameters far off drifts away from the measured
         # path within a few gate passages, and the full-run problem has local minima there; the first
         # passages after the start (from rest, known currents) pull the parameters into the right basin
         longest = max(r.duration_s for r in prob.runs)
         for horizon in HORIZONS_S:
-            if horizon >= longest:
+            if horizon >= longest or (prob.max_horizon_s is not None and horizon >= prob.max_horizon_s):
                 break
             prob.horizon_s = horizon
             res, info = _solve(prob, p)
             p = prob.params_of(res.x)
             nfev += info["nfev"]
-        prob.horizon_s = None
+        prob.horizon_s = prob.max_horizon_s
     res, info = _solve(prob, p)
     info["nfev"] += nfev
     return res, info
@@ -332,6 +356,7 @@ def _jackknife(problem: _Problem, start: ModelParams) -> tuple[np.ndarray, float
         sub = _Problem(
             problem.resim, runs[:i] + runs[i + 1 :], problem.names, start, problem.window_s, problem.tilt
         )
+        sub.anchored, sub.max_horizon_s = problem.anchored, problem.max_horizon_s
         res, info = _fit_group(sub, start)
         nfev += info["nfev"]
         estimates.append(res.x * sub.scale)
@@ -342,11 +367,12 @@ def _jackknife(problem: _Problem, start: ModelParams) -> tuple[np.ndarray, float
 
 
 def _metrics(
-    resim: Resimulator, runs: list[RunLog], p: ModelParams, window_s: float, tilt: bool
+    resim: Resimulator, runs: list[RunLog], p: ModelParams, window_s: float, tilt: bool,
+    anchored: bool = False,
 ) -> list[RunFitMetrics]:
     out = []
     for run in runs:
-        _, met = gate_residuals(resim, run, p, window_s)
+        _, met = gate_residuals(resim, run, p, window_s, anchored=anchored)
         if tilt and len(run.tilt_t_s):
             trace = resim.simulate(run, p, anchored=False)
             pred = trace.tilt_at(run.tilt_t_s)
@@ -366,8 +392,16 @@ def fit_runs(
     start: ModelParams | None = None,
     window_s: float = DEFAULT_MATCH_WINDOW_S,
     jackknife: bool = True,
+    replay: str = "open_loop",
 ) -> FitResult:
-    """Identify ``names`` from ``runs`` (module docstring); ``validation`` runs are only evaluated."""
+    """Identify ``names`` from ``runs`` (module docstring); ``validation`` runs are only evaluated.
+
+    ``replay="anchored"`` (long sessions): friction, damping and force scale from the re-anchored replay
+    (one-step-ahead gate predictions, which do not drift over a session), with the gate latency, which
+    re-anchoring hides, estimated beforehand by the open-loop fit on the first EARLY_HORIZON_S of the runs
+    that start from rest at their segment start (or held at its start value if not asked for)."""
+    if replay not in REPLAYS:
+        raise FitError(f"unknown replay {replay!r} (known: {', '.join(REPLAYS)})")
     if not runs:
         raise FitError("no run to fit")
     for run in runs:
@@ -385,15 +419,32 @@ def fit_runs(
     ci: dict[str, tuple[float, float] | None] = {n: None for n in names}
     stages: list[dict[str, Any]] = []
     nfev, cost, m_total, ok, msgs = 0, 0.0, 0, True, []
-    for group, tilt in (
-        (tuple(n for n in names if n in MECHANICAL), False),
-        (tuple(n for n in names if n in PENDULUM), True),
-    ):
-        if not group:
-            continue
-        if tilt and not any(len(r.tilt_t_s) for r in runs):
+    mech = tuple(n for n in names if n in MECHANICAL)
+    # (parameters, tilt stage, runs, anchored, last horizon)
+    plan: list[tuple[tuple[str, ...], bool, list[RunLog], bool, float | None]] = []
+    if replay == "anchored" and mech:
+        if "gate_latency_s" in mech:
+            fresh = [r for r in runs if starts_from_rest(r)]
+            if not fresh:
+                raise FitError(
+                    "the gate latency needs a run that starts from rest at its link segment's start (the "
+                    "first run of a session); none given: leave gate_latency_s out of --params to hold it "
+                    "at the config's value"
+                )
+            plan.append((mech, False, fresh, False, EARLY_HORIZON_S))
+        rest = tuple(n for n in mech if n != "gate_latency_s")
+        if rest:
+            plan.append((rest, False, runs, True, None))
+    elif mech:
+        plan.append((mech, False, runs, False, None))
+    pend = tuple(n for n in names if n in PENDULUM)
+    if pend:
+        plan.append((pend, True, [r for r in runs if len(r.tilt_t_s)], False, None))
+    for group, tilt, stage_runs, anchored, max_horizon in plan:
+        if tilt and not stage_runs:
             raise FitError("the pendulum parameters need tilt samples, and the runs have none (no IMU?)")
-        prob = _Problem(resim, [r for r in runs if not tilt or len(r.tilt_t_s)], group, p, window_s, tilt)
+        prob = _Problem(resim, stage_runs, group, p, window_s, tilt)
+        prob.anchored, prob.max_horizon_s = anchored, max_horizon
         start_p = p
         res, info = _fit_group(prob, p)
         p = prob.params_of(res.x)
@@ -413,6 +464,9 @@ def fit_runs(
                 stderr[n] = max(x for x in (stderr_jac[n], stderr_jk[n]) if x is not None)
                 ci[n] = (values[n] - half, values[n] + half)
         info["ci_method"] = "max(jacobian, jackknife over runs)" if jack is not None else "jacobian"
+        info["replay"] = "tilt" if tilt else ("anchored" if anchored else "open_loop")
+        info["horizon_s"] = max_horizon
+        info["runs"] = len(stage_runs)
         if jack is not None:
             nfev += jack[2]
         stages.append(info)
@@ -430,10 +484,11 @@ def fit_runs(
     except ConfigError as exc:
         raise FitError(f"the fitted parameters are not a valid config: {exc}") from exc
     has_tilt = any(n in PENDULUM for n in names)
-    fit_metrics = _metrics(resim, runs, p, window_s, has_tilt)
+    anch = replay == "anchored"
+    fit_metrics = _metrics(resim, runs, p, window_s, has_tilt, anch)
     val = validation or []
-    val_fit = _metrics(resim, val, p, window_s, has_tilt)
-    val_init = _metrics(resim, val, start or ModelParams.from_config(cfg), window_s, has_tilt)
+    val_fit = _metrics(resim, val, p, window_s, has_tilt, anch)
+    val_init = _metrics(resim, val, start or ModelParams.from_config(cfg), window_s, has_tilt, anch)
     return FitResult(
         names=names,
         values=values,

@@ -6,13 +6,18 @@ barely one swing of the 0.9 s pendulum, which pins it to about +-20% (its confid
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
+import io
+import json
 from pathlib import Path
 
 import pytest
-from analysis_helpers import TRUTH_PARAMS, record_run
+from analysis_helpers import TRUTH, TRUTH_PARAMS, record_run, write_config
 from emass.analysis.fit import FitError, config_toml, fit_runs, parse_param_names, write_config_toml
 from emass.analysis.resim import ModelParams
 from emass.analysis.runlog import load_runs
+from emass.bench.cli import main
 from emass.sim_backend.physics.config import load_config
 
 ALL = ("mu", "b", "force_scale", "gate_latency_s", "pivot_to_cog_m", "tilt_damping_ratio")
@@ -88,3 +93,39 @@ def test_config_toml_round_trips() -> None:
 
     back = from_dict(tomllib.loads(config_toml(cfg, ["a header"])))
     assert back == cfg
+
+
+@pytest.mark.slow
+def test_a_long_session_is_identified_with_the_re_anchored_replay(tmp_path: Path) -> None:
+    """The four-scenario plan in one session (8 runs, the magnets carried from run to run) with the
+    perturbed parameters: fitted with ``replay="anchored"`` (latency from the first run, open loop), every
+    parameter within 5% and every later run explained to the gates' jitter, which the open-loop replay
+    cannot do there (~35 s CPU)."""
+    cfg = write_config(tmp_path / "truth.toml", TRUTH)
+    plan = Path(__file__).resolve().parents[1] / "data" / "plans" / "four_scenarios.toml"
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = main(["plan", str(plan), "--port", f"sim://?clock=virtual&seed=3&config={cfg}", "--data-dir",
+                   str(tmp_path / "d"), "--no-rrd", "--json"])
+    assert rc == 0
+    runs = load_runs(json.loads(buf.getvalue())["log"])
+    assert len(runs) == 8
+    names = ("mu", "b", "force_scale", "gate_latency_s")
+    result = fit_runs(runs, names, replay="anchored", jackknife=False)
+    for n in names:
+        assert result.values[n] == pytest.approx(TRUTH_PARAMS[n], rel=0.05), (n, result.values[n])
+    assert [s["replay"] for s in result.stages] == ["open_loop", "anchored"]
+    assert result.stages[0]["runs"] == 1  # only the session's first run starts from rest
+    for m in result.fit_runs:
+        assert m.missing == 0 and m.extra == 0 and m.gate_rms_ms < 0.3, m
+
+
+def test_anchored_fit_of_the_latency_needs_a_run_from_rest(nominal_runs: tuple[Path, list[dict]]) -> None:
+    _, recs = nominal_runs
+    run = _runs(recs[:1])[0]
+    # a run whose segment had coils on before it (a later run of a plan)
+    late = dataclasses.replace(run, run_start_s=run.coil_t_s[-1] + 1e-3)
+    with pytest.raises(FitError, match="starts from rest"):
+        fit_runs([late], ("gate_latency_s",), replay="anchored", jackknife=False)
+    with pytest.raises(FitError, match="unknown replay"):
+        fit_runs([run], ("mu",), replay="closed")
