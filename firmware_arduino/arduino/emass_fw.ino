@@ -22,6 +22,9 @@ static TwiImu g_imu;
 extern "C" {
 volatile uint16_t emass_loop_ticks_max = 0;
 volatile uint32_t emass_loop_count = 0;
+// The worst pass split into its parts, in the same ticks: feeding the links, gate samples, IMU, Device::poll
+// (where a long pass comes from; read by tests/benchmarks/firmware_cycles.py).
+volatile uint16_t emass_loop_worst_parts[4] = {0, 0, 0, 0};
 }
 
 static const uint8_t kMaxBytesPerLoop = 8;  // per link; 115200 baud brings ~3 bytes per 250 us
@@ -58,14 +61,24 @@ void loop() {
   uint32_t now = board_now_us();
   bool busy = feed_link(emass::fw::kLinkUsb, now);
   if (!busy) busy = feed_link(emass::fw::kLinkBluetooth, now);
+  uint16_t t1 = board_ticks();
   uint32_t blocked, t;
   for (uint8_t n = 0; n < kMaxGateSamplesPerLoop && board_gate_pop(&blocked, &t); ++n) {
     g_device.on_gate_sample(blocked, t);
   }
+  uint16_t t2 = board_ticks();
   g_imu.poll(now, g_device);
+  uint16_t t3 = board_ticks();
   // a pass that executed a command only does the cheap checks (the watchdog), not another job
   g_device.poll(board_now_us(), busy);
-  uint16_t dt = static_cast<uint16_t>(board_ticks() - t0);
-  if (dt > emass_loop_ticks_max) emass_loop_ticks_max = dt;
+  uint16_t t4 = board_ticks();
+  uint16_t dt = static_cast<uint16_t>(t4 - t0);
+  if (dt > emass_loop_ticks_max) {
+    emass_loop_ticks_max = dt;
+    emass_loop_worst_parts[0] = static_cast<uint16_t>(t1 - t0);
+    emass_loop_worst_parts[1] = static_cast<uint16_t>(t2 - t1);
+    emass_loop_worst_parts[2] = static_cast<uint16_t>(t3 - t2);
+    emass_loop_worst_parts[3] = static_cast<uint16_t>(t4 - t3);
+  }
   ++emass_loop_count;
 }

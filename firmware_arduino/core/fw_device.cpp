@@ -75,6 +75,9 @@ void Device::reset_state(const DeviceConfig& config, uint32_t now) {
   rx_[0].reset();
   rx_[1].reset();
   est_.reset(params_.park_e4[0], params_.park_e4[1], now);
+  // the estimator predicts with the motion model of the mechanism (fw_estimator.h): a switched-on coil
+  // carries I_MAX_A
+  est_.set_model(true, params_.i_max_ma);
   gates_.reset(config.gate_levels, now);
   guard_.reset(now);
   state_ = kDeviceIdle;
@@ -265,6 +268,7 @@ uint8_t Device::cmd_set_param(const uint8_t* p, uint8_t len) {
   if (running_) return kErrBadState;
   uint8_t err = params_.set(m.param, m.value);
   if (err) return err;
+  if (m.param == kParamIMaxA) est_.set_model(true, params_.i_max_ma);
   post_ = kPostParam;
   post_params_ = bit32(m.param);
   return 0;
@@ -736,7 +740,9 @@ void Device::poll(uint32_t now, bool light) {
   if (dt_us(now, last_tick_us_) >= static_cast<int32_t>(kTickUs)) {
     last_tick_us_ = now;
     safety_tick(now);
-    control_phase_ = 1;
+    // a tick whose passes have not all run yet (a slow stretch of passes) finishes first: restarting it
+    // would never reach the laws
+    if (!control_phase_) control_phase_ = 1;
     return;
   }
   // the control tick in five passes, each well inside the loop's budget: predict magnet 1, predict magnet
@@ -746,7 +752,7 @@ void Device::poll(uint32_t now, bool light) {
     plans_pending_ = static_cast<uint8_t>(plans_pending_ & ~(1u << mg));
     if (running_) plan_magnet(mg, now);
     if (!plans_pending_) {
-      est_.predict(now);
+      // (no prediction here: the next tick's first two passes predict the magnets, one per pass)
       sc_start_us_ = now;  // the scenario's time runs from its first control tick
     }
     return;
@@ -761,19 +767,8 @@ void Device::poll(uint32_t now, bool light) {
     }
     return;
   }
-  if (control_phase_) {
-    uint8_t phase = control_phase_;
-    control_phase_ = static_cast<uint8_t>(phase == 4 ? 0 : phase + 1);
-    if (phase < 3) {
-      est_.predict_one(static_cast<uint8_t>(phase - 1), now);
-    } else if (running_ && !plans_pending_ && phase == 3) {
-      run_law(0, now);
-    } else if (running_ && !plans_pending_) {
-      control_tick(now);
-    }
-    return;
-  }
-  // 2. one debounced gate edge
+  // 2. one debounced gate edge (before the control passes: the laws should see it, and its GATE_EVENT must
+  // not wait behind them)
   GateEdge e;
   if (gates_.poll(now, params_.gate_debounce_us, &e, 1)) {
     int8_t lost = est_.on_edge(e.gate, e.blocked != 0, e.time_us);
@@ -785,6 +780,18 @@ void Device::poll(uint32_t now, bool light) {
     queue_msg(g);
     if (lost >= 0 && (state_ == kDeviceArmed || state_ == kDeviceRunning)) {
       raise_fault(kFaultMagnetLost, static_cast<uint8_t>(lost), now);
+    }
+    return;
+  }
+  if (control_phase_) {
+    uint8_t phase = control_phase_;
+    control_phase_ = static_cast<uint8_t>(phase == 4 ? 0 : phase + 1);
+    if (phase < 3) {
+      est_.predict_one(static_cast<uint8_t>(phase - 1), now);
+    } else if (running_ && !plans_pending_ && phase == 3) {
+      run_law(0, now);
+    } else if (running_ && !plans_pending_) {
+      control_tick(now);
     }
     return;
   }

@@ -1,5 +1,8 @@
 #include "fw_estimator.h"
 
+#include "fw_force_tables.h"
+#include "fw_laws.h"  // coil_angle
+
 namespace emass {
 namespace fw {
 
@@ -40,7 +43,146 @@ int32_t speed_of(uint32_t distance_mdeg, uint32_t time_us) {
   return s > static_cast<float>(Estimator::kMaxSpeedMdegS) ? Estimator::kMaxSpeedMdegS : static_cast<int32_t>(s);
 }
 
+namespace ft = force_tables;
+
+int16_t coil_accel_at(uint8_t k) {
+#ifdef __AVR__
+  return static_cast<int16_t>(pgm_read_word(&ft::kCoilAccel[k]));
+#else
+  return ft::kCoilAccel[k];
+#endif
+}
+
+int32_t repulsion_at(uint16_t k) {
+#ifdef __AVR__
+  return static_cast<int32_t>(pgm_read_dword(&ft::kRepulsion[k]));
+#else
+  return ft::kRepulsion[k];
+#endif
+}
+
+// Magnet j's position may stay clamped against a slot's edge this long while moving into it before the
+// model concludes it stopped short (estimator.py edge_grace_s: the gate edge may still be in its debounce).
+const int32_t kEdgeGraceUs = 2000;
+
 }  // namespace
+
+void Estimator::set_model(bool on, int16_t coil_current_ma) {
+  model_ = on;
+  // coil table x current (mA) / (1000 mA/A * kCoilScale) as a Q16 factor (a division here, not per step)
+  int32_t ma = coil_current_ma > 0 ? coil_current_ma : 0;
+  coil_q12_ = static_cast<int32_t>((static_cast<uint32_t>(ma) << 12) / (1000u * ft::kCoilScale));
+  clamped_[0] = clamped_[1] = false;
+}
+
+void Estimator::set_drive(uint32_t energised, uint8_t attracted) {
+  drive_coils_ = energised;
+  attracted_ = attracted;
+  drive_n_ = 0;
+  uint32_t bit = 1;
+  for (uint8_t c = 0; c < kCoils && energised && drive_n_ < kMaxModelCoils; ++c, bit <<= 1) {
+    if (!(energised & bit)) continue;
+    energised &= ~bit;
+    drive_list_[drive_n_] = c;
+    drive_angle_[drive_n_] = coil_angle(c);
+    ++drive_n_;
+  }
+}
+
+int32_t Estimator::model_accel(uint8_t i, int32_t angle_e4, int32_t v, int32_t* friction_out) const {
+  int32_t a = 0;
+  if (drive_n_) {
+    int32_t sum = 0;
+    for (uint8_t k = 0; k < drive_n_; ++k) {
+      int32_t dz = diff(angle_e4, drive_angle_[k]);
+      // |dz| >> 11 as a byte move and a 16-bit shift (a 32-bit shift by 11 is an 11-step loop on the AVR)
+      uint32_t adz = static_cast<uint32_t>(abs32(dz));
+      if (adz >= (static_cast<uint32_t>(ft::kCoilLen) << ft::kCoilShift)) continue;  // beyond the support of f
+      uint16_t idx = static_cast<uint16_t>(static_cast<uint16_t>(adz >> 8) >> (ft::kCoilShift - 8));
+      int32_t f = coil_accel_at(static_cast<uint8_t>(idx));  // towards the coil centre
+      sum += dz > 0 ? -f : f;
+    }
+    // |sum| <= 8 * 22914 and coil_q12_ <= 2^12 * 32 A / 16 A: the product stays below 2^31 (no 64-bit
+    // arithmetic on the AVR)
+    if (sum) {
+      int32_t p = sum * coil_q12_;
+      int32_t coil = p >= 0 ? (p >> 8) >> 4 : -(((-p) >> 8) >> 4);
+      a += (attracted_ & (i ? 2 : 1)) ? coil : -coil;
+    }
+  }
+  // repulsion: pushes magnet i away from the other one along the shorter arc
+  const MagnetEstimate& o = m_[i ^ 1];
+  if (o.valid && !o.lost) {
+    int32_t d = diff(o.angle_e4, angle_e4);  // other minus this
+    uint32_t ad = static_cast<uint32_t>(abs32(d));  // < 180 deg: ad >> 8 fits 16 bits
+    uint16_t idx = static_cast<uint16_t>(static_cast<uint16_t>(ad >> 8) >> (ft::kRepulsionShift - 8));
+    if (idx < ft::kRepulsionLen) {
+      int32_t rep = repulsion_at(static_cast<uint16_t>(idx));
+      a += d > 0 ? -rep : rep;
+    }
+  }
+  // damping b v / m
+  if (v) a -= mul_q16(v, static_cast<int16_t>(ft::kDampingQ16));
+  // Coulomb limit mu N / m with N = m hypot(g, v^2 / r): hypot ~ max + 3/8 min (within 7 %)
+  int32_t fg = ft::kFrictionGravity;
+  int32_t fc = 0;
+  if (v) {
+    // u <= 1953 (kMaxSpeedMdegS >> 10): (u^2 >> 8) * Q24 < 2^28
+    uint16_t u = static_cast<uint16_t>(static_cast<uint16_t>(static_cast<uint32_t>(abs32(v)) >> 8) >> 2);
+    uint32_t u2 = (static_cast<uint32_t>(u) * u) >> 8;
+    fc = static_cast<int32_t>((u2 * static_cast<uint32_t>(ft::kCentripetalFrictionQ24)) >> 16);
+  }
+  int32_t hi = fc > fg ? fc : fg, lo = fc > fg ? fg : fc;
+  *friction_out = hi + (lo >> 2) + (lo >> 3);
+  return a;
+}
+
+void Estimator::step_model(uint8_t i, uint8_t n) {
+  // estimator.py _predict_model: semi-implicit Euler over n whole milliseconds (the forces evaluated once:
+  // a late pass catches up in one go instead of costing n evaluations); friction can stop a magnet but
+  // never push it
+  MagnetEstimate& m = m_[i];
+  int32_t v = m.velocity_mdeg_s;
+  int32_t mu = 0;
+  int32_t a = model_accel(i, m.angle_e4, v, &mu);
+  if (!(v == 0 && abs32(a) <= mu)) {  // static friction holds a magnet at rest
+    int8_t dir = v != 0 ? (v > 0 ? 1 : -1) : (a > 0 ? 1 : -1);
+    int32_t dv = a - (dir > 0 ? mu : -mu);
+    int32_t v_new = v;
+    for (uint8_t k = 0; k < n; ++k) v_new += dv;
+    if (v != 0 && ((v_new > 0 && v < 0) || (v_new < 0 && v > 0)) && abs32(a) <= mu) v_new = 0;
+    v = clamp_speed(v_new);
+  }
+  m.velocity_mdeg_s = v;
+  int32_t travel = mul_q16(v, kTravelQ16);
+  int32_t angle = m.angle_e4;
+  for (uint8_t k = 0; k < n; ++k) angle += travel;
+  if (m.in_gate >= 0) {
+    int32_t g = gate_angle(static_cast<uint8_t>(m.in_gate));
+    int32_t off = clamp32(diff(angle, g), -kHalfBody, kHalfBody);
+    m.angle_e4 = wrap(g + off);
+    clamped_[i] = false;
+    return;
+  }
+  int32_t centre = coil_angle(slot_of(m.angle_e4));
+  int32_t off = diff(angle, centre);
+  if (off > kSlotHalfWidth || off < -kSlotHalfWidth) {
+    off = clamp32(off, -kSlotHalfWidth, kSlotHalfWidth);
+    // between two gates it would have blocked one by now; its edge may still be in its debounce: keep the
+    // speed that long, then conclude it stopped short
+    if ((v > 0 && off > 0) || (v < 0 && off < 0)) {
+      if (!clamped_[i]) {
+        clamped_[i] = true;
+        clamped_since_us_[i] = m.last_update_us;
+      } else if (dt_us(m.last_update_us, clamped_since_us_[i]) > kEdgeGraceUs) {
+        m.velocity_mdeg_s = 0;
+      }
+    }
+  } else {
+    clamped_[i] = false;
+  }
+  m.angle_e4 = wrap(centre + off);
+}
 
 void Estimator::reset(int32_t angle1_e4, int32_t angle2_e4, uint32_t now_us) {
   int32_t a[kMagnets] = {angle1_e4, angle2_e4};
@@ -122,6 +264,7 @@ void Estimator::predict_one(uint8_t i, uint32_t now_us) {
       return;
     }
     // After a long gap (a stalled loop, a reset estimate) the speed has long decayed: do not replay it.
+    // (With the model too: a gap that long means no control ran, so no coil state is worth replaying.)
     if (dt > 20 * static_cast<int32_t>(kStepUs)) {
       if (m.in_gate >= 0) m.drive_us += drive_sign(i) * dt;
       m.velocity_mdeg_s = 0;
@@ -130,9 +273,22 @@ void Estimator::predict_one(uint8_t i, uint32_t now_us) {
     }
     // at most kMaxStepsPerCall steps: a late call catches up over the next ones instead of stretching one
     // main-loop pass (each step costs a few hundred AVR cycles)
+    if (model_) {
+      uint8_t n = 0;
+      while (n < kMaxStepsPerCall && dt >= static_cast<int32_t>(kStepUs)) {
+        ++n;
+        dt -= static_cast<int32_t>(kStepUs);
+      }
+      if (m.in_gate >= 0) m.drive_us += drive_sign(i) * static_cast<int32_t>(kStepUs) * n;
+      m.last_update_us += kStepUs * n;
+      step_model(i & 1, n);
+      return;
+    }
     for (uint8_t n = 0; n < kMaxStepsPerCall && dt >= static_cast<int32_t>(kStepUs); ++n) {
       if (m.in_gate >= 0) m.drive_us += drive_sign(i) * static_cast<int32_t>(kStepUs);
-      step(m, kStepUs);
+      {
+        step(m, kStepUs);
+      }
       m.last_update_us += kStepUs;
       dt -= static_cast<int32_t>(kStepUs);
     }
@@ -204,6 +360,11 @@ int8_t Estimator::on_blocked(uint8_t gate, uint32_t t) {
   } else {
     m.entry_known = false;  // a re-entry after turning back in the slot, or the first move from rest
   }
+  if (model_ && ((m.velocity_mdeg_s > 0 && best_dir > 0) || (m.velocity_mdeg_s < 0 && best_dir < 0))) {
+    // the model's speed is current; a transit time is an average over the slot or pitch behind it
+    speed = abs32(m.velocity_mdeg_s);
+    m.entry_known = true;
+  }
   m.drive_us = 0;
   m.in_gate = static_cast<int8_t>(gate);
   m.entry_dir = best_dir;
@@ -239,7 +400,10 @@ void Estimator::on_cleared(uint8_t gate, uint32_t t) {
   const float L = static_cast<float>(kBodyMdeg);
   int32_t quarter = blocked_us >> 2;
   bool passed;
-  if (m.drive_us > quarter) {
+  if (model_) {
+    // the model followed the magnet through the beam: which side of it is it on now? (estimator.py)
+    passed = (diff(m.angle_e4, gate_angle(gate)) > 0) == (m.entry_dir > 0);
+  } else if (m.drive_us > quarter) {
     passed = true;  // driven along its entry direction: it cannot have turned back
   } else if (m.entry_known) {
     passed = vt >= 0.7f * L && vt <= 2.0f * L;  // coasting or braked: a pass covers L with L <= v T <= 2 L
@@ -252,10 +416,22 @@ void Estimator::on_cleared(uint8_t gate, uint32_t t) {
   int32_t speed;
   if (passed) {
     ++stats_.passes;
-    speed = speed_of(kBodyMdeg, static_cast<uint32_t>(blocked_us));
+    bool along = (m.velocity_mdeg_s > 0 && dir > 0) || (m.velocity_mdeg_s < 0 && dir < 0);
+    speed = model_ && along ? abs32(m.velocity_mdeg_s) : speed_of(kBodyMdeg, static_cast<uint32_t>(blocked_us));
   } else {
     ++stats_.reversals;
-    speed = m.entry_speed_mdeg_s / 2;
+    if (model_) {
+      // estimator.py: under the (nearly constant) deceleration a of the beam, in and out took T = 2 v / a,
+      // so v >= a T / 2; and a conservative field returns it about as fast as it came (friction aside)
+      int32_t mu = 0;
+      int32_t a = model_accel(static_cast<uint8_t>(owner), m.angle_e4, 0, &mu);
+      int32_t decel = (m.entry_dir > 0 ? -a : a) + mu;  // mdeg/s per ms
+      if (decel < 0) decel = 0;
+      float v_out = static_cast<float>(decel) * static_cast<float>(blocked_us) * 0.0005f;
+      speed = v_out > static_cast<float>(m.entry_speed_mdeg_s) ? static_cast<int32_t>(v_out) : m.entry_speed_mdeg_s;
+    } else {
+      speed = m.entry_speed_mdeg_s / 2;
+    }
   }
   m.in_gate = -1;
   m.velocity_mdeg_s = clamp_speed(dir * speed);

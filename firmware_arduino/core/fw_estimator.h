@@ -20,6 +20,16 @@
 //    coasting or braked passes only if entry_speed * T lies in [0.7 L, 2 L] (a decelerating pass covers L in
 //    T with L <= v T <= 2 L); a re-entry of unknown speed against a braking coil is taken as a reversal.
 //
+// Motion model (set_model): between edges the estimate is predicted with eq. 3 of the paper from the firmware's
+// own coil outputs, as estimator.py does with its PhysicsMotionModel (which is what the improved law was
+// validated with): the pull or push f(z) of every energised coil within reach, the magnets' repulsion,
+// Coulomb friction (static and sliding, with the centripetal normal force) and damping, from tables generated
+// from the physics model (fw_force_tables.h, gen_force_tables.py). Dead reckoning with a decaying speed
+// leaves the speed far behind a driven magnet's (an accelerating magnet is faster than any past transit
+// says), so the switching-curve law brakes late and ends in a +-7 degree limit cycle; with the model the
+// estimate follows the drive. With the model, a clear is a pass or a reversal by which side of the beam the
+// model has the magnet on (estimator.py), and a block takes the model's speed when it points the right way.
+//
 // Units: angles e4 (1e-4 degree, fw_geometry.h), velocities mdeg/s, times us. Prediction runs in steps of at
 // most 1 ms with precomputed multiply-shift constants: no division in the periodic path.
 #ifndef EMASS_FW_ESTIMATOR_H
@@ -85,10 +95,12 @@ class Estimator {
 
   // The coil outputs now and which magnets a positive current attracts (bit m); used while a magnet is in a
   // beam to tell a pass from a reversal. Call on every change of the outputs.
-  void set_drive(uint32_t energised, uint8_t attracted) {
-    drive_coils_ = energised;
-    attracted_ = attracted;
-  }
+  void set_drive(uint32_t energised, uint8_t attracted);
+
+  // Predict with the motion model (true) or by dead reckoning (false, the default); coil_current_ma is the
+  // current a switched-on coil carries (I_MAX_A: this board's switches are on or off).
+  void set_model(bool on, int16_t coil_current_ma);
+  bool model() const { return model_; }
 
   // Feeds one debounced edge. Returns the index (0/1) of a magnet this edge marked lost, else -1.
   int8_t on_edge(uint8_t gate, bool blocked, uint32_t time_us);
@@ -101,6 +113,10 @@ class Estimator {
 
  private:
   void step(MagnetEstimate& m, uint32_t dt);
+  void step_model(uint8_t i, uint8_t n_ms);
+  // Model: velocity change of magnet i in one 1 ms step from the coils and the other magnet (mdeg/s), at
+  // angle_e4; *friction_out the Coulomb limit for speed v (mdeg/s per step).
+  int32_t model_accel(uint8_t i, int32_t angle_e4, int32_t v, int32_t* friction_out) const;
   int8_t on_blocked(uint8_t gate, uint32_t t);
   void on_cleared(uint8_t gate, uint32_t t);
   int8_t inconsistent(uint8_t gate);
@@ -111,6 +127,16 @@ class Estimator {
   EstimatorStats stats_;
   uint32_t drive_coils_ = 0;
   uint8_t attracted_ = 1;
+  // the energised coils as a list for the model (at most kMaxModelCoils; MAX_COILS_ON is 4 by default and
+  // farther coils than the first eight in index order are ignored by the model, not by the outputs)
+  static const uint8_t kMaxModelCoils = 8;
+  uint8_t drive_list_[kMaxModelCoils];
+  int32_t drive_angle_[kMaxModelCoils];
+  uint8_t drive_n_ = 0;
+  bool model_ = false;
+  int32_t coil_q12_ = 0;          // coil_current_ma * 4096 / (1000 * kCoilScale)
+  uint32_t clamped_since_us_[kMagnets];
+  bool clamped_[kMagnets];
 };
 
 }  // namespace fw

@@ -89,45 +89,53 @@ bool payload_length_ok(Direction dir, uint8_t type, const uint8_t* payload, uint
   return true;
 }
 
+namespace {
+
+// COBS on the fly: `code_at` is where the current block's code byte goes, `code` its value so far. Pointers,
+// not indices, and one small step per byte: this loop is what the firmware pays per transmitted byte.
+struct CobsWriter {
+  uint8_t* code_at;
+  uint8_t* p;
+  uint8_t code;
+};
+
+#if defined(__GNUC__)
+__attribute__((always_inline))
+#endif
+inline void cobs_put(CobsWriter& w, uint8_t b) {
+  if (b == 0) {
+    *w.code_at = w.code;
+    w.code_at = w.p++;
+    w.code = 1;
+  } else {
+    *w.p++ = b;
+    ++w.code;
+  }
+}
+
+}  // namespace
+
 size_t encode_frame(uint8_t type, uint16_t seq, const uint8_t* payload, uint8_t len, uint8_t* out,
                     size_t out_cap) {
   if (len > kMaxPayload || out == 0 || (len != 0 && payload == 0) || out_cap < wire_len(len)) return 0;
-  // COBS on the fly: `code_at` is where the current block's code byte goes, `code` its value so far.
-  uint8_t code_at = 0;
-  uint8_t code = 1;
-  uint8_t pos = 1;
+  const uint8_t header[kHeaderLen] = {kProtocolVersion, type, static_cast<uint8_t>(seq),
+                                      static_cast<uint8_t>(seq >> 8)};
+  CobsWriter w = {out, out + 1, 1};
   uint16_t crc = 0;
-  const uint8_t n = static_cast<uint8_t>(len + kMinFrame);
-  for (uint8_t i = 0; i < n; ++i) {
-    uint8_t b;
-    if (i == 0) {
-      b = kProtocolVersion;
-    } else if (i == 1) {
-      b = type;
-    } else if (i == 2) {
-      b = static_cast<uint8_t>(seq);
-    } else if (i == 3) {
-      b = static_cast<uint8_t>(seq >> 8);
-    } else if (i < n - kCrcLen) {
-      b = payload[i - kHeaderLen];
-    } else if (i == n - kCrcLen) {
-      b = static_cast<uint8_t>(crc);
-    } else {
-      b = static_cast<uint8_t>(crc >> 8);
-    }
-    if (i < n - kCrcLen) crc = crc16_update(crc, b);
-    if (b == 0) {
-      out[code_at] = code;
-      code_at = pos++;
-      code = 1;
-    } else {
-      out[pos++] = b;
-      ++code;
-    }
+  for (uint8_t i = 0; i < kHeaderLen; ++i) {
+    crc = crc16_step(crc, header[i]);
+    cobs_put(w, header[i]);
   }
-  out[code_at] = code;
-  out[pos++] = 0;
-  return pos;
+  for (const uint8_t* q = payload; q != payload + len; ++q) {
+    const uint8_t b = *q;
+    crc = crc16_step(crc, b);
+    cobs_put(w, b);
+  }
+  cobs_put(w, static_cast<uint8_t>(crc));
+  cobs_put(w, static_cast<uint8_t>(crc >> 8));
+  *w.code_at = w.code;
+  *w.p++ = 0;
+  return static_cast<size_t>(w.p - out);
 }
 
 FrameDecoder::FrameDecoder(Direction dir) : flags_(dir == kToDevice ? kFlagToDevice : 0) { reset(); }
@@ -137,29 +145,30 @@ void FrameDecoder::reset() {
   enc_count_ = 0;
   len_ = 0;
   code_left_ = 0;
-  flags_ &= kFlagToDevice;
-  reason_ = kRejectNone;
+  crc_ = 0;
+  flags_ &= kFlagToDevice;  // reason kRejectNone
   memset(&stats_, 0, sizeof stats_);
 }
 
 void FrameDecoder::drop(uint8_t reason, uint16_t* counter) {
   ++*counter;
-  reason_ = reason;
+  set_reason(reason);
   len_ = 0;  // payload_len() is 0 after a drop; buf_ still holds the header for last_rejection()
 }
 
 Rejection FrameDecoder::last_rejection() const {
   Rejection r;
-  r.reason = reason_;
+  const uint8_t why = reason();
+  r.reason = why;
   // type and seq are only trustworthy once the CRC matched; buf_ keeps the header until the next frame starts.
-  const bool header_valid = reason_ == kRejectBadVersion || reason_ == kRejectUnknownType || reason_ == kRejectBadLength;
+  const bool header_valid = why == kRejectBadVersion || why == kRejectUnknownType || why == kRejectBadLength;
   r.type = header_valid ? buf_[1] : 0;
   r.seq = header_valid ? get_u16(buf_ + 2) : 0;
   return r;
 }
 
 bool FrameDecoder::push(uint8_t byte) {
-  reason_ = kRejectNone;
+  set_reason(kRejectNone);
   if (byte != 0) {
     if (flags_ & kFlagSkipping) {  // inside an oversize frame: count, do not buffer
       ++stats_.bytes_discarded;
@@ -168,6 +177,7 @@ bool FrameDecoder::push(uint8_t byte) {
     if (enc_count_ == 0) {  // first byte of a frame: forget the previous one
       len_ = 0;
       code_left_ = 0;
+      crc_ = 0;
     } else if (enc_count_ == kMaxEncoded) {
       // The 104th encoded byte: no valid frame is this long (SPEC 2.1). Drop now, skip to the delimiter.
       stats_.bytes_discarded += static_cast<uint32_t>(enc_count_) + 1;
@@ -181,10 +191,10 @@ bool FrameDecoder::push(uint8_t byte) {
       // A code byte: the block before it (if any) ended in an implicit zero. (A 0xFF code, "254 data bytes,
       // no zero", can never complete within kMaxEncoded bytes, so it always ends as bad_cobs or oversize and
       // needs no case of its own.)
-      if (enc_count_ > 1) buf_[len_++] = 0;
+      if (enc_count_ > 1) append(0);
       code_left_ = static_cast<uint8_t>(byte - 1);
     } else {
-      buf_[len_++] = byte;
+      append(byte);
       --code_left_;
     }
     // len_ <= enc_count_ - 1 <= kMaxFrame: every encoded byte yields at most one decoded byte and the first
@@ -210,7 +220,7 @@ bool FrameDecoder::finish_frame() {
     drop(kRejectBadCobs, &stats_.bad_cobs);  // the last code byte points past the delimiter
   } else if (len_ < kMinFrame) {
     drop(kRejectTooShort, &stats_.too_short);
-  } else if (crc16(buf_, len_ - kCrcLen) != get_u16(buf_ + len_ - kCrcLen)) {
+  } else if (crc_ != get_u16(buf_ + len_ - kCrcLen)) {  // crc_ covers buf_[0 .. len_ - 2) (append)
     drop(kRejectBadCrc, &stats_.bad_crc);
   } else {
     const uint8_t plen = static_cast<uint8_t>(len_ - kMinFrame);

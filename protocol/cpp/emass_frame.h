@@ -102,6 +102,36 @@ struct Rejection {
 // can be compared on the target.
 uint16_t crc16_update_portable(uint16_t crc, uint8_t byte);
 uint16_t crc16_update(uint16_t crc, uint8_t byte);
+
+// The same update (crc16_update_portable's formula), always inlined: the encoder and the decoder run it once per
+// byte, and on the AVR a call costs as much as the update itself.
+#if defined(__GNUC__)
+__attribute__((always_inline))
+#endif
+inline uint16_t crc16_step(uint16_t crc, uint8_t byte) {
+  // crc16_update_portable byte by byte: after the swap and the xor, with lo/hi the two bytes,
+  // crc ^= (crc & 0xFF) >> 4 touches lo only; crc ^= crc << 12 puts lo's low nibble into hi's high nibble;
+  // crc ^= (crc & 0xFF) << 5 is lo << 5 into lo and lo >> 3 into hi. 8-bit shifts by constants are short
+  // inline sequences on the AVR, where the 16-bit ones are loops.
+  uint8_t lo = static_cast<uint8_t>((crc >> 8) ^ byte);
+  uint8_t hi = static_cast<uint8_t>(crc);
+#if defined(__AVR__)
+  // avr-gcc -Os promotes these to 16-bit shift loops (~45 cycles); the same four steps in 8-bit registers
+  // take 19 cycles (checked on the target by the decoder's vectors in tests/protocol/cpp/avr_probe.cpp)
+  uint8_t t;
+  __asm__(
+      "mov %[t], %[lo]\n\tswap %[t]\n\tandi %[t], 0x0F\n\teor %[lo], %[t]\n\t"
+      "mov %[t], %[lo]\n\tswap %[t]\n\tandi %[t], 0xF0\n\teor %[hi], %[t]\n\t"
+      "mov %[t], %[lo]\n\tlsr %[t]\n\tlsr %[t]\n\tlsr %[t]\n\teor %[hi], %[t]\n\t"
+      "mov %[t], %[lo]\n\tswap %[t]\n\tandi %[t], 0xF0\n\tlsl %[t]\n\teor %[lo], %[t]"
+      : [lo] "+r"(lo), [hi] "+r"(hi), [t] "=&d"(t));
+#else
+  lo = static_cast<uint8_t>(lo ^ (lo >> 4));
+  hi = static_cast<uint8_t>(hi ^ (lo << 4) ^ (lo >> 3));
+  lo = static_cast<uint8_t>(lo ^ (lo << 5));
+#endif
+  return static_cast<uint16_t>((hi << 8) | lo);
+}
 uint16_t crc16(const uint8_t* data, size_t len);
 
 // Encodes one frame (header, payload, CRC, COBS, trailing 0x00) straight into `out`.
@@ -149,17 +179,29 @@ class FrameDecoder {
   void reset();
 
  private:
-  enum { kFlagToDevice = 1, kFlagSkipping = 2 };
+  // flags_: bit 0 direction, bit 1 skipping an oversize frame, bits 4..7 the RejectReason of the last push()
+  // (packed there so that the running CRC's two bytes keep the decoder at 128 bytes).
+  enum { kFlagToDevice = 1, kFlagSkipping = 2, kReasonShift = 4, kReasonMask = 0xF0 };
 
   bool finish_frame();
   void drop(uint8_t reason, uint16_t* counter);
+  uint8_t reason() const { return static_cast<uint8_t>(flags_ >> kReasonShift); }
+  void set_reason(uint8_t r) {
+    flags_ = static_cast<uint8_t>((flags_ & ~kReasonMask) | (r << kReasonShift));
+  }
+  // Appends a decoded byte. The CRC runs two bytes behind the buffer: when the delimiter arrives it covers
+  // every byte but the last two (the frame's CRC field), so no pass over the frame is left for the delimiter.
+  void append(uint8_t b) {
+    if (len_ >= kCrcLen) crc_ = crc16_step(crc_, buf_[len_ - kCrcLen]);
+    buf_[len_++] = b;
+  }
 
   uint8_t buf_[kMaxFrame];  // decoded frame: header, payload, CRC
   uint8_t enc_count_;       // encoded bytes received for the current frame
   uint8_t len_;             // decoded bytes in buf_
   uint8_t code_left_;       // data bytes still to come in the current COBS block (0: next byte is a code)
-  uint8_t flags_;
-  uint8_t reason_;          // RejectReason of the last push()
+  uint8_t flags_;           // see kFlag*, kReason*
+  uint16_t crc_;            // CRC-16 of buf_[0 .. len_ - 2): updated per byte (append)
   DecoderStats stats_;
 };
 

@@ -82,7 +82,9 @@ class TestPlant {
   double angle_deg(int m) const { return angle_[m]; }
   double velocity_deg_s(int m) const { return vel_[m]; }
 
-  double force_n_per_a = 0.03;  // peak force per ampere
+  // peak force per ampere: the physics model's f(z) peaks at 0.200 N/A, 20.5 mm from the coil centre
+  // (sim_backend/physics/README.md), which the estimator's motion model carries (fw_force_tables.h)
+  double force_n_per_a = 0.2;
   double mass_kg = 0.04;
   double mu = 0.05;
   double damping_n_s_m = 0.15;

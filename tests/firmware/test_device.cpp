@@ -413,8 +413,17 @@ TEST_F(DeviceTest, Scenario1StartsWithTheCoilsNextToEachMagnet) {
   EXPECT_EQ(dev.state(), kDeviceRunning);
   run_for(2000, true);
   // magnet 1 (90 deg, attracted) is pulled by coil index 9 (paper coil 10, Section 3.4); magnet 2 (270 deg,
-  // pushed on this unidirectional board) is pushed off towards 202.5 deg by coil 25, behind it
-  EXPECT_EQ(hal.coils, (1u << 9) | (1u << 25));
+  // pushed on this unidirectional board) is pushed off towards 202.5 deg by coil 25, behind it. These are
+  // the first outputs: the estimator's motion model then has the magnets moving, and the laws follow it.
+  uint32_t first = 0;
+  for (uint32_t c : hal.coil_history) {
+    if (c) {
+      first = c;
+      break;
+    }
+  }
+  EXPECT_EQ(first, (1u << 9) | (1u << 25));
+  EXPECT_TRUE(hal.coils & (1u << 9));
   EXPECT_EQ(dev.plan(0).coils[0], 9);
   EXPECT_EQ(dev.plan(0).coils[dev.plan(0).n_steps - 1], 14);  // paper coil 15
   EXPECT_EQ(dev.plan(1).coils[0], 23);

@@ -98,3 +98,18 @@ TEST(Vectors, InvalidToDeviceStreamsAreCountedAsTheVectorsSay) {
   }
   EXPECT_GT(checked, 0);
 }
+
+// The firmware's per-byte CRC (crc16_step, used by the frame encoder and the decoder's running CRC) against
+// the reference update on every (crc, byte) pair. On the AVR it is inline assembly, which the decoder's
+// shared vectors check on the target (tests/protocol/cpp/avr_probe.cpp).
+TEST(FirmwareCrc, StepEqualsPortableUpdateOnAllInputs) {
+  uint32_t mismatches = 0;
+  for (uint32_t crc = 0; crc < 0x10000u; ++crc) {
+    for (uint32_t b = 0; b < 0x100u; ++b) {
+      uint16_t c = static_cast<uint16_t>(crc);
+      uint8_t x = static_cast<uint8_t>(b);
+      if (emass::crc16_step(c, x) != emass::crc16_update_portable(c, x)) ++mismatches;
+    }
+  }
+  EXPECT_EQ(mismatches, 0u);
+}
