@@ -103,6 +103,10 @@ def cmd_analyze(args: argparse.Namespace) -> int:
             f"{_s(st.get('simulated_entry_s')):>9s}"
         )
     print(SETTLE_LEGEND)
+    for c, m in zip(comps, metrics["runs"], strict=True):
+        for note in m["notes"]:
+            if note.startswith("the replay follows only"):  # the comparison itself is in doubt: say so here
+                print(f"note: {c.run.label}: {note}")
     print(f"report {metrics['files']['html']}\nmetrics {metrics['files']['metrics']}")
     if metrics["files"].get("rrd"):
         print(f"rrd {metrics['files']['rrd']}")

@@ -180,3 +180,25 @@ def test_a_fresh_emulator_run_replays(tmp_path: Path) -> None:
     if g["matched"] < 0.95 * g["measured"]:
         pytest.xfail(f"COIL_STATE is not the coils' input yet ({coil_state_lag(run, truth)}): "
                      f"{g['matched']} of {g['measured']} edges")
+
+
+def test_fit_and_analyze_on_the_emulated_firmware(emu_run: tuple[RunLog, dict], tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """Driven by the pin record, the fit finds the emulator plant's force scale (default.toml: 1.0) and
+    writes a one-way driver into the config; `emass analyze` on the log names the doubt on its console."""
+    from emass.analysis.fit import fit_runs, write_config_toml
+    from emass.bench.cli import main
+    from emass.sim_backend.physics.config import load_config
+
+    run, truth = emu_run
+    result = fit_runs([with_pin_record(run, truth)], ("force_scale",), jackknife=False)
+    assert result.values["force_scale"] == pytest.approx(1.0, rel=0.02)
+    assert result.fit_runs[0].matched == len(run.gate_t_s) and result.fit_runs[0].extra == 0
+    cfg = load_config(write_config_toml(result, tmp_path / "fitted.toml", ["emu"]))
+    assert cfg.drive.driver == "unidirectional"
+    assert main(["analyze", str(EMU_LOG), "--out", str(tmp_path / "a"), "--no-rrd"]) == 0
+    out = capsys.readouterr().out
+    metrics = json.loads((tmp_path / "a" / "metrics.json").read_text())["runs"][0]
+    assert metrics["run"]["driver"]["driver"] == "unidirectional"
+    flagged = metrics["gates"]["matched"] < 0.9 * metrics["gates"]["measured"]
+    assert ("note: run 1" in out and "follows only" in out) == flagged
