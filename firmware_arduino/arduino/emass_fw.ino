@@ -27,7 +27,7 @@ volatile uint32_t emass_loop_count = 0;
 volatile uint16_t emass_loop_worst_parts[4] = {0, 0, 0, 0};
 }
 
-static const uint8_t kMaxBytesPerLoop = 8;  // per link; 115200 baud brings ~3 bytes per 250 us
+static const uint8_t kMaxBytesPerLoop = 4;  // per link; 115200 baud brings ~3 bytes per 250 us
 static const uint8_t kMaxGateSamplesPerLoop = 8;
 
 void setup() {

@@ -795,8 +795,10 @@ void Device::poll(uint32_t now, bool light) {
     }
     return;
   }
-  // 3. one step of the tilt computation (the tilt interlock does not wait for the transmitter)
-  if (tilt_.work()) {
+  // 3. one step of the tilt computation (the tilt interlock does not wait for the transmitter); the roll
+  // step is a whole job too (an atan2 is ~2,000 cycles: nothing else may follow it in the same pass)
+  if (tilt_.pending()) {
+    if (!tilt_.work()) return;
     tilt_new_ = true;
     int32_t r = tilt_.roll_cdeg(), pt = tilt_.pitch_cdeg();
     if ((state_ == kDeviceArmed || state_ == kDeviceRunning) &&

@@ -27,6 +27,7 @@ class Tilt {
   bool work();
 
   bool ready() const { return ready_; }  // at least one pair computed
+  bool pending() const { return stage_ != 0; }  // work() has an angle to compute
   int16_t roll_cdeg() const { return static_cast<int16_t>(roll_cdeg_ - tare_roll_); }
   int16_t pitch_cdeg() const { return static_cast<int16_t>(pitch_cdeg_ - tare_pitch_); }
   uint32_t time_us() const { return time_us_; }

@@ -191,6 +191,9 @@ class FrameDecoder {
   }
   // Appends a decoded byte. The CRC runs two bytes behind the buffer: when the delimiter arrives it covers
   // every byte but the last two (the frame's CRC field), so no pass over the frame is left for the delimiter.
+#if defined(__GNUC__)
+  __attribute__((always_inline))
+#endif
   void append(uint8_t b) {
     if (len_ >= kCrcLen) crc_ = crc16_step(crc_, buf_[len_ - kCrcLen]);
     buf_[len_++] = b;
