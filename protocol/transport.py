@@ -37,6 +37,7 @@ import importlib
 import os
 import re
 import select
+import socket
 import sys
 import threading
 import time
@@ -151,6 +152,11 @@ class SerialTransport(BaseTransport):
             raise ConfigError(f"invalid option for port {url}: {exc}") from None
         except serial.SerialException as exc:
             raise _open_error(url, exc) from None
+        sock = getattr(self._ser, "_socket", None)
+        if isinstance(sock, socket.socket) and sock.family in (socket.AF_INET, socket.AF_INET6):
+            # socket://: frames are small and latency-bound (commands, ACKs); pyserial leaves Nagle on.
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self._timeout: float | None = 0.0
 
     @property
