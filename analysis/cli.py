@@ -121,6 +121,12 @@ SETTLE_LEGEND = (
     "SETTLE_TIME_S (or its MAGNET_STATE estimates), sim = the replay; metrics.json has both rules in full.")
 
 
+FOLLOW_RMS_MS = 2.0
+"""`emass fit` warns when a run's gate timing rms at the fitted values is above this (a replay that follows
+a run is within the gates' jitter and a coil driver's loop period: the simulated driver 0.03 ms, the
+emulated firmware driven by its pin record 0.3 ms)."""
+
+
 def _settle_sim(st: dict[str, Any]) -> str:
     """The simulated settle time, or 'cut' when what followed the run censored it (settle_metrics)."""
     status = str((st.get("device_rule") or {}).get("simulated_status", ""))
@@ -197,6 +203,14 @@ def cmd_fit(args: argparse.Namespace) -> int:
                 f"{m.missing} extra {m.extra}"
                 + (f" tilt rms {m.tilt_rms_deg:.3f} deg" if m.tilt_rms_deg is not None else "")
             )
+    for m in result.fit_runs:
+        if m.matched < 0.9 * (m.matched + m.missing) or (m.gate_rms_ms or 0.0) > FOLLOW_RMS_MS:
+            # the model cannot follow the run even at the fitted values: the estimates and their intervals
+            # (which assume it can) are not to be used
+            print(f"warning: run {m.run_id[:8]}: the fitted replay follows {m.matched} of "
+                  f"{m.matched + m.missing} measured gate edges, rms {_ms(m.gate_rms_ms)} (see `emass "
+                  "analyze` of it: the logged COIL_STATEs may not be the coils' input); do not use these "
+                  "estimates")
     print(f"config {out}\nreport {side}")
     return 0 if result.success else 1
 

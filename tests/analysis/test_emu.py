@@ -202,3 +202,18 @@ def test_fit_and_analyze_on_the_emulated_firmware(emu_run: tuple[RunLog, dict], 
     assert metrics["run"]["driver"]["driver"] == "unidirectional"
     flagged = metrics["gates"]["matched"] < 0.9 * metrics["gates"]["measured"]
     assert ("note: run 1" in out and "follows only" in out) == flagged
+
+
+def test_fit_on_a_log_the_replay_cannot_follow_warns(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from emass.bench.cli import main
+
+    out = tmp_path / "f.toml"
+    assert main(["fit", str(EMU_LOG), "--params", "force_scale", "--out", str(out), "--no-jackknife"]) == 0
+    text = capsys.readouterr().out
+    report = json.loads(out.with_suffix(".fit.json").read_text())
+    m = report["fit_runs"][0]
+    follows = m["matched"] >= 0.9 * (m["matched"] + m["missing"]) and (m["gate_rms_ms"] or 0.0) <= 2.0
+    assert ("warning: run" in text and "do not use these estimates" in text) == (not follows), text
+    assert 'driver = "unidirectional"' in out.read_text()
