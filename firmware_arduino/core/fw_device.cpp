@@ -667,7 +667,7 @@ void Device::set_outputs(uint32_t mask, uint32_t negative, uint32_t now) {
   if (mask == energised_ && negative == negative_) return;
   drop_stale_coil_state();
   hal_.write_coils(mask, negative);
-  est_.set_drive(mask, (caps_ & kCapBidirectional) ? 0x03 : 0x01);
+  est_.set_drive(mask, (caps_ & kCapBidirectional) ? 0x03 : 0x01, negative);
   guard_.set_energised(mask, now, max_on_us_);
   uint32_t off = energised_ & ~mask;  // their set-points go to 0
   energised_ = mask;

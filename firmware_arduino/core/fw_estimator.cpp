@@ -75,16 +75,18 @@ void Estimator::set_model(bool on, int16_t coil_current_ma) {
   clamped_[0] = clamped_[1] = false;
 }
 
-void Estimator::set_drive(uint32_t energised, uint8_t attracted) {
+void Estimator::set_drive(uint32_t energised, uint8_t attracted, uint32_t negative) {
   drive_coils_ = energised;
   attracted_ = attracted;
   drive_n_ = 0;
+  drive_negative_ = 0;
   uint32_t bit = 1;
   for (uint8_t c = 0; c < kCoils && energised && drive_n_ < kMaxModelCoils; ++c, bit <<= 1) {
     if (!(energised & bit)) continue;
     energised &= ~bit;
     drive_list_[drive_n_] = c;
     drive_angle_[drive_n_] = coil_angle(c);
+    if (negative & bit) drive_negative_ = static_cast<uint8_t>(drive_negative_ | (1u << drive_n_));
     ++drive_n_;
   }
 }
@@ -99,7 +101,8 @@ int32_t Estimator::model_accel(uint8_t i, int32_t angle_e4, int32_t v, int32_t* 
       uint32_t adz = static_cast<uint32_t>(abs32(dz));
       if (adz >= (static_cast<uint32_t>(ft::kCoilLen) << ft::kCoilShift)) continue;  // beyond the support of f
       uint16_t idx = static_cast<uint16_t>(static_cast<uint16_t>(adz >> 8) >> (ft::kCoilShift - 8));
-      int32_t f = coil_accel_at(static_cast<uint8_t>(idx));  // towards the coil centre
+      int32_t f = coil_accel_at(static_cast<uint8_t>(idx));  // towards the coil centre (+1 magnet, I > 0)
+      if (drive_negative_ & (1u << k)) f = -f;
       sum += dz > 0 ? -f : f;
     }
     // |sum| <= 8 * 22914 and coil_q12_ <= 2^12 * 32 A / 16 A: the product stays below 2^31 (no 64-bit
@@ -107,7 +110,7 @@ int32_t Estimator::model_accel(uint8_t i, int32_t angle_e4, int32_t v, int32_t* 
     if (sum) {
       int32_t p = sum * coil_q12_;
       int32_t coil = p >= 0 ? (p >> 8) >> 4 : -(((-p) >> 8) >> 4);
-      a += (attracted_ & (i ? 2 : 1)) ? coil : -coil;
+      a += kPolarity[i & 1] > 0 ? coil : -coil;  // ARCHITECTURE.md: magnet 1 +1, magnet 2 -1
     }
   }
   // repulsion: pushes magnet i away from the other one along the shorter arc

@@ -95,7 +95,9 @@ class Estimator {
 
   // The coil outputs now and which magnets a positive current attracts (bit m); used while a magnet is in a
   // beam to tell a pass from a reversal. Call on every change of the outputs.
-  void set_drive(uint32_t energised, uint8_t attracted);
+  // `negative` (H-bridge builds): the energised coils carrying a negative current; the motion model gives
+  // each coil's force the sign polarity x current (a positive coil pulls magnet 1 and pushes magnet 2).
+  void set_drive(uint32_t energised, uint8_t attracted, uint32_t negative = 0);
 
   // Predict with the motion model (true) or by dead reckoning (false, the default); coil_current_ma is the
   // current a switched-on coil carries (I_MAX_A: this board's switches are on or off).
@@ -132,6 +134,7 @@ class Estimator {
   static const uint8_t kMaxModelCoils = 8;
   uint8_t drive_list_[kMaxModelCoils];
   int32_t drive_angle_[kMaxModelCoils];
+  uint8_t drive_negative_;  // bit k: drive_list_[k] carries a negative current
   uint8_t drive_n_ = 0;
   bool model_ = false;
   int32_t coil_q12_ = 0;          // coil_current_ma * 4096 / (1000 * kCoilScale)

@@ -155,3 +155,58 @@ TEST(Estimator, WrapsAroundZeroDegrees) {
   double a = est_deg(e, 0);
   EXPECT_NEAR(a < 180 ? a : a - 360, 354.375 + kHalfBodyDeg - 360, 0.01);
 }
+
+// ---- the motion model (set_model): eq. 3 between edges, as estimator.py's PhysicsMotionModel
+
+namespace {
+Estimator model_estimator(uint32_t energised, uint8_t attracted, uint32_t negative = 0) {
+  Estimator e;
+  e.reset(900000, 2700000, 0);  // magnets at 90 and 270 deg (coils 8 and 24)
+  e.set_model(true, 10000);     // a switched-on coil carries 10 A
+  e.set_drive(energised, attracted, negative);
+  return e;
+}
+}  // namespace
+
+TEST(EstimatorModel, NothingMovesWithTheCoilsOff) {
+  Estimator e = model_estimator(0, 1);
+  for (uint32_t t = 1000; t <= 50000; t += 1000) e.predict(t);
+  EXPECT_EQ(e.magnet(0).angle_e4, 900000);
+  EXPECT_EQ(e.magnet(1).angle_e4, 2700000);
+  EXPECT_EQ(e.magnet(0).velocity_mdeg_s, 0);
+  EXPECT_EQ(e.magnet(1).velocity_mdeg_s, 0);
+}
+
+TEST(EstimatorModel, FollowsThePhysicsModelsTrajectory) {
+  // Coils 9, 10 (ahead of magnet 1) and 23, 24 on: magnet 1 is pulled up, magnet 2 (polarity -1, one-way
+  // switches) pushed up by coil 24 under it and coil 23 behind it. Reference: PhysicsMotionModel in
+  // GateEstimator.predict with the same currents (sim_backend/estimator.py, default.toml): after 20 ms
+  // 90.886 deg at 92.5 deg/s and 270.866 deg at 90.7 deg/s.
+  Estimator e = model_estimator((1u << 9) | (1u << 10) | (1u << 23) | (1u << 24), 0x01);
+  for (uint32_t t = 1000; t <= 20000; t += 1000) e.predict(t);
+  EXPECT_NEAR(e.magnet(0).angle_e4 / 1e4, 90.886, 0.1);
+  EXPECT_NEAR(e.magnet(0).velocity_mdeg_s / 1e3, 92.5, 3.0);
+  EXPECT_NEAR(e.magnet(1).angle_e4 / 1e4, 270.866, 0.1);
+  EXPECT_NEAR(e.magnet(1).velocity_mdeg_s / 1e3, 90.7, 3.0);
+}
+
+TEST(EstimatorModel, ACoilPullsMagnet1AndPushesMagnet2UnlessItsCurrentIsNegative) {
+  // coil 9 (101.25 deg) pulls magnet 1 (90 deg) up; coil 25 (281.25 deg) pushes magnet 2 (270 deg) down
+  Estimator e = model_estimator((1u << 9) | (1u << 25), 0x01);
+  for (uint32_t t = 1000; t <= 10000; t += 1000) e.predict(t);
+  EXPECT_GT(e.magnet(0).velocity_mdeg_s, 0);
+  EXPECT_LT(e.magnet(1).velocity_mdeg_s, 0);
+  // on an H-bridge, coil 25 with a negative current pulls magnet 2 up towards it
+  Estimator h = model_estimator(1u << 25, 0x03, 1u << 25);
+  for (uint32_t t = 1000; t <= 10000; t += 1000) h.predict(t);
+  EXPECT_GT(h.magnet(1).velocity_mdeg_s, 0);
+  EXPECT_EQ(h.magnet(0).velocity_mdeg_s, 0);  // 191 deg away: out of reach, and the repulsion is below friction
+}
+
+TEST(EstimatorModel, StaysWithinTheSlotTheGatesAllow) {
+  // pulled hard for 50 ms with no gate edge: the estimate stops at the slot's edge (coil centre + 1.33 deg)
+  Estimator e = model_estimator((1u << 9) | (1u << 10), 0x01);
+  for (uint32_t t = 1000; t <= 50000; t += 1000) e.predict(t);
+  EXPECT_LE(e.magnet(0).angle_e4, 900000 + kSlotHalfWidth);
+  EXPECT_EQ(e.magnet(0).velocity_mdeg_s, 0);  // the edge never came: it stopped short (after the grace time)
+}
