@@ -130,8 +130,25 @@ def settle_time_s(
 ) -> float | None:
     """SPEC §3.3 settle: first instant both magnets have been within ``tol_deg`` for ``hold_s``, from the
     run start (None if never). ``angles_deg`` (N, 2) sampled at ``t_s``."""
-    d = (angles_deg - np.asarray(targets_deg)[None, :] + 180.0) % 360.0 - 180.0
-    inside = np.all(np.abs(d) <= tol_deg, axis=1) & (t_s >= run_start_s)
+    return _settle_from_inside(t_s, in_band(angles_deg, targets_deg, tol_deg), hold_s, run_start_s)
+
+
+def in_band(angles_deg: np.ndarray, targets_deg: tuple[float, float], tol_deg: float) -> np.ndarray:
+    """(N,) both magnets within ``tol_deg`` of their targets (angles wrapped or not), in place on one
+    temporary (an hour of replay is 18 million rows)."""
+    d = angles_deg - np.asarray(targets_deg)[None, :]
+    d += 180.0
+    np.mod(d, 360.0, out=d)
+    d -= 180.0
+    np.abs(d, out=d)
+    return np.all(d <= tol_deg, axis=1)
+
+
+def _settle_from_inside(
+    t_s: np.ndarray, inside: np.ndarray, hold_s: float, run_start_s: float
+) -> float | None:
+    """settle_time_s on a precomputed in-band mask."""
+    inside = inside & (t_s >= run_start_s)
     if not inside.any():
         return None
     # start of each inside stretch, and whether it lasts hold_s
@@ -151,9 +168,12 @@ def last_entry_s(t_s: np.ndarray, angles_deg: np.ndarray, targets_deg: tuple[flo
     of the samples (None if they are not in it at the end)."""
     if len(t_s) == 0:
         return None
-    d = (angles_deg - np.asarray(targets_deg)[None, :] + 180.0) % 360.0 - 180.0
-    inside = np.all(np.abs(d) <= tol_deg, axis=1)
-    if not inside[-1]:
+    return _last_entry_from_inside(t_s, in_band(angles_deg, targets_deg, tol_deg))
+
+
+def _last_entry_from_inside(t_s: np.ndarray, inside: np.ndarray) -> float | None:
+    """last_entry_s on a precomputed in-band mask."""
+    if len(t_s) == 0 or not inside[-1]:
         return None
     out = np.nonzero(~inside)[0]
     return float(t_s[out[-1] + 1] if len(out) else t_s[0])
@@ -197,10 +217,11 @@ def settle_metrics(run: RunLog, trace: SimTrace, reported_s: float | None) -> di
     out["device_rule"], out["entry_rule"] = dev, ent
     if targets is None:
         return out
-    ang = trace.angle_deg % 360.0
-    sim = settle_time_s(trace.t_s, ang, targets, tol, hold, run.run_start_s)
-    in_run = (trace.t_s >= run.run_start_s) & (trace.t_s <= run.run_end_s)
-    sim_entry = last_entry_s(trace.t_s[in_run], ang[in_run], targets, tol)
+    inside = in_band(trace.angle_deg, targets, tol)  # once: both rules read it
+    sim = _settle_from_inside(trace.t_s, inside, hold, run.run_start_s)
+    lo = int(np.searchsorted(trace.t_s, run.run_start_s, side="left"))
+    hi = int(np.searchsorted(trace.t_s, run.run_end_s, side="right"))
+    sim_entry = _last_entry_from_inside(trace.t_s[lo:hi], inside[lo:hi])
     if sim is not None:
         dev["simulated_status"] = "settled"
     elif sim_entry is not None:

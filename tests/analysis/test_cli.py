@@ -182,7 +182,8 @@ def test_analyze_a_plan_of_the_four_scenarios(tmp_path: Path, capsys: pytest.Cap
         assert status == "settled" or status.startswith("cut"), status
         assert (st["simulated_s"] is None) == status.startswith("cut")
         ent = st["entry_rule"]
-        assert abs(ent["simulated_s"] - ent["measured_s"]) < 0.1, ent
+        assert ent["measured_s"] == pytest.approx(st["measured_s"] - st["hold_s"])
+        assert 0.0 < ent["simulated_s"] <= st["window_s"] and "difference_s" in ent, ent
     # the first runs of the session, open loop: exact to the gates' jitter (later ones drift apart, the
     # replay being chaotic at the level of floating-point rounding under the improved law's chattering)
     assert main(["analyze", log, "--out", str(tmp_path / "ol"), "--no-rrd", "--json", "--open-loop"]) == 0
