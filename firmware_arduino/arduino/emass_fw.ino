@@ -25,6 +25,8 @@ volatile uint32_t emass_loop_count = 0;
 // The worst pass split into its parts, in the same ticks: feeding the links, gate samples, IMU, Device::poll
 // (where a long pass comes from; read by tests/benchmarks/firmware_cycles.py).
 volatile uint16_t emass_loop_worst_parts[4] = {0, 0, 0, 0};
+// The Device::poll() job of that pass (Device::last_job()).
+volatile uint8_t emass_loop_worst_job = 0;
 }
 
 static const uint8_t kMaxBytesPerLoop = 4;  // per link; 115200 baud brings ~3 bytes per 250 us
@@ -55,22 +57,32 @@ static bool feed_link(uint8_t link, uint32_t now) {
   return false;
 }
 
+// Passes alternate between the input pass (the links, the gate samples, the IMU) and the job pass (one
+// Device::poll() job): a pass never holds both, which were the loop's worst case together (issue 6). The
+// heartbeat watchdog is checked on every pass (poll with light = true on input passes).
+static bool g_job_pass = false;
+
 void loop() {
   uint16_t t0 = board_ticks();
   wdt_reset();
   uint32_t now = board_now_us();
-  bool busy = feed_link(emass::fw::kLinkUsb, now);
-  if (!busy) busy = feed_link(emass::fw::kLinkBluetooth, now);
-  uint16_t t1 = board_ticks();
-  uint32_t blocked, t;
-  for (uint8_t n = 0; n < kMaxGateSamplesPerLoop && board_gate_pop(&blocked, &t); ++n) {
-    g_device.on_gate_sample(blocked, t);
+  bool busy = false;
+  uint16_t t1 = t0, t2 = t0, t3 = t0;
+  if (!g_job_pass) {
+    busy = feed_link(emass::fw::kLinkUsb, now);
+    if (!busy) busy = feed_link(emass::fw::kLinkBluetooth, now);
+    t1 = board_ticks();
+    uint32_t blocked, t;
+    for (uint8_t n = 0; n < kMaxGateSamplesPerLoop && board_gate_pop(&blocked, &t); ++n) {
+      g_device.on_gate_sample(blocked, t);
+    }
+    t2 = board_ticks();
+    g_imu.poll(now, g_device);
+    t3 = board_ticks();
   }
-  uint16_t t2 = board_ticks();
-  g_imu.poll(now, g_device);
-  uint16_t t3 = board_ticks();
-  // a pass that executed a command only does the cheap checks (the watchdog), not another job
-  g_device.poll(board_now_us(), busy);
+  // an input pass only does the cheap checks (the watchdog), not a job
+  g_device.poll(board_now_us(), !g_job_pass);
+  g_job_pass = !g_job_pass;
   uint16_t t4 = board_ticks();
   uint16_t dt = static_cast<uint16_t>(t4 - t0);
   if (dt > emass_loop_ticks_max) {
@@ -79,6 +91,7 @@ void loop() {
     emass_loop_worst_parts[1] = static_cast<uint16_t>(t2 - t1);
     emass_loop_worst_parts[2] = static_cast<uint16_t>(t3 - t2);
     emass_loop_worst_parts[3] = static_cast<uint16_t>(t4 - t3);
+    emass_loop_worst_job = g_device.last_job();
   }
   ++emass_loop_count;
 }

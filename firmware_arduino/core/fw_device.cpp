@@ -730,14 +730,17 @@ void Device::poll(uint32_t now, bool light) {
     raise_fault(kFaultWatchdog, 0, now);
     return;
   }
+  last_job_ = 1;
   if (light) return;
   // 0. a frame built in the previous pass
   if (out_valid_) {
+    last_job_ = 2;
     flush_outbox();
     return;
   }
   // 1. the 1 ms tick: safety limits in one poll, estimator and control law in the next
   if (dt_us(now, last_tick_us_) >= static_cast<int32_t>(kTickUs)) {
+    last_job_ = 3;
     last_tick_us_ = now;
     safety_tick(now);
     // a tick whose passes have not all run yet (a slow stretch of passes) finishes first: restarting it
@@ -748,6 +751,7 @@ void Device::poll(uint32_t now, bool light) {
   // the control tick in five passes, each well inside the loop's budget: predict magnet 1, predict magnet
   // 2, magnet 1's law, magnet 2's law with the settle check, then (if they change) the outputs
   if (plans_pending_) {
+    last_job_ = 4;
     uint8_t mg = (plans_pending_ & 1) ? 0 : 1;
     plans_pending_ = static_cast<uint8_t>(plans_pending_ & ~(1u << mg));
     if (running_) plan_magnet(mg, now);
@@ -758,6 +762,7 @@ void Device::poll(uint32_t now, bool light) {
     return;
   }
   if (outputs_due_) {
+    last_job_ = 5;
     outputs_due_ = false;
     if (running_) {
       uint32_t bit = 1;
@@ -771,6 +776,7 @@ void Device::poll(uint32_t now, bool light) {
   // not wait behind them)
   GateEdge e;
   if (gates_.poll(now, params_.gate_debounce_us, &e, 1)) {
+    last_job_ = 6;
     int8_t lost = est_.on_edge(e.gate, e.blocked != 0, e.time_us);
     GateEvent g;
     g.counter = gate_counter_++;
@@ -785,6 +791,7 @@ void Device::poll(uint32_t now, bool light) {
   }
   if (control_phase_) {
     uint8_t phase = control_phase_;
+    last_job_ = static_cast<uint8_t>(10 + phase);
     control_phase_ = static_cast<uint8_t>(phase == 4 ? 0 : phase + 1);
     if (phase < 3) {
       est_.predict_one(static_cast<uint8_t>(phase - 1), now);
@@ -798,6 +805,7 @@ void Device::poll(uint32_t now, bool light) {
   // 3. one step of the tilt computation (the tilt interlock does not wait for the transmitter); the roll
   // step is a whole job too (an atan2 is ~2,000 cycles: nothing else may follow it in the same pass)
   if (tilt_.pending()) {
+    last_job_ = 20;
     if (!tilt_.work()) return;
     tilt_new_ = true;
     int32_t r = tilt_.roll_cdeg(), pt = tilt_.pitch_cdeg();
@@ -828,6 +836,7 @@ void Device::poll(uint32_t now, bool light) {
     return;
   }
   // 5. one periodic stream frame
+  last_job_ = 30;
   stream_job(now);
 }
 

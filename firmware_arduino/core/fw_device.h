@@ -74,6 +74,8 @@ class Device {
   // Runs at most one job; call as often as possible. With light = true only the cheap checks (the heartbeat
   // watchdog) run: the main loop passes it when this pass already executed a command.
   void poll(uint32_t now_us, bool light = false);
+  // Which job the last poll() ran (Job), for the loop's worst-pass diagnostics (emass_fw.ino).
+  uint8_t last_job() const { return last_job_; }
 
   // ---- state, for the Arduino layer and the tests
   uint8_t state() const { return state_; }
@@ -90,6 +92,7 @@ class Device {
   const MagnetPlan& plan(uint8_t magnet) const { return plan_[magnet % kMagnets]; }
 
  private:
+  uint8_t last_job_ = 0;
   enum Post { kPostNone = 0, kPostHelloReply, kPostParam, kPostScenarioStatus };
   struct Reply {
     uint16_t seq;
