@@ -12,10 +12,13 @@ blocks none. What the gates tell:
 * a gate going *blocked*: a magnet's leading face is at the beam, so its centre is half a body length before
   the gate in the direction it came from (the only neighbouring slot a magnet can come from);
 * a gate *cleared*: its trailing face is at the beam; whether it went through or turned back inside the beam
-  is decided from the device's own coil commands (only a braking coil can turn a magnet back) and the time
-  the beam stayed blocked (see :meth:`GateEstimator._on_cleared`);
-* speed: a body length divided by the time the beam stayed blocked, and the gate pitch divided by the time
-  between blocking two neighbouring gates.
+  is decided from the coil currents the device commanded while it was in the beam, the time the beam stayed
+  blocked against the entry speed, and the motion model's prediction (see
+  :meth:`GateEstimator._decide_pass`). The guess is revisable: the other side of the cleared gate is kept,
+  and a next block that only that side explains adopts it instead of declaring the magnet lost;
+* speed: the slot between two beams (11.25 − 8.594 = 2.656°) divided by the time from clearing one gate to
+  blocking the next (the *entry speed*), a body length divided by the time a beam stayed blocked, or the
+  gate pitch over the time between blocking two neighbouring gates when a clear was missed.
 
 Between edges the estimate is *predicted*, and always kept where the gates allow it to be (between two
 gates: within the slot's coil centre ± 1.33°, since a magnet cannot leave a slot without blocking a gate;
@@ -23,14 +26,20 @@ in a beam: within half a body length of it):
 
 * with a :class:`MotionModel` (what the simulated driver uses: :class:`PhysicsMotionModel`, the force
   tables a firmware would carry as a lookup table), eq. 3 is integrated from the device's own coil
-  currents, the magnets' repulsion, Coulomb friction and damping; whether a magnet went through a beam or
-  turned back in it is then read off the prediction, and the speed after a reversal is bounded from the
-  time the beam stayed blocked (see :meth:`GateEstimator._on_cleared`);
-* without one, by dead reckoning with a friction-like speed decay, and the pass/reversal decision from the
-  sign of the coils' force (:func:`drive_sign`) and the blocked time.
+  currents, the magnets' repulsion, Coulomb friction and damping; the speed after a reversal is bounded
+  from the time the beam stayed blocked (see :meth:`GateEstimator._on_cleared`);
+* without one, by dead reckoning with a friction-like speed decay.
 
-A blocked gate that neither magnet can have reached from its slot is inconsistent with the estimate: that
-magnet is *lost* (SPEC §3.6 fault ``MAGNET_LOST``).
+A blocked gate that neither magnet can have reached from its slot (nor from the other side of its last
+cleared gate) is inconsistent with the estimate: that magnet is *lost* (SPEC §3.6 fault ``MAGNET_LOST``).
+
+Relation to the firmware (``firmware_arduino/core/fw_estimator.*``, a fixed-point port of this module): its
+three refinements (DESIGN.md, "Magnet estimation") are taken back here: the revisable guess, the entry
+speed over the slot just crossed, and the pass/reversal rule from the coil outputs during the stay. Where
+this module differs, on purpose: with a model, the *measured* entry speed starts the model's run through
+the beam, where the firmware's model mode keeps the model's own speed, which carries the model's force and
+friction error (20 % high where eq. 13 on scenario I lost magnet 2; with it the improved law misses its
+±30 % model-error target, tests/sim_backend/physics/test_physics_improved_gates.py).
 """
 
 from __future__ import annotations
@@ -87,8 +96,6 @@ class EstimatorConfig:
     # a coasting or braked magnet took for a pass only if entry speed x blocked time lies within
     # [pass_min_bodies, 2] body lengths (see GateEstimator._decide_pass)
     pass_min_bodies: float = 0.7
-    # with a measured entry speed, entry speed x blocked time beyond this many body lengths is a reversal
-    reversal_min_bodies: float = 2.5
 
     @property
     def pitch_deg(self) -> float:
@@ -430,36 +437,35 @@ class GateEstimator:
                      model_passed: bool | None) -> bool:
         """Did ``m`` go through the beam it just cleared (True) or turn back inside it?
 
-        In this order (the guess stays revisable, see :meth:`_on_blocked`):
+        ``drive_along_s`` is how long the coils pushed it along (+) / against (−) its entry direction while
+        in the beam; ``model_passed`` the side the motion model followed it to (None without a model).
+
+        With a model, the model's side: it integrated the device's coil currents through the beam from
+        the measured entry speed, with the other magnet's repulsion, which can stop a magnet in a beam and
+        bounce it back, or slow it to a crawl through it, without any coil. Without one, the firmware's rule
+        (refinement 3 of firmware_arduino/docs/DESIGN.md), with v the entry speed, T the blocked time and
+        L a body length:
 
         1. a coil that pushed it along its entry direction for more than a quarter of the stay cannot have
            turned it back, and friction alone cannot either (a magnet that stopped inside the beam would
            keep it blocked): it passed;
-        2. with a constant deceleration a pass travels one body length L in the blocked time T with
-           L <= v·T <= 2L (v = entry speed), while a reversal that went d deep takes v·T = 4d: with a
-           measured entry speed, v·T > 2.5 L is a reversal (the margin: the entry speed is measured over
-           the slot before the beam, so a pass that nearly stops in the beam can show v·T a little over
-           2L; the model decides there);
-        3. with a motion model, the side the model followed it to (it knows the other magnet's repulsion,
-           which bounces a magnet back without any coil);
-        4. otherwise the firmware's rule: with a measured entry speed a pass for v·T in [0.7 L, 2 L] (0.7:
-           the entry speed is an average over the slot before, and a magnet may speed up in the beam); a
-           re-entry of unknown speed against a braking coil turned back; else v·T <= 2L is a pass.
+        2. with a measured v, a pass under a constant deceleration covers L with L <= v·T <= 2L while a
+           reversal that went d deep takes v·T = 4d: a pass for v·T in [0.7 L, 2 L] (0.7: v is an average
+           over the slot before, and a magnet may speed up in the beam);
+        3. a re-entry of unknown speed against a braking coil turned back; otherwise v·T <= 2L is a pass.
 
-        1, 2 and 4 are refinement 3 of firmware_arduino/docs/DESIGN.md.
+        Either way the guess stays revisable (:meth:`_on_blocked`).
         """
         cfg = self.config
         body_deg = 2.0 * cfg.half_body_deg
         vt = m.entry_speed_deg_s * blocked_s
         quarter = blocked_s / 4.0
-        if drive_along_s > quarter:
-            return True
-        if m.entry_known and vt > cfg.reversal_min_bodies * body_deg:
-            return False
         if model_passed is not None:
             return model_passed
+        if drive_along_s > quarter:
+            return True
         if m.entry_known:
-            return cfg.pass_min_bodies * body_deg <= vt
+            return cfg.pass_min_bodies * body_deg <= vt <= 2.0 * body_deg
         if drive_along_s < -quarter:
             return False
         return vt <= 2.0 * body_deg

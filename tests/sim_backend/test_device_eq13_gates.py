@@ -17,6 +17,7 @@ from emass.protocol.messages import (
     Fault,
     FaultCode,
     Hello,
+    RunFlags,
     RunScenario,
     ScenarioResult,
     ScenarioState,
@@ -28,14 +29,14 @@ from emass.sim_backend.estimator import signed_diff_deg
 from emass.sim_backend.hostlink import HostLink
 
 
-def run_eq13(scenario: int, seed: int,
-             timeout_s: float = 8.0) -> tuple[ScenarioStatus, object, HostLink, int]:
+def run_eq13(scenario: int, seed: int, timeout_s: float = 8.0,
+             flags: int = 0) -> tuple[ScenarioStatus, object, HostLink, int]:
     tr = open_transport(f"sim://?clock=virtual&seed={seed}")
     link = HostLink(tr)
     link.command(Hello())
     link.command(Arm())
     mark = link.mark()
-    ack = link.command(RunScenario.predefined(scenario, law=ControlLaw.EQ13))
+    ack = link.command(RunScenario.predefined(scenario, law=ControlLaw.EQ13, flags=flags))
     assert ack.TYPE.name == "ACK"
     end = link.wait_for(lambda m: isinstance(m, ScenarioStatus) and m.state != ScenarioState.RUNNING,
                         timeout_s, since=mark)
@@ -79,6 +80,15 @@ def test_eq13_overrun_ends_cleanly_without_a_false_magnet_lost(scenario: int) ->
             assert not any(tr.device.coil_currents_a)  # type: ignore[attr-defined]
         # the estimate is where the magnets really are (not a slot off)
         assert estimate_error_deg(tr) < 2.0, seed
+        if seed == 0:
+            # and the run ends as it does on the true positions (the overrun is eq. 13's, not the gates')
+            ideal, tr_ideal, link_ideal, mark_ideal = run_eq13(scenario, seed, flags=RunFlags.IDEAL_SENSING)
+            assert (ideal.state, ideal.result) == (end.state, end.result)
+            ideal_faults = [f.code for f in link_ideal.messages(Fault, since=mark_ideal)]
+            assert ideal_faults[:1] == faults[:1]
+            true = tr.device.plant.angles_deg  # type: ignore[attr-defined]
+            true_ideal = tr_ideal.device.plant.angles_deg  # type: ignore[attr-defined]
+            assert max(abs(signed_diff_deg(true[i], true_ideal[i])) for i in range(2)) < 3.0
 
 
 def test_a_magnet_two_coils_off_is_still_lost_under_eq13() -> None:
