@@ -17,7 +17,7 @@ Figures (all printed and written to --out as JSON):
   plant_advance_us_100us, plant_advance_us_1ms
                     mean wall time of one Plant.advance call at 100 us steps (the emulator co-simulation)
                     and 1 ms steps (the simulated driver's loop), improved law on motor I, 0.5 s simulated,
-                    the law's time excluded (before the caching of issue 4's follow-up: ~345 and ~318 us)
+                    the law's time excluded
 """
 
 from __future__ import annotations
