@@ -231,12 +231,20 @@ def main(argv: list[str] | None = None) -> int:
     wall_s = sum(r.wall_s for r in rows)
     cpu_s = sum(r.cpu_s for r in rows)
     print(f"\nsessions: {link_s:.2f} s on the link's clock, {wall_s:.2f} s wall, {cpu_s:.2f} s CPU "
-          f"({link_s / cpu_s:.1f}x real time per CPU second; device loop 1 kHz, physics step 0.1 ms)")
+          f"({link_s / cpu_s:.1f}x real time per CPU second; device loop 1 kHz, physics step "
+          f"{physics_step_ms():g} ms)")
     print("\nall four scenarios reached their targets" if ok
           else "\nNOT all scenarios reached their targets")
     if args.json:
         Path(args.json).write_text(json.dumps([asdict(r) for r in rows], indent=2))
     return 0 if ok else 1
+
+
+def physics_step_ms() -> float:
+    """The plant's integration step (the physics config's ``simulation.dt_s``), in ms."""
+    from emass.sim_backend.physics.config import load_config
+
+    return load_config().simulation.dt_s * 1e3
 
 
 if __name__ == "__main__":
