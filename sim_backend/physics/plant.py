@@ -26,6 +26,8 @@ from .dynamics import LawSpec, Model
 from .forces import coil_heat_capacity_j_per_k
 from .sensors import GateEdge, TiltPendulum, gate_edges, gate_states, gate_states_rows, gates_blocked
 
+SCALAR_THERMAL_COILS = 6
+"""Up to this many energised or warm coils the thermal update runs on scalars, beyond on the whole array."""
 TILT_BATCH_ROWS = 4096
 """Pending tilt sub-steps are integrated at the latest once this many have piled up (bounded memory)."""
 
@@ -221,14 +223,15 @@ class Plant:
         tau = rth * self._heat_capacity
         ambient = cfg.thermal.ambient_c
         rows = rec.shape[0]
-        if self._ideal_source and rows <= 16:
-            if not self._on and not self._hot:
-                return
+        if self._ideal_source and not self._on and not self._hot:
+            return
+        active = self._hot.union(self._on) if self._ideal_source and rows <= 16 else None
+        if active is not None and len(active) <= SCALAR_THERMAL_COILS:
             decay = math.exp(-dt_s / tau)
             r0 = self._model.coil_r_ohm
             coeff = self.config.drive.copper_temp_coeff_per_k
             temps = self._temps
-            for c in sorted(self._hot.union(self._on)):
+            for c in sorted(active):
                 col = rec[:, K.REC_FIXED + c].tolist()
                 acc = col[0] * col[0]
                 for v in col[1:]:

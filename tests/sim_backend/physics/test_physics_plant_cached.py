@@ -8,6 +8,7 @@ shortcuts rest on against the plain computations, and the ideal source's current
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from emass.sim_backend.physics.config import SCENARIOS, gate_deg, load_config
 from emass.sim_backend.physics.laws import scenario_law
 from emass.sim_backend.physics.plant import Plant
@@ -106,9 +107,13 @@ def _drive(plant: Plant, steps: int, step_s: float, read_tilt_every: int) -> lis
     return tilts
 
 
-def test_lazy_tilt_and_scalar_thermal_update_give_the_same_numbers() -> None:
+def test_lazy_tilt_and_scalar_thermal_update_give_the_same_numbers(monkeypatch: pytest.MonkeyPatch) -> None:
     """The tilt read after every call or only now and then, the thermal update on scalars (energised and
     warm coils) or on the whole array: bit-identical."""
+    from emass.sim_backend.physics import plant as plant_module
+
+    # the scalar form for any number of warm coils (by default it serves up to SCALAR_THERMAL_COILS)
+    monkeypatch.setattr(plant_module, "SCALAR_THERMAL_COILS", 32)
     eager = Plant(CFG, seed=4)
     eager_tilts = _drive(eager, 1500, 0.001, 1)
     lazy = Plant(CFG, seed=4)
@@ -119,5 +124,5 @@ def test_lazy_tilt_and_scalar_thermal_update_give_the_same_numbers() -> None:
     array_form._ideal_source = False  # the RL coil's path: whole-array thermal update (kernel unaffected)
     _drive(array_form, 1500, 0.001, 50)
     np.testing.assert_array_equal(array_form.coil_temperature_c, lazy.coil_temperature_c)
-    assert np.any(lazy.coil_temperature_c > CFG.thermal.ambient_c)
+    assert np.sum(lazy.coil_temperature_c > CFG.thermal.ambient_c) > 6  # the scalar form on many coils
     np.testing.assert_array_equal(array_form.angles_deg, lazy.angles_deg)
