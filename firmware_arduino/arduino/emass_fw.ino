@@ -46,12 +46,13 @@ void setup() {
   g_imu.begin(now);
 }
 
-// Returns true if a frame was completed (and its command executed) in this pass.
+// Returns true if a frame was completed in this pass (its command runs in a later job pass).
 static bool feed_link(uint8_t link, uint32_t now) {
+  if (!g_device.rx_ready(link)) return false;  // its last frame has not been executed yet
   for (uint8_t n = 0; n < kMaxBytesPerLoop; ++n) {
     int16_t b = uart::read(link);
     if (b < 0) break;
-    // at most one frame per link and iteration: a command's work stays inside this iteration's budget
+    // at most one frame per link and pass
     if (g_device.on_byte(link, static_cast<uint8_t>(b), now)) return true;
   }
   return false;

@@ -18,13 +18,10 @@ uint32_t CoilGuard::capacity_us(const Params& p) { return p.duty_capacity_us; }
 
 void CoilGuard::set_energised(uint32_t energised, uint32_t now_us, const uint32_t* max_on_us) {
   uint32_t newly = energised & ~energised_;
-  uint32_t bit = 1;
-  for (uint8_t i = 0; i < kCoils && newly; ++i, bit <<= 1) {  // stops after the last newly energised coil
-    if (newly & bit) {
-      newly &= ~bit;
-      on_since_us_[i] = now_us;
-      max_on_us_[i] = max_on_us ? max_on_us[i] : 0;
-    }
+  while (newly) {  // per newly energised coil
+    uint8_t i = pop_lowest(&newly);
+    on_since_us_[i] = now_us;
+    max_on_us_[i] = max_on_us ? max_on_us[i] : 0;
   }
   energised_ = energised;
 }
@@ -46,10 +43,9 @@ uint8_t CoilGuard::tick(uint32_t now_us, const Params& p, uint8_t* coil) {
   uint32_t cap = limited ? capacity_us(p) : 0;
   uint8_t fault = 0;
   uint32_t todo = energised_ | warm_;  // only these have anything to account: typically a handful
-  uint32_t bit = 1;
-  for (uint8_t i = 0; i < kCoils && todo; ++i, bit <<= 1) {
-    if (!(todo & bit)) continue;
-    todo &= ~bit;
+  while (todo) {
+    uint8_t i = pop_lowest(&todo);
+    uint32_t bit = bit32(i);
     if (energised_ & bit) {
       warm_ |= bit;
       heat_us_[i] += fill;

@@ -74,6 +74,8 @@ void Device::reset_state(const DeviceConfig& config, uint32_t now) {
   params_.reset();
   rx_[0].reset();
   rx_[1].reset();
+  rx_pending_ = 0;
+  edge_pending_ = false;
   est_.reset(params_.park_e4[0], params_.park_e4[1], now);
   // the estimator predicts with the motion model of the mechanism (fw_estimator.h): a switched-on coil
   // carries I_MAX_A
@@ -138,8 +140,20 @@ void Device::on_imu_failed(uint32_t now) {
 bool Device::on_byte(uint8_t link, uint8_t byte, uint32_t now) {
   if (link >= kLinks) return false;
   FrameDecoder& rx = rx_[link];
+  const uint8_t pending = static_cast<uint8_t>(1u << link);
+  if (rx_pending_ & pending) {
+    // the caller did not wait for poll(): the frame must be executed before its buffer is overwritten
+    rx_pending_ = static_cast<uint8_t>(rx_pending_ & ~pending);
+    handle_frame(link, rx, rx_pending_us_[link]);
+  }
   if (rx.push(byte)) {
-    handle_frame(link, rx, now);
+    if (rx.type() == kHeartbeat) {
+      handle_frame(link, rx, now);  // feeds the watchdog, nothing else
+    } else {
+      last_rx_us_ = now;  // the watchdog counts from the frame's arrival, not its execution
+      rx_pending_ = static_cast<uint8_t>(rx_pending_ | pending);
+      rx_pending_us_[link] = now;
+    }
     return true;
   }
   const Rejection& r = rx.last_rejection();
@@ -597,8 +611,8 @@ void Device::control_tick(uint32_t now) {
         }
         uint32_t neg = (caps_ & kCapBidirectional) ? hold & hold_mask(true, slot_of(plan_[1].target_e4)) : 0;
         hold = limit_coils(hold);
-        uint32_t bit = 1;
-        for (uint8_t i = 0; i < kCoils; ++i, bit <<= 1) current_ma_[i] = (hold & bit) ? params_.hold_ma : 0;
+        // (only energised coils' set-points are ever read; set_outputs zeroes the ones it switches off)
+        for (uint32_t left = hold; left;) current_ma_[pop_lowest(&left)] = params_.hold_ma;
         set_outputs(hold, plan_[1].active ? neg : 0, now);
       }
       return;
@@ -673,13 +687,7 @@ void Device::set_outputs(uint32_t mask, uint32_t negative, uint32_t now) {
   energised_ = mask;
   negative_ = negative;
   coils_dirty_ = true;
-  uint32_t bit = 1;
-  for (uint8_t i = 0; i < kCoils && off; ++i, bit <<= 1) {
-    if (off & bit) {
-      off &= ~bit;
-      current_ma_[i] = 0;
-    }
-  }
+  while (off) current_ma_[pop_lowest(&off)] = 0;
 }
 
 void Device::all_coils_off(uint32_t now) {
@@ -738,6 +746,14 @@ void Device::poll(uint32_t now, bool light) {
     flush_outbox();
     return;
   }
+  // 0b. a received command (its reply is built here and framed in the next pass)
+  if (rx_pending_) {
+    last_job_ = 7;
+    uint8_t link = (rx_pending_ & 1) ? 0 : 1;
+    rx_pending_ = static_cast<uint8_t>(rx_pending_ & ~(1u << link));
+    handle_frame(link, rx_[link], rx_pending_us_[link]);
+    return;
+  }
   // 1. the 1 ms tick: safety limits in one poll, estimator and control law in the next
   if (dt_us(now, last_tick_us_) >= static_cast<int32_t>(kTickUs)) {
     last_job_ = 3;
@@ -765,8 +781,8 @@ void Device::poll(uint32_t now, bool light) {
     last_job_ = 5;
     outputs_due_ = false;
     if (running_) {
-      uint32_t bit = 1;
-      for (uint8_t i = 0; i < kCoils; ++i, bit <<= 1) current_ma_[i] = (next_mask_ & bit) ? params_.i_max_ma : 0;
+      // (only energised coils' set-points are ever read; set_outputs zeroes the ones it switches off)
+      for (uint32_t left = next_mask_; left;) current_ma_[pop_lowest(&left)] = params_.i_max_ma;
       coils_dirty_ = true;
       set_outputs(next_mask_, next_negative_, now);
     }
@@ -774,19 +790,26 @@ void Device::poll(uint32_t now, bool light) {
   }
   // 2. one debounced gate edge (before the control passes: the laws should see it, and its GATE_EVENT must
   // not wait behind them)
-  GateEdge e;
-  if (gates_.poll(now, params_.gate_debounce_us, &e, 1)) {
-    last_job_ = 6;
-    int8_t lost = est_.on_edge(e.gate, e.blocked != 0, e.time_us);
-    GateEvent g;
-    g.counter = gate_counter_++;
-    g.device_time_us = e.time_us;
-    g.gate = e.gate;
-    g.blocked = e.blocked;
-    queue_msg(g);
+  // The GATE_EVENT is built in one pass, the estimator takes the edge in the next (each is a job of its
+  // own); no further edge is taken before the estimator has this one (edges reach it in time order).
+  if (edge_pending_) {
+    last_job_ = 8;
+    edge_pending_ = false;
+    int8_t lost = est_.on_edge(edge_.gate, edge_.blocked != 0, edge_.time_us);
     if (lost >= 0 && (state_ == kDeviceArmed || state_ == kDeviceRunning)) {
       raise_fault(kFaultMagnetLost, static_cast<uint8_t>(lost), now);
     }
+    return;
+  }
+  if (gates_.poll(now, params_.gate_debounce_us, &edge_, 1)) {
+    last_job_ = 6;
+    edge_pending_ = true;
+    GateEvent g;
+    g.counter = gate_counter_++;
+    g.device_time_us = edge_.time_us;
+    g.gate = edge_.gate;
+    g.blocked = edge_.blocked;
+    queue_msg(g);
     return;
   }
   if (control_phase_) {
@@ -974,12 +997,9 @@ bool Device::send_coil_state(uint32_t now) {
   c.energised = energised_;
   uint8_t k = 0;
   uint32_t left = energised_;
-  uint32_t bit = 1;
-  for (uint8_t i = 0; i < kCoils && left; ++i, bit <<= 1) {
-    if (left & bit) {
-      left &= ~bit;
-      c.current_ma[k++] = (negative_ & bit) ? static_cast<int16_t>(-current_ma_[i]) : current_ma_[i];
-    }
+  while (left) {
+    uint8_t i = pop_lowest(&left);
+    c.current_ma[k++] = test32(negative_, i) ? static_cast<int16_t>(-current_ma_[i]) : current_ma_[i];
   }
   queue_msg(c);
   return true;

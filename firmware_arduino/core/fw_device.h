@@ -60,7 +60,12 @@ class Device {
 
   // One received byte from `link`. Returns true when it completed a frame (valid or NACKed): the caller
   // stops feeding bytes for this loop iteration so that at most one command is executed per iteration.
+  // A completed command frame is executed by the next poll() job, not here (a command and its reply's
+  // encoding are a job of their own: issue 6's loop budget); a byte arriving on a link whose frame still
+  // waits executes that frame first. A host heartbeat is handled at once (it only feeds the watchdog).
   bool on_byte(uint8_t link, uint8_t byte, uint32_t now_us);
+  // False while a received frame on `link` waits for its poll() job: the main loop reads no more of its bytes.
+  bool rx_ready(uint8_t link) const { return !(rx_pending_ & (1u << link)); }
 
   // A raw sample of all gates (bit g = gate g blocked) taken at time_us; only changes need to be fed.
   void on_gate_sample(uint32_t blocked, uint32_t time_us) { gates_.sample(blocked, time_us); }
@@ -72,7 +77,7 @@ class Device {
   void on_imu_failed(uint32_t now_us);
 
   // Runs at most one job; call as often as possible. With light = true only the cheap checks (the heartbeat
-  // watchdog) run: the main loop passes it when this pass already executed a command.
+  // watchdog) run: the main loop passes it on the passes that read the links, the gates and the IMU.
   void poll(uint32_t now_us, bool light = false);
   // Which job the last poll() ran (Job), for the loop's worst-pass diagnostics (emass_fw.ino).
   uint8_t last_job() const { return last_job_; }
@@ -93,6 +98,10 @@ class Device {
 
  private:
   uint8_t last_job_ = 0;
+  bool edge_pending_ = false;  // edge_ was reported (GATE_EVENT) but not yet given to the estimator
+  GateEdge edge_ = {};
+  uint8_t rx_pending_ = 0;  // bit per link: a completed command frame waits for its poll() job
+  uint32_t rx_pending_us_[2] = {0, 0};  // when it was received
   enum Post { kPostNone = 0, kPostHelloReply, kPostParam, kPostScenarioStatus };
   struct Reply {
     uint16_t seq;

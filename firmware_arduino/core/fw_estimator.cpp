@@ -80,13 +80,11 @@ void Estimator::set_drive(uint32_t energised, uint8_t attracted, uint32_t negati
   attracted_ = attracted;
   drive_n_ = 0;
   drive_negative_ = 0;
-  uint32_t bit = 1;
-  for (uint8_t c = 0; c < kCoils && energised && drive_n_ < kMaxModelCoils; ++c, bit <<= 1) {
-    if (!(energised & bit)) continue;
-    energised &= ~bit;
+  while (energised && drive_n_ < kMaxModelCoils) {
+    uint8_t c = pop_lowest(&energised);
     drive_list_[drive_n_] = c;
     drive_angle_[drive_n_] = coil_angle(c);
-    if (negative & bit) drive_negative_ = static_cast<uint8_t>(drive_negative_ | (1u << drive_n_));
+    if (test32(negative, c)) drive_negative_ = static_cast<uint8_t>(drive_negative_ | (1u << drive_n_));
     ++drive_n_;
   }
 }
@@ -349,25 +347,25 @@ int8_t Estimator::on_blocked(uint8_t gate, uint32_t t) {
   if (best < 0) return inconsistent(gate);
   MagnetEstimate& m = m_[best];
   int32_t speed = abs32(m.velocity_mdeg_s);
+  // the model's speed is current; a transit time is an average over the slot or pitch behind it (and its
+  // float division is not computed when the model's speed is taken)
+  bool model_along =
+      model_ && ((m.velocity_mdeg_s > 0 && best_dir > 0) || (m.velocity_mdeg_s < 0 && best_dir < 0));
   m.entry_known = true;
   if (m.last_clear_gate >= 0 && m.last_clear_dir == best_dir &&
       (m.last_clear_gate + best_dir + kGates) % kGates == gate) {
     // it crossed the slot from the neighbouring gate's beam to this one: 11.25 - 8.594 degrees
     int32_t dt = dt_us(t, m.last_clear_time_us);
-    if (dt > 0) speed = speed_of(2656, static_cast<uint32_t>(dt));
+    if (dt > 0 && !model_along) speed = speed_of(2656, static_cast<uint32_t>(dt));
   } else if (m.last_clear_gate < 0 && m.last_block_gate >= 0 &&
              (m.last_block_gate + best_dir + kGates) % kGates == gate) {
     // blocked the neighbouring gate before without a clear seen since: one gate pitch (estimator.py)
     int32_t dt = dt_us(t, m.last_block_time_us);
-    if (dt > 0) speed = speed_of(11250, static_cast<uint32_t>(dt));
+    if (dt > 0 && !model_along) speed = speed_of(11250, static_cast<uint32_t>(dt));
   } else {
     m.entry_known = false;  // a re-entry after turning back in the slot, or the first move from rest
   }
-  if (model_ && ((m.velocity_mdeg_s > 0 && best_dir > 0) || (m.velocity_mdeg_s < 0 && best_dir < 0))) {
-    // the model's speed is current; a transit time is an average over the slot or pitch behind it
-    speed = abs32(m.velocity_mdeg_s);
-    m.entry_known = true;
-  }
+  if (model_along) m.entry_known = true;  // speed is the model's (above)
   m.drive_us = 0;
   m.in_gate = static_cast<int8_t>(gate);
   m.entry_dir = best_dir;
@@ -398,8 +396,8 @@ void Estimator::on_cleared(uint8_t gate, uint32_t t) {
   if (blocked_us < 1) blocked_us = 1;
   // Passing the beam means travelling one body length in the time it stayed blocked; a reversal inside the
   // beam travels at most v*T/4 <= L. Taken as a pass while entry_speed * T <= 2 L (estimator.py, _on_cleared).
-  // v * T in mdeg (float: one multiplication, where 64-bit integers would cost thousands of AVR cycles)
-  float vt = static_cast<float>(m.entry_speed_mdeg_s) * static_cast<float>(blocked_us) * 1e-6f;
+  // v * T in mdeg (float: one multiplication, where 64-bit integers would cost thousands of AVR cycles),
+  // computed only by the dead-reckoning rules that use it
   const float L = static_cast<float>(kBodyMdeg);
   int32_t quarter = blocked_us >> 2;
   bool passed;
@@ -409,10 +407,12 @@ void Estimator::on_cleared(uint8_t gate, uint32_t t) {
   } else if (m.drive_us > quarter) {
     passed = true;  // driven along its entry direction: it cannot have turned back
   } else if (m.entry_known) {
+    float vt = static_cast<float>(m.entry_speed_mdeg_s) * static_cast<float>(blocked_us) * 1e-6f;
     passed = vt >= 0.7f * L && vt <= 2.0f * L;  // coasting or braked: a pass covers L with L <= v T <= 2 L
   } else if (m.drive_us < -quarter) {
     passed = false;  // slow re-entry against a braking coil
   } else {
+    float vt = static_cast<float>(m.entry_speed_mdeg_s) * static_cast<float>(blocked_us) * 1e-6f;
     passed = vt <= 2.0f * L;  // estimator.py's rule
   }
   int8_t dir = passed ? m.entry_dir : static_cast<int8_t>(-m.entry_dir);

@@ -17,10 +17,7 @@ void GateDebouncer::sample(uint32_t blocked, uint32_t time_us) {
   // A gate that went back to its confirmed level was a glitch: no longer pending. One that moved away from
   // it starts a new run now.
   pending_ = raw_ ^ stable_;
-  uint32_t bit = 1;
-  for (uint8_t g = 0; g < kGates; ++g, bit <<= 1) {
-    if ((changed & bit) && (pending_ & bit)) since_us_[g] = time_us;
-  }
+  for (uint32_t started = changed & pending_; started;) since_us_[pop_lowest(&started)] = time_us;
 }
 
 uint8_t GateDebouncer::poll(uint32_t now_us, uint32_t debounce_us, GateEdge* out, uint8_t cap) {
@@ -28,9 +25,8 @@ uint8_t GateDebouncer::poll(uint32_t now_us, uint32_t debounce_us, GateEdge* out
   while (pending_ && n < cap) {
     // the oldest confirmed change first, so that edges leave in time order
     int8_t best = -1;
-    uint32_t bit = 1;
-    for (uint8_t g = 0; g < kGates; ++g, bit <<= 1) {
-      if (!(pending_ & bit)) continue;
+    for (uint32_t left = pending_; left;) {
+      uint8_t g = pop_lowest(&left);
       if (dt_us(now_us, since_us_[g]) < static_cast<int32_t>(debounce_us)) continue;
       if (best < 0 || dt_us(since_us_[g], since_us_[best]) < 0) best = static_cast<int8_t>(g);
     }

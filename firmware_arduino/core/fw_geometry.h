@@ -73,6 +73,32 @@ __attribute__((always_inline)) inline uint32_t bit32(uint8_t i) {
 }
 inline bool test32(uint32_t mask, uint8_t i) { return (mask & bit32(i)) != 0; }
 
+// Index of the lowest set bit of a non-zero mask, which it clears: loops over a mask's set bits cost per set
+// bit (a handful of coils or gates), not 32 passes of 32-bit shifts and tests (issue 6's loop budget).
+inline uint8_t pop_lowest(uint32_t* mask) {
+  uint32_t m = *mask;
+  uint8_t base = 0;
+  uint8_t b = static_cast<uint8_t>(m);
+  if (!b) {
+    base = 8;
+    b = static_cast<uint8_t>(m >> 8);
+    if (!b) {
+      base = 16;
+      b = static_cast<uint8_t>(m >> 16);
+      if (!b) {
+        base = 24;
+        b = static_cast<uint8_t>(m >> 24);
+      }
+    }
+  }
+  while (!(b & 1)) {
+    b = static_cast<uint8_t>(b >> 1);
+    ++base;
+  }
+  *mask = m & (m - 1);
+  return base;
+}
+
 // Coil whose slot (between gates coil-1 and coil) contains angle a.
 inline uint8_t slot_of(int32_t a) { return static_cast<uint8_t>(pitches_in(wrap(a) + kHalfPitch) & (kCoils - 1)); }
 
