@@ -15,6 +15,22 @@ int32_t atan_unit_cdeg(int32_t z) {
   return t1 + t2;
 }
 
+// floor(num * 2^15 / den) for 0 <= num <= den <= 32767, den > 0: the ratio's 15 fraction bits by long
+// division in 16-bit steps (the same value as the 32-bit division, at a fifth of its cost on the AVR).
+int32_t ratio_q15(uint16_t num, uint16_t den) {
+  if (num >= den) return 32768;
+  uint16_t r = num, q = 0;
+  for (uint8_t i = 0; i < 15; ++i) {
+    r = static_cast<uint16_t>(r << 1);  // r < den <= 32767: no overflow
+    q = static_cast<uint16_t>(q << 1);
+    if (r >= den) {
+      r = static_cast<uint16_t>(r - den);
+      q = static_cast<uint16_t>(q | 1);
+    }
+  }
+  return q;
+}
+
 }  // namespace
 
 int16_t atan2_cdeg(int32_t y, int32_t x) {
@@ -28,9 +44,9 @@ int16_t atan2_cdeg(int32_t y, int32_t x) {
   int32_t ay = y < 0 ? -y : y;
   int32_t a;
   if (ay <= ax) {
-    a = atan_unit_cdeg((ay << 15) / ax);
+    a = atan_unit_cdeg(ratio_q15(static_cast<uint16_t>(ay), static_cast<uint16_t>(ax)));
   } else {
-    a = 9000 - atan_unit_cdeg((ax << 15) / ay);
+    a = 9000 - atan_unit_cdeg(ratio_q15(static_cast<uint16_t>(ax), static_cast<uint16_t>(ay)));
   }
   if (x < 0) a = 18000 - a;
   if (y < 0) a = -a;
