@@ -66,10 +66,10 @@ static bool g_job_pass = false;
 void loop() {
   uint16_t t0 = board_ticks();
   wdt_reset();
-  uint32_t now = board_now_us();
   bool busy = false;
   uint16_t t1 = t0, t2 = t0, t3 = t0;
   if (!g_job_pass) {
+    uint32_t now = board_now_us();
     busy = feed_link(emass::fw::kLinkUsb, now);
     if (!busy) busy = feed_link(emass::fw::kLinkBluetooth, now);
     t1 = board_ticks();

@@ -764,8 +764,8 @@ void Device::poll(uint32_t now, bool light) {
     if (!control_phase_) control_phase_ = 1;
     return;
   }
-  // the control tick in five passes, each well inside the loop's budget: predict magnet 1, predict magnet
-  // 2, magnet 1's law, magnet 2's law with the settle check, then (if they change) the outputs
+  // the control tick in six job passes, each a bounded job: predict magnet 1, predict magnet 2, magnet 1's
+  // law, magnet 2's law, the settle check and the supply limit, then (if they change) the outputs
   if (plans_pending_) {
     last_job_ = 4;
     uint8_t mg = (plans_pending_ & 1) ? 0 : 1;
@@ -815,13 +815,13 @@ void Device::poll(uint32_t now, bool light) {
   if (control_phase_) {
     uint8_t phase = control_phase_;
     last_job_ = static_cast<uint8_t>(10 + phase);
-    control_phase_ = static_cast<uint8_t>(phase == 4 ? 0 : phase + 1);
+    control_phase_ = static_cast<uint8_t>(phase == 5 ? 0 : phase + 1);
     if (phase < 3) {
       est_.predict_one(static_cast<uint8_t>(phase - 1), now);
-    } else if (running_ && !plans_pending_ && phase == 3) {
-      run_law(0, now);
+    } else if (running_ && !plans_pending_ && phase < 5) {
+      run_law(static_cast<uint8_t>(phase - 3), now);
     } else if (running_ && !plans_pending_) {
-      control_tick(now);
+      control_tick(now);  // both laws ran: the settle check and the supply limit
     }
     return;
   }

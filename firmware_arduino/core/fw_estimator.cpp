@@ -93,14 +93,15 @@ int32_t Estimator::model_accel(uint8_t i, int32_t angle_e4, int32_t v, int32_t* 
   int32_t a = 0;
   if (drive_n_) {
     int32_t sum = 0;
-    for (uint8_t k = 0; k < drive_n_; ++k) {
+    uint8_t neg = drive_negative_;  // bit k for coil k of the list, shifted along (no variable shift)
+    for (uint8_t k = 0; k < drive_n_; ++k, neg = static_cast<uint8_t>(neg >> 1)) {
       int32_t dz = diff(angle_e4, drive_angle_[k]);
       // |dz| >> 11 as a byte move and a 16-bit shift (a 32-bit shift by 11 is an 11-step loop on the AVR)
       uint32_t adz = static_cast<uint32_t>(abs32(dz));
       if (adz >= (static_cast<uint32_t>(ft::kCoilLen) << ft::kCoilShift)) continue;  // beyond the support of f
       uint16_t idx = static_cast<uint16_t>(static_cast<uint16_t>(adz >> 8) >> (ft::kCoilShift - 8));
       int32_t f = coil_accel_at(static_cast<uint8_t>(idx));  // towards the coil centre (+1 magnet, I > 0)
-      if (drive_negative_ & (1u << k)) f = -f;
+      if (neg & 1) f = -f;
       sum += dz > 0 ? -f : f;
     }
     // |sum| <= 8 * 22914 and coil_q12_ <= 2^12 * 32 A / 16 A: the product stays below 2^31 (no 64-bit
