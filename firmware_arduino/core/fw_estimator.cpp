@@ -281,8 +281,14 @@ void Estimator::predict_one(uint8_t i, uint32_t now_us) {
         ++n;
         dt -= static_cast<int32_t>(kStepUs);
       }
-      if (m.in_gate >= 0) m.drive_us += drive_sign(i) * static_cast<int32_t>(kStepUs) * n;
-      m.last_update_us += kStepUs * n;
+      // n <= kMaxStepsPerCall: additions, not 32-bit products
+      int8_t sign = m.in_gate >= 0 ? drive_sign(i) : 0;
+      const int32_t step_us = static_cast<int32_t>(kStepUs);
+      const int32_t drive_step = sign > 0 ? step_us : (sign < 0 ? -step_us : 0);
+      for (uint8_t k = 0; k < n; ++k) {
+        m.drive_us += drive_step;
+        m.last_update_us += kStepUs;
+      }
       step_model(i & 1, n);
       return;
     }

@@ -45,7 +45,8 @@ inline int32_t diff(int32_t a, int32_t b) {
 
 // Centre of coil `coil`: a table instead of c * 112500, which is a libgcc call on the AVR.
 int32_t coil_angle(uint8_t coil);
-inline int32_t gate_angle(uint8_t gate) { return static_cast<int32_t>(gate & (kGates - 1)) * kPitch + kHalfPitch; }
+// (the coil table plus half a pitch: a multiplication by kPitch is a 32-bit libgcc call on the AVR)
+inline int32_t gate_angle(uint8_t gate) { return coil_angle(gate) + kHalfPitch; }
 
 // floor(a / kPitch) for a in [0, 64 pitches), by binary search with additions only: a 32-bit division
 // (~600 cycles) or multiplication (a libgcc call) on the AVR would cost far more.
