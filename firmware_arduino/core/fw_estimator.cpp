@@ -132,7 +132,10 @@ int32_t Estimator::model_accel(uint8_t i, int32_t angle_e4, int32_t v, int32_t* 
     // u <= 1953 (kMaxSpeedMdegS >> 10): (u^2 >> 8) * Q24 < 2^28
     uint16_t u = static_cast<uint16_t>(static_cast<uint16_t>(static_cast<uint32_t>(abs32(v)) >> 8) >> 2);
     uint32_t u2 = (static_cast<uint32_t>(u) * u) >> 8;
-    fc = static_cast<int32_t>((u2 * static_cast<uint32_t>(ft::kCentripetalFrictionQ24)) >> 16);
+    // u2 <= 14,899 and the constant fit 16 bits: one 16 x 16-bit product (the AVR's MUL), not 32 x 32
+    static_assert(ft::kCentripetalFrictionQ24 >= 0 && ft::kCentripetalFrictionQ24 < 65536, "16-bit product");
+    fc = static_cast<int32_t>((static_cast<uint32_t>(static_cast<uint16_t>(u2)) *
+                               static_cast<uint16_t>(ft::kCentripetalFrictionQ24)) >> 16);
   }
   int32_t hi = fc > fg ? fc : fg, lo = fc > fg ? fg : fc;
   *friction_out = hi + (lo >> 2) + (lo >> 3);
