@@ -101,6 +101,8 @@ void Device::reset_state(const DeviceConfig& config, uint32_t now) {
   nack_burst_ = 0;
   nack_window_us_ = now;
   coils_dirty_ = false;  // all off since .init3: the first COIL_STATE is the periodic one (or a change)
+  coil_change_unreported_ = false;
+  coils_changed_us_ = now;
   running_ = false;
   sc_id_ = sc_law_ = 0;
   sc_state_ = kScenarioIdle;
@@ -659,15 +661,14 @@ uint32_t Device::limit_coils(uint32_t mask) const {
   return mask;
 }
 
-void Device::drop_stale_coil_state() {
-  // A COIL_STATE built but not yet sent describes outputs that are about to change: it would reach the host
-  // after the command that changed them, carrying the old state. It is withdrawn (its counter value reused)
-  // and the new state is sent instead.
-  if (out_valid_ && out_type_ == kCoilState) {
-    out_valid_ = false;
-    --coil_counter_;
-    coils_dirty_ = true;
-  }
+void Device::note_coil_change(uint32_t now) {
+  // SPEC 3.2: a change-driven COIL_STATE carries the instant of the change, so the host can rebuild the
+  // coil currents exactly however late the frame goes out; a change superseded before it was reported still
+  // takes a counter value, so the host sees the lost state as a counter gap instead of never knowing.
+  if (coil_change_unreported_) ++coil_counter_;
+  coil_change_unreported_ = true;
+  coils_changed_us_ = now;
+  coils_dirty_ = true;
 }
 
 void Device::set_outputs(uint32_t mask, uint32_t negative, uint32_t now) {
@@ -679,22 +680,20 @@ void Device::set_outputs(uint32_t mask, uint32_t negative, uint32_t now) {
   }
   negative &= mask;
   if (mask == energised_ && negative == negative_) return;
-  drop_stale_coil_state();
+  note_coil_change(now);
   hal_.write_coils(mask, negative);
   est_.set_drive(mask, (caps_ & kCapBidirectional) ? 0x03 : 0x01, negative);
   guard_.set_energised(mask, now, max_on_us_);
   uint32_t off = energised_ & ~mask;  // their set-points go to 0
   energised_ = mask;
   negative_ = negative;
-  coils_dirty_ = true;
   while (off) current_ma_[pop_lowest(&off)] = 0;
 }
 
 void Device::all_coils_off(uint32_t now) {
   hal_.write_coils(0, 0);  // unconditionally, even if we believe they are off
-  if (energised_) drop_stale_coil_state();
+  if (energised_) note_coil_change(now);
   est_.set_drive(0, (caps_ & kCapBidirectional) ? 0x03 : 0x01);
-  if (energised_) coils_dirty_ = true;
   energised_ = negative_ = 0;
   memset(current_ma_, 0, sizeof current_ma_);
   memset(max_on_us_, 0, sizeof max_on_us_);
@@ -707,8 +706,9 @@ void Device::raise_fault(uint8_t code, uint8_t detail, uint32_t now) {
   bool were_on = energised_ != 0;
   all_coils_off(now);
   if (were_on) {
-    send_coil_state(now);
+    send_coil_state(coils_changed_us_);
     coils_dirty_ = false;
+    coil_change_unreported_ = false;
     last_coil_us_ = now;
   }
   if (running_) end_scenario(kScenarioFailed, code == kFaultMagnetLost ? kResultMagnetLost : kResultFault, now);
@@ -877,8 +877,9 @@ bool Device::stream_job(uint32_t now) {
   }
   if (coils_dirty_) {
     coils_dirty_ = false;
+    coil_change_unreported_ = false;
     last_coil_us_ = now;
-    return send_coil_state(now);
+    return send_coil_state(coils_changed_us_);
   }
   // the periodic streams take turns so that none starves the others; they wait for a quiet transmitter
   if (!quiet()) return false;

@@ -137,7 +137,7 @@ class Device {
   // Drives the outputs (current_ma_ holds the set-points); refuses anything while not armed.
   void set_outputs(uint32_t mask, uint32_t negative, uint32_t now);
   void all_coils_off(uint32_t now);
-  void drop_stale_coil_state();
+  void note_coil_change(uint32_t now);
   uint32_t limit_coils(uint32_t mask) const;
   void raise_fault(uint8_t code, uint8_t detail, uint32_t now);
   void safety_tick(uint32_t now);
@@ -206,6 +206,8 @@ class Device {
   int16_t current_ma_[kCoils];
   uint32_t max_on_us_[kCoils];
   bool coils_dirty_;
+  bool coil_change_unreported_;  // a change-driven COIL_STATE is owed (SPEC 3.2)
+  uint32_t coils_changed_us_;    // when the outputs took their present state
 
   // scenario
   bool running_;

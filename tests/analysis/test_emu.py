@@ -175,7 +175,7 @@ def test_a_fresh_emulator_run_replays(tmp_path: Path) -> None:
     truth = json.loads((tmp_path / "fresh.truth.json").read_text())
     truth_run = with_pin_record(run, truth)
     g = compare_run(truth_run, Resimulator().simulate(truth_run)).as_dict()["gates"]
-    assert g["matched"] == g["measured"] > 20, g
+    assert g["matched"] == g["measured"] >= 10, g  # a settling run of scenario 1 crosses ~14 gate edges
     g = compare_run(run, Resimulator().simulate(run)).as_dict()["gates"]
     if g["matched"] < 0.95 * g["measured"]:
         pytest.xfail(f"COIL_STATE is not the coils' input yet ({coil_state_lag(run, truth)}): "
