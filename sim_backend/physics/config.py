@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from emass.protocol.errors import ConfigError
+from emass.protocol.messages import SCENARIOS as PROTOCOL_SCENARIOS
 
 CONFIG_VERSION = 1
 DEFAULT_CONFIG_PATH = Path(__file__).with_name("default.toml")
@@ -327,15 +328,10 @@ class Scenario:
         return tuple(tuple(i + 1 for i in s) for s in self.coils)  # type: ignore[return-value]
 
 
-def _paper_range(first: int, last: int) -> tuple[int, ...]:
-    """Paper coils first..last (1-based, either direction) as 0-based indices in travel order."""
-    step = 1 if last >= first else -1
-    return tuple(k - 1 for k in range(first, last + step, step))
-
-
+# Table 2 and the Section 3.4 coil sets are defined once, with the protocol's scenario ids
+# (emass.protocol.messages.SCENARIOS); the physics only views them in its own terms.
 SCENARIOS: dict[int, Scenario] = {
-    1: Scenario(1, "I", (157.5, 202.5), (_paper_range(10, 15), _paper_range(24, 19))),
-    2: Scenario(2, "II", (247.5, 292.5), (_paper_range(10, 23), _paper_range(26, 27))),
-    3: Scenario(3, "III", (22.5, 337.5), (_paper_range(8, 3), _paper_range(26, 31))),
-    4: Scenario(4, "IV", (67.5, 112.5), (_paper_range(8, 7), _paper_range(24, 11))),
+    int(spec.scenario): Scenario(int(spec.scenario), spec.motor, (spec.target1_deg, spec.target2_deg),
+                                 (spec.coils1, spec.coils2))
+    for spec in PROTOCOL_SCENARIOS.values()
 }
