@@ -46,7 +46,7 @@ from emass.protocol.messages import (
     to_f32,
 )
 from emass.protocol.transport import open_transport
-from emass.sim_backend.estimator import signed_diff_deg
+from emass.sim_backend.physics.config import wrap_deg
 from emass.sim_backend.hostlink import HostLink
 
 LAWS = {"improved": ControlLaw.IMPROVED, "eq13": ControlLaw.EQ13, "stepping": ControlLaw.STEPPING}
@@ -155,7 +155,7 @@ def _run_on(link: HostLink, out: ScenarioOutcome, scenario: int, law: str, ideal
     if end.result == ScenarioResult.OK:
         out.settle_s = max(0.0, end.elapsed_us / 1e6 - SETTLE_TIME_S)
     out.reached = end.result == ScenarioResult.OK and all(
-        abs(signed_diff_deg(a, t)) <= SETTLE_TOL_DEG + 1e-6
+        abs(wrap_deg(a - t)) <= SETTLE_TOL_DEG + 1e-6
         for a, t in zip(out.reported_deg, out.targets_deg, strict=True))
     link.pump(HOLD_CHECK_S)
     device = getattr(link.transport, "device", None)

@@ -174,6 +174,23 @@ class LinkChannel:
         self.stats.bytes_delivered += len(out)
         return bytes(out)
 
+    def receive_chunks(self, t_s: float) -> list[tuple[float, float, bytes]]:
+        """What :meth:`receive` would return by ``t_s``, as (arrival of the first byte, time between bytes,
+        bytes) runs: for a receiver that needs each byte's arrival time."""
+        out: list[tuple[float, float, bytes]] = []
+        while self._chunks:
+            t0, dt, data = self._chunks[0]
+            if t0 > t_s + TIME_EPS_S:
+                break
+            ready = len(data) if dt == 0.0 else min(len(data), int((t_s - t0 + TIME_EPS_S) / dt) + 1)
+            out.append((t0, dt, bytes(data[:ready])))
+            if ready == len(data):
+                self._chunks.popleft()
+            else:
+                self._chunks[0] = (t0 + ready * dt, dt, data[ready:])
+            self.stats.bytes_delivered += ready
+        return out
+
     def next_arrival_s(self) -> float | None:
         """Time the next byte arrives at the far end, or None if nothing is in flight."""
         return self._chunks[0][0] if self._chunks else None

@@ -1,7 +1,8 @@
-"""``sim://``: the simulated coil driver behind the ordinary transport interface.
+"""``sim://``: the simulated coil driver (the firmware core against the physics) behind the transport interface.
 
 ``open_transport("sim://?clock=virtual&seed=1&loss=0.01")`` gives a transport whose far end is a
-:class:`~emass.sim_backend.device.SimDevice`. URL query options (all optional):
+:class:`~emass.sim_backend.device.SimDevice`: the firmware of ``firmware_arduino/core`` compiled for this
+machine. URL query options (all optional):
 
 ==================  ==========  ====================================================================
 option              default     meaning
@@ -11,14 +12,15 @@ option              default     meaning
                                 device runs in a thread paced to the wall clock (``realtime=1`` too)
 ``seed``            0           seed of the plant's sensor noise and of the link impairments
 ``loss`` ``flip``   0           SIM_LINK_LOSS / SIM_LINK_FLIP per byte (:mod:`emass.sim_backend.link`)
-``baud``            0           SIM_LINK_BAUD (0 = unlimited; 9600 or 115200 like an HC-05)
+``baud``            115200      SIM_LINK_BAUD: the UART rate of the link and the firmware (0 = unlimited)
 ``latency``         0           SIM_LINK_LATENCY_S
 ``disconnect``      0           SIM_LINK_DISCONNECT_S, with ``down`` = SIM_LINK_DOWN_S
 ``imu``             1           the device has an IMU (capability bit IMU)
-``bidirectional``   1           H-bridge drivers (capability BIDIRECTIONAL); 0 = the prototype's switches
+``bidirectional``   0           H-bridge drivers (capability BIDIRECTIONAL); 0 = the prototype's switches
 ``ideal_sensing``   0           every scenario uses the true magnet positions
 ``config``          (default)   a physics TOML file
-``loop_dt``         0.001       device control-loop period (s)
+``loop_us``         20          device time one firmware main-loop pass takes
+``step_us``         1000        co-simulation window of firmware and physics
 ``record_tx``       0           keep a log of every frame the device sends (tests)
 ==================  ==========  ====================================================================
 
@@ -36,7 +38,7 @@ from urllib.parse import parse_qsl, urlsplit
 from emass.protocol.clock import VirtualClock, WallClock
 from emass.protocol.errors import ConfigError
 from emass.protocol.transport import BaseTransport, register_scheme
-from emass.sim_backend.device import DeviceOptions, SimDevice
+from emass.sim_backend.device import DEFAULT_BAUD, DeviceOptions, SimDevice
 from emass.sim_backend.link import TIME_EPS_S, ImpairedLink, LinkImpairments
 
 MAX_CATCHUP_S = 0.02
@@ -51,6 +53,9 @@ class SimEngine:
 
     def __init__(self, options: DeviceOptions | None = None, impairments: LinkImpairments | None = None,
                  start_s: float = 0.0) -> None:
+        impairments = impairments or LinkImpairments(baud=DEFAULT_BAUD)
+        options = options or DeviceOptions()
+        options.baud = impairments.baud  # one UART rate: the link's and the firmware's
         self.link = ImpairedLink(impairments)
         self.device = SimDevice(self.link, options, start_s=start_s)
 
@@ -95,7 +100,7 @@ class SimEngine:
         if not stop_on_output or arrived():
             dev.run_until(t_s)
             return t_s
-        dt = dev.options.loop_dt_s
+        dt = dev.options.step_s
         while dev.t_s + dt <= t_s + TIME_EPS_S:
             dev.run_until(dev.t_s + dt)
             if arrived():
@@ -130,10 +135,11 @@ def parse_sim_url(url: str, **overrides: Any) -> SimOptions:
     def num(key: str, kind: type, default: Any) -> Any:
         if key not in raw:
             return default
+        value = raw.pop(key)
         try:
-            return kind(raw.pop(key))
+            return kind(value)
         except ValueError:
-            raise ConfigError(f"sim:// option {key}={raw.get(key, '?')!r}: not a {kind.__name__}") from None
+            raise ConfigError(f"sim:// option {key}={value!r}: not a {kind.__name__}") from None
 
     def flag(key: str, default: bool) -> bool:
         if key not in raw:
@@ -150,15 +156,16 @@ def parse_sim_url(url: str, **overrides: Any) -> SimOptions:
         raise ConfigError(f"sim:// option clock={clock!r}: expected 'virtual' or 'wall'")
     seed = num("seed", int, 0)
     imp = LinkImpairments(loss=num("loss", float, 0.0), flip=num("flip", float, 0.0),
-                          baud=num("baud", int, 0), latency_s=num("latency", float, 0.0),
+                          baud=num("baud", int, DEFAULT_BAUD), latency_s=num("latency", float, 0.0),
                           disconnect_s=num("disconnect", float, 0.0), down_s=num("down", float, 0.0),
                           seed=seed)
-    dev = DeviceOptions(imu=flag("imu", True), bidirectional=flag("bidirectional", True), seed=seed,
-                        loop_dt_s=num("loop_dt", float, 0.001), ideal_sensing=flag("ideal_sensing", False),
+    dev = DeviceOptions(imu=flag("imu", True), bidirectional=flag("bidirectional", False), seed=seed,
+                        loop_us=num("loop_us", int, 20), step_s=num("step_us", float, 1000.0) * 1e-6,
+                        baud=imp.baud, ideal_sensing=flag("ideal_sensing", False),
                         mechanism_path=raw.pop("config", None) or None, record_tx=flag("record_tx", False))
     if raw:
         known = "clock, realtime, seed, loss, flip, baud, latency, disconnect, down, imu, bidirectional, " \
-                "ideal_sensing, config, loop_dt, record_tx"
+                "ideal_sensing, config, loop_us, step_us, record_tx"
         raise ConfigError(f"unknown sim:// option {sorted(raw)[0]!r} (known: {known})")
     return SimOptions(clock=clock, device=dev, impairments=imp)
 
@@ -196,7 +203,7 @@ class SimTransport(BaseTransport):
         return time.monotonic() - self._t0
 
     def _realtime_loop(self) -> None:
-        period = self.engine.device.options.loop_dt_s
+        period = self.engine.device.options.step_s
         while not self._closed:
             with self._lock:
                 behind = self.engine.pace(self._now()) < self._now() - period

@@ -366,8 +366,11 @@ uint8_t Device::cmd_run_scenario(const uint8_t* p, uint8_t len, uint32_t now) {
     target[0] = from_cdeg(kTableTargets[m.scenario - 1][0]);
     target[1] = from_cdeg(kTableTargets[m.scenario - 1][1]);
   }
+  bool ideal = (m.flags & kRunIdealSensing) || force_ideal_;
+  if ((m.flags & kRunIdealSensing) && !(caps_ & kCapSimulated)) return kErrOutOfRange;  // no true positions
   if (state_ != kDeviceArmed || running_) return kErrBadState;
-  if (!est_.usable(0) || !est_.usable(1)) return kErrBadState;  // SET_ESTIMATE first
+  if (!ideal && (!est_.usable(0) || !est_.usable(1))) return kErrBadState;  // SET_ESTIMATE first
+  ideal_ = ideal;
   bool active[2] = {true, true};
   uint8_t err = start_scenario(m.scenario, law, target, c1, n1, c2, n2, active, now);
   if (err) return err;
@@ -716,11 +719,18 @@ void Device::raise_fault(uint8_t code, uint8_t detail, uint32_t now) {
     faults_ = static_cast<uint16_t>(faults_ | fault_bit(code));
     if (state_ != kDeviceEstop) state_ = kDeviceFault;
   }
+  last_fault_code_ = code;
+  last_fault_detail_ = detail;
   Fault f;
   f.device_time_us = now;
   f.code = code;
   f.detail = detail;
   send_msg(f);
+}
+
+void Device::set_truth(const int32_t angle_e4[2], const int32_t velocity_mdeg_s[2], uint32_t now) {
+  if (!ideal_run()) return;
+  for (uint8_t m = 0; m < kMagnets; ++m) est_.set_truth(m, angle_e4[m], velocity_mdeg_s[m], now);
 }
 
 void Device::safety_tick(uint32_t now) {
@@ -796,7 +806,8 @@ void Device::poll(uint32_t now, bool light) {
     last_job_ = 8;
     edge_pending_ = false;
     int8_t lost = est_.on_edge(edge_.gate, edge_.blocked != 0, edge_.time_us);
-    if (lost >= 0 && (state_ == kDeviceArmed || state_ == kDeviceRunning)) {
+    // an ideal-sensing run does not use the estimate
+    if (lost >= 0 && !ideal_run() && (state_ == kDeviceArmed || state_ == kDeviceRunning)) {
       raise_fault(kFaultMagnetLost, static_cast<uint8_t>(lost), now);
     }
     return;

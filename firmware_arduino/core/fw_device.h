@@ -95,9 +95,24 @@ class Device {
   uint8_t scenario_state() const { return sc_state_; }
   uint8_t scenario_result() const { return sc_result_; }
   const MagnetPlan& plan(uint8_t magnet) const { return plan_[magnet % kMagnets]; }
+  uint8_t scenario_law() const { return sc_law_; }
+  // The last FAULT this device raised (code 0: none since begin) and its detail (the coil, the magnet).
+  uint8_t last_fault_code() const { return last_fault_code_; }
+  uint8_t last_fault_detail() const { return last_fault_detail_; }
+
+  // ---- ideal sensing (RUN_SCENARIO flags bit0; only a board with the SIMULATED capability accepts it):
+  // the scenario's law runs on the true positions that the simulated board hands in with set_truth.
+  bool ideal_run() const { return ideal_ && running_; }
+  // Every scenario runs with ideal sensing (the simulated board's ideal_sensing option).
+  void force_ideal_sensing(bool on) { force_ideal_ = on; }
+  void set_truth(const int32_t angle_e4[2], const int32_t velocity_mdeg_s[2], uint32_t now_us);
 
  private:
   uint8_t last_job_ = 0;
+  bool ideal_ = false;
+  bool force_ideal_ = false;
+  uint8_t last_fault_code_ = 0;
+  uint8_t last_fault_detail_ = 0;
   bool edge_pending_ = false;  // edge_ was reported (GATE_EVENT) but not yet given to the estimator
   GateEdge edge_ = {};
   uint8_t rx_pending_ = 0;  // bit per link: a completed command frame waits for its poll() job

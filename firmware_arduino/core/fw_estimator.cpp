@@ -189,6 +189,15 @@ void Estimator::step_model(uint8_t i, uint8_t n) {
   m.angle_e4 = wrap(centre + off);
 }
 
+void Estimator::set_truth(uint8_t i, int32_t angle_e4, int32_t velocity_mdeg_s, uint32_t now_us) {
+  MagnetEstimate& m = m_[i % kMagnets];
+  m.angle_e4 = angle_e4;
+  m.velocity_mdeg_s = velocity_mdeg_s;
+  m.valid = true;
+  m.lost = false;
+  m.last_update_us = now_us;
+}
+
 void Estimator::reset(int32_t angle1_e4, int32_t angle2_e4, uint32_t now_us) {
   int32_t a[kMagnets] = {angle1_e4, angle2_e4};
   for (uint8_t i = 0; i < kMagnets; ++i) {

@@ -104,6 +104,8 @@ class Estimator {
   void set_model(bool on, int16_t coil_current_ma);
   bool model() const { return model_; }
 
+  // Overwrites magnet i's estimate with a true position (ideal sensing on the simulated board).
+  void set_truth(uint8_t i, int32_t angle_e4, int32_t velocity_mdeg_s, uint32_t now_us);
   // Feeds one debounced edge. Returns the index (0/1) of a magnet this edge marked lost, else -1.
   int8_t on_edge(uint8_t gate, bool blocked, uint32_t time_us);
 
