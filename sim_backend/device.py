@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import subprocess
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -165,9 +166,10 @@ class SimDevice:
         t = self.t_s if t_s is None else t_s
         return int(round((t - self._boot_s) * 1e6)) & 0xFFFF_FFFF
 
-    def run_until(self, t_s: float) -> None:
+    def run_until(self, t_s: float, stop: Callable[[], bool] | None = None) -> float:
         """Run firmware, plant and link up to simulation time ``t_s`` (or the end of the pass that
-        reaches it: the device may be up to one main-loop pass ahead)."""
+        reaches it: the device may be up to one main-loop pass ahead), or only until the first window
+        after which ``stop()`` is true; returns the simulation time reached."""
         target = int(math.floor((t_s - self._boot_s) * 1e6 + 1e-6))
         step_us = max(1, int(round(self.options.step_s * 1e6)))
         idle_us = int(IDLE_STEP_S * 1e6)
@@ -175,6 +177,10 @@ class SimDevice:
             quiet = self._energised == 0 and self._plant_resting()
             end = min(target, self._us + (idle_us if quiet else step_us))
             self._window(end)
+            if stop is not None and stop():
+                break
+        # the target microsecond is reached: that is the target (float times differ in their last bits)
+        return t_s if self._us >= target else self.t_s
 
     def _unwrap(self, t_us: int) -> int:
         """A u32 device time near now as microseconds since boot."""

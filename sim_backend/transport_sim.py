@@ -86,7 +86,7 @@ class SimEngine:
     def run_until(self, t_s: float, stop_on_output: bool = False) -> float:
         """Advance to ``t_s`` and return the time reached.
 
-        With ``stop_on_output``, stop after the first loop period at whose end device bytes have newly
+        With ``stop_on_output``, stop after the first co-simulation window at whose end device bytes have newly
         reached the host (so that a host waiting in ``read`` gets them at once). Bytes already waiting at
         the start do not stop it: the host is not reading, the bytes queue as in an OS serial buffer.
         """
@@ -100,13 +100,7 @@ class SimEngine:
         if not stop_on_output or arrived():
             dev.run_until(t_s)
             return t_s
-        dt = dev.options.step_s
-        while dev.t_s + dt <= t_s + TIME_EPS_S:
-            dev.run_until(dev.t_s + dt)
-            if arrived():
-                return dev.t_s
-        dev.run_until(t_s)
-        return t_s
+        return min(t_s, dev.run_until(t_s, stop=arrived))
 
 
 @dataclass(slots=True)
