@@ -83,12 +83,14 @@ class SimEngine:
         self.run_until(min(wall_s, self.t_s + MAX_CATCHUP_S))
         return self.t_s
 
-    def run_until(self, t_s: float, stop_on_output: bool = False) -> float:
+    def run_until(self, t_s: float, stop_on_output: bool = False, t_from: float | None = None) -> float:
         """Advance to ``t_s`` and return the time reached.
 
         With ``stop_on_output``, stop after the first co-simulation window at whose end device bytes have newly
-        reached the host (so that a host waiting in ``read`` gets them at once). Bytes already waiting at
-        the start do not stop it: the host is not reading, the bytes queue as in an OS serial buffer.
+        reached the host, and return when the first of them arrived (so that a host waiting in ``read`` gets
+        them at once; the device may then be up to a window ahead of the host). Bytes already waiting at
+        the host's time ``t_from`` do not stop it: the host is not reading, the bytes queue as in an OS
+        serial buffer.
         """
         dev = self.device
         to_host = self.link.to_host
@@ -97,10 +99,19 @@ class SimEngine:
             nxt = to_host.next_arrival_s()
             return nxt is not None and nxt <= dev.t_s + TIME_EPS_S
 
-        if not stop_on_output or arrived():
+        first = to_host.next_arrival_s()
+        waiting = first is not None and first <= (dev.t_s if t_from is None else t_from) + TIME_EPS_S
+        if not stop_on_output or waiting:
             dev.run_until(t_s)
             return t_s
-        return min(t_s, dev.run_until(t_s, stop=arrived))
+        if first is not None and first <= dev.t_s + TIME_EPS_S:
+            return min(t_s, first)  # they arrived while the device was ahead of the host
+        reached = dev.run_until(t_s, stop=arrived)
+        first = to_host.next_arrival_s()
+        if first is None or first > reached + TIME_EPS_S:
+            return t_s if reached >= t_s else reached
+        # the device may have run to the end of its window: the host takes the bytes when they arrive
+        return min(t_s, first)
 
 
 @dataclass(slots=True)
@@ -187,7 +198,7 @@ class SimTransport(BaseTransport):
     # ------------------------------------------------------------------ lockstep
 
     def _advance_hook(self, t_from: float, t_to: float) -> None:
-        reached = self.engine.run_until(t_to, stop_on_output=True)
+        reached = self.engine.run_until(t_to, stop_on_output=True, t_from=t_from)
         if reached < t_to:
             self.clock.stop_early(reached)  # type: ignore[union-attr]
 
