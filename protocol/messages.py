@@ -352,12 +352,12 @@ PARAM_SPECS: dict[Param, ParamSpec] = {
         ParamSpec(
             Param.CONTROL_LAW,
             "CONTROL_LAW",
-            13.0,
+            2.0,
             1.0,
             13.0,
             integer=True,
             allowed=_LAWS,
-            meaning="default control law",
+            meaning="default control law (2 improved: settles all four scenarios; 13: the paper's eq. 13)",
         ),
         ParamSpec(
             Param.WATCHDOG_TIMEOUT_S, "WATCHDOG_TIMEOUT_S", 0.5, 0.05, 10.0, meaning="host heartbeat watchdog"

@@ -20,7 +20,7 @@ namespace {
 
 // SPEC section 3.4, index = parameter id - 1. Kept in flash on the AVR (SRAM is the scarce resource).
 const float kDefault[kParamCount] FW_PROGMEM = {
-    10.0f, 0.1125f, 1.0f, 13.0f, 0.5f, 0.5f, 5.0f, 4.0f, 200.0f, 100.0f, 20.0f,
+    10.0f, 0.1125f, 1.0f, 2.0f, 0.5f, 0.5f, 5.0f, 4.0f, 200.0f, 100.0f, 20.0f,
     90.0f, 270.0f, 0.573f, 0.3f, 10.0f, 10.0f, 10.0f, 10.0f, 30.0f, 0.0f};
 const float kMin[kParamCount] FW_PROGMEM = {
     0.0f, 0.0f, 0.01f, 1.0f, 0.05f, 0.01f, 0.01f, 1.0f, 0.0f, 0.0f, 0.0f,
