@@ -188,7 +188,7 @@ def test_param_specs_cover_spec_table() -> None:
         assert spec.min <= spec.default <= spec.max
         assert spec.check(spec.default) == pytest.approx(spec.default, rel=1e-7)
     law = PARAM_SPECS[Param.CONTROL_LAW]
-    assert law.default == ControlLaw.EQ13 and law.allowed == {1, 2, 11, 12, 13}
+    assert law.default == ControlLaw.IMPROVED and law.allowed == {1, 2, 11, 12, 13}
     assert PARAM_SPECS[Param.MAX_COILS_ON].check(3.6) == 4.0  # integer parameters round to nearest
     # comparisons in binary32, as on the device: 0.01 arrives as 0.0099999998 and is accepted
     assert PARAM_SPECS[Param.STEP_DWELL_S].check(struct.unpack("<f", struct.pack("<f", 0.01))[0]) > 0
