@@ -88,13 +88,17 @@ $(FUZZ_BIN): apt $(wildcard protocol/cpp/*.cpp protocol/cpp/*.h tests/protocol/f
 	  clang++ -std=c++17 -O1 -g -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all \
 	    -Iprotocol/cpp protocol/cpp/*.cpp tests/protocol/fuzz/fuzz_frame_decoder.cpp -o $@; fi
 
+# The short run's output is filtered by tests/tools/run_fuzz.sh, which keeps the fuzzer's exit status: a
+# crash fails make test (tests/test_makefile_gates.py checks it with a crashing target).
+FUZZ_CORPUS := $(BUILD)/fuzz/corpus protocol/vectors/corpus
+FUZZ_SHORT_SECONDS ?= 60
 fuzz-short: $(FUZZ_BIN)
-	@if [ -x $(FUZZ_BIN) ]; then echo "== libFuzzer (60 s)"; mkdir -p $(BUILD)/fuzz/corpus; \
-	  $(FUZZ_BIN) -max_total_time=60 -max_len=512 -print_final_stats=0 $(BUILD)/fuzz/corpus protocol/vectors/corpus 2>&1 | tail -3; fi
+	@echo "== libFuzzer ($(FUZZ_SHORT_SECONDS) s)"
+	@tests/tools/run_fuzz.sh $(FUZZ_BIN) $(FUZZ_SHORT_SECONDS) $(FUZZ_CORPUS)
 
 fuzz: $(FUZZ_BIN)
 	mkdir -p $(BUILD)/fuzz/corpus
-	$(FUZZ_BIN) -max_total_time=$${FUZZ_SECONDS:-1800} -max_len=512 $(BUILD)/fuzz/corpus protocol/vectors/corpus
+	$(FUZZ_BIN) -max_total_time=$${FUZZ_SECONDS:-1800} -max_len=512 -artifact_prefix=$(BUILD)/fuzz/ $(FUZZ_CORPUS)
 
 # ---------------------------------------------------------------- demo
 # The main job on the simulated backend: the paper's four malfunctions through the protocol (table), then
