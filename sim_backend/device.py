@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import math
 import subprocess
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -166,18 +165,17 @@ class SimDevice:
         t = self.t_s if t_s is None else t_s
         return int(round((t - self._boot_s) * 1e6)) & 0xFFFF_FFFF
 
-    def run_until(self, t_s: float, stop: Callable[[], bool] | None = None) -> float:
+    def run_until(self, t_s: float, stop_on_tx: bool = False) -> float:
         """Run firmware, plant and link up to simulation time ``t_s`` (or the end of the pass that
-        reaches it: the device may be up to one main-loop pass ahead), or only until the first window
-        after which ``stop()`` is true; returns the simulation time reached."""
+        reaches it: the device may be up to one main-loop pass ahead), or with ``stop_on_tx`` only until
+        the end of the first pass that sent bytes; returns the simulation time reached."""
         target = int(math.floor((t_s - self._boot_s) * 1e6 + 1e-6))
         step_us = max(1, int(round(self.options.step_s * 1e6)))
         idle_us = int(IDLE_STEP_S * 1e6)
         while self._us < target:
             quiet = self._energised == 0 and self._plant_resting()
             end = min(target, self._us + (idle_us if quiet else step_us))
-            self._window(end)
-            if stop is not None and stop():
+            if self._window(end, stop_on_tx) and stop_on_tx:
                 break
         # the target microsecond is reached: that is the target (float times differ in their last bits)
         return t_s if self._us >= target else self.t_s
@@ -191,13 +189,14 @@ class SimDevice:
         v = self.plant.velocities_deg_s
         return v[0] == 0.0 and v[1] == 0.0
 
-    def _window(self, end_us: int) -> None:
+    def _window(self, end_us: int, stop_on_tx: bool = False) -> bool:
+        """One co-simulation window (the module docstring); True if it sent bytes."""
         fw = self.firmware
         self.counters.windows += 1
         self._feed_host(end_us)
         if self.options.ideal_sensing or self._energised:
             self._feed_truth()
-        reached_us = self._unwrap(fw.run(end_us))
+        reached_us = self._unwrap(fw.run(end_us, stop_on_tx))
         events = fw.take_coils()
         if events:
             for t, energised, negative in events:
@@ -208,7 +207,7 @@ class SimDevice:
         self.t_s = self._boot_s + reached_us * 1e-6
         if reached_us >= self._next_imu_us:
             self._feed_accel()
-        self._collect()
+        return self._collect()
 
     def _advance_plant(self, t_us: int, force: bool = False) -> None:
         """Bring the plant to ``t_us``. While every coil is off and both magnets rest, nothing can change
@@ -259,15 +258,17 @@ class SimDevice:
         self.firmware.truth((int(round(a[0] * 1e4)), int(round(a[1] * 1e4))),
                             (int(round(v[0] * 1e3)), int(round(v[1] * 1e3))))
 
-    def _collect(self) -> None:
-        """The firmware's bytes onto the link, at the device times they were written."""
+    def _collect(self) -> bool:
+        """The firmware's bytes onto the link, at the device times they were written; True if any."""
         boot = self._boot_s
         send = self.link.to_host.send
-        for t, data in self.firmware.take_tx(0):
+        chunks = self.firmware.take_tx(0)
+        for t, data in chunks:
             send(data, boot + self._unwrap(t) * 1e-6)
             if self._tx_decoder is not None:
                 self._record(data)
         self.firmware.take_tx(1)  # the HC-05 link is not connected in the simulation
+        return bool(chunks)
 
     def _record(self, data: bytes) -> None:
         assert self._tx_decoder is not None

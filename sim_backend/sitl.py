@@ -25,7 +25,7 @@ from pathlib import Path
 
 from emass.protocol.errors import EmassError
 
-ABI = 1
+ABI = 2
 """EMASS_SITL_ABI of emass_sitl.h this module speaks."""
 
 
@@ -141,7 +141,7 @@ def lib() -> C.CDLL:
             L.emass_sitl_gate.argtypes = [vp, u32, u8, u8]
             L.emass_sitl_accel.argtypes = [vp, C.c_int16, C.c_int16, C.c_int16]
             L.emass_sitl_truth.argtypes = [vp, C.POINTER(C.c_int32), C.POINTER(C.c_int32)]
-            L.emass_sitl_run.argtypes = [vp, u32]
+            L.emass_sitl_run.argtypes = [vp, u32, u32]
             L.emass_sitl_run.restype = u32
             L.emass_sitl_take_tx.argtypes = [vp, u8, C.POINTER(u8), u32, C.POINTER(u32), C.POINTER(u16), u32]
             L.emass_sitl_take_tx.restype = u32
@@ -227,9 +227,10 @@ class Firmware:
         self._velocities[0], self._velocities[1] = velocity_mdeg_s
         self._lib.emass_sitl_truth(self._ptr, self._angles, self._velocities)
 
-    def run(self, until_us: int) -> int:
-        """Main-loop passes until device time ``until_us`` (u32); returns the device time reached."""
-        return int(self._run(self._ptr, until_us & 0xFFFF_FFFF))
+    def run(self, until_us: int, stop_on_tx: bool = False) -> int:
+        """Main-loop passes until device time ``until_us`` (u32), or with ``stop_on_tx`` until the first
+        pass that sent bytes on the USB link; returns the device time reached."""
+        return int(self._run(self._ptr, until_us & 0xFFFF_FFFF, 1 if stop_on_tx else 0))
 
     def take_tx(self, link: int) -> list[tuple[int, bytes]]:
         """(write time, bytes) chunks the firmware queued on ``link`` since the last call."""

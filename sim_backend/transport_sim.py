@@ -41,6 +41,8 @@ from emass.protocol.transport import BaseTransport, register_scheme
 from emass.sim_backend.device import DEFAULT_BAUD, DeviceOptions, SimDevice
 from emass.sim_backend.link import TIME_EPS_S, ImpairedLink, LinkImpairments
 
+DEVICE_TICK_S = 1e-6
+"""The device's time resolution (its clock counts microseconds)."""
 MAX_CATCHUP_S = 0.02
 """Real-time pacing: the most simulated time one pacing step may run (see :meth:`SimEngine.pace`)."""
 _MAX_BLOCK_S = 3600.0
@@ -86,32 +88,26 @@ class SimEngine:
     def run_until(self, t_s: float, stop_on_output: bool = False, t_from: float | None = None) -> float:
         """Advance to ``t_s`` and return the time reached.
 
-        With ``stop_on_output``, stop after the first co-simulation window at whose end device bytes have newly
-        reached the host, and return when the first of them arrived (so that a host waiting in ``read`` gets
-        them at once; the device may then be up to a window ahead of the host). Bytes already waiting at
-        the host's time ``t_from`` do not stop it: the host is not reading, the bytes queue as in an OS
-        serial buffer.
+        With ``stop_on_output``, stop when device bytes newly reach the host (so that a host waiting in
+        ``read`` gets them at once): the device runs to the pass that sends them, then on to their arrival.
+        Bytes already waiting at the host's time ``t_from`` do not stop it: the host is not reading, the
+        bytes queue as in an OS serial buffer.
         """
         dev = self.device
         to_host = self.link.to_host
-
-        def arrived() -> bool:
-            nxt = to_host.next_arrival_s()
-            return nxt is not None and nxt <= dev.t_s + TIME_EPS_S
-
         first = to_host.next_arrival_s()
         waiting = first is not None and first <= (dev.t_s if t_from is None else t_from) + TIME_EPS_S
         if not stop_on_output or waiting:
             dev.run_until(t_s)
             return t_s
-        if first is not None and first <= dev.t_s + TIME_EPS_S:
-            return min(t_s, first)  # they arrived while the device was ahead of the host
-        reached = dev.run_until(t_s, stop=arrived)
-        first = to_host.next_arrival_s()
-        if first is None or first > reached + TIME_EPS_S:
-            return t_s if reached >= t_s else reached
-        # the device may have run to the end of its window: the host takes the bytes when they arrive
-        return min(t_s, first)
+        while True:
+            first = to_host.next_arrival_s()
+            if first is not None and first <= dev.t_s + DEVICE_TICK_S:
+                return min(t_s, first)  # (the device counts whole microseconds)
+            end = t_s if first is None else min(t_s, first)
+            reached = dev.run_until(end, stop_on_tx=first is None)
+            if reached >= t_s:
+                return t_s
 
 
 @dataclass(slots=True)

@@ -23,7 +23,7 @@
 extern "C" {
 #endif
 
-#define EMASS_SITL_ABI 1
+#define EMASS_SITL_ABI 2
 
 typedef struct {
   uint16_t capabilities; /* Capability bits announced in HELLO_REPLY (IMU follows imu_present) */
@@ -73,9 +73,11 @@ void emass_sitl_gate(void* s, uint32_t t_us, uint8_t gate, uint8_t blocked);
 void emass_sitl_accel(void* s, int16_t ax, int16_t ay, int16_t az);
 /* True magnet positions (1e-4 deg, mdeg/s), used only by scenarios run with ideal sensing. */
 void emass_sitl_truth(void* s, const int32_t angle_e4[2], const int32_t velocity_mdeg_s[2]);
-/* Runs main-loop passes until device time reaches until_us (or the coil-event record is full); returns the
- * device time reached (the end of the last pass). */
-uint32_t emass_sitl_run(void* s, uint32_t until_us);
+/* Runs main-loop passes until device time reaches until_us (or the coil-event record is full, or, with
+ * EMASS_SITL_STOP_ON_TX in flags, a pass wrote bytes on link 0); returns the device time reached (the end
+ * of the last pass). */
+#define EMASS_SITL_STOP_ON_TX 1u
+uint32_t emass_sitl_run(void* s, uint32_t until_us, uint32_t flags);
 /* Takes the bytes `link` put on its wire since the last call: data into `out`, and per chunk its write
  * time and length. Returns the number of chunks (at most chunk_cap; the rest stay for the next call). */
 uint32_t emass_sitl_take_tx(void* s, uint8_t link, uint8_t* out, uint32_t out_cap, uint32_t* chunk_t_us,

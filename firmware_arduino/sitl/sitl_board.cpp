@@ -209,14 +209,16 @@ class SitlBoard : public emass::fw::Hal {
     truth_set_ = true;
   }
 
-  uint32_t run(uint32_t until_us) {
+  uint32_t run(uint32_t until_us, uint32_t flags) {
     while (dt_us(until_us, now_) > 0) {
       if (truth_set_ && device_.ideal_run()) device_.set_truth(truth_angle_, truth_velocity_, now_);
+      uint32_t chunks = tx_[0].n_chunks;
       loop_.pass(*this, device_);
       ++passes_;
       now_ += pass_us_;
       now64_ += pass_us_;
       if (coil_count_ >= kCoilEvents - 4) break;  // the caller must take the events first
+      if ((flags & EMASS_SITL_STOP_ON_TX) && tx_[0].n_chunks != chunks) break;
     }
     return now_;
   }
@@ -360,7 +362,7 @@ void emass_sitl_truth(void* s, const int32_t angle_e4[2], const int32_t velocity
   board(s)->truth(angle_e4, velocity_mdeg_s);
 }
 
-uint32_t emass_sitl_run(void* s, uint32_t until_us) { return board(s)->run(until_us); }
+uint32_t emass_sitl_run(void* s, uint32_t until_us, uint32_t flags) { return board(s)->run(until_us, flags); }
 
 uint32_t emass_sitl_take_tx(void* s, uint8_t link, uint8_t* out, uint32_t out_cap, uint32_t* chunk_t_us,
                             uint16_t* chunk_len, uint32_t chunk_cap) {

@@ -32,7 +32,7 @@ from emass.sim_backend.hostlink import HostLink
 @pytest.mark.parametrize("url, needle", [
     ("sim://?bogus=1", "bogus"), ("sim://?loss=2", "SIM_LINK_LOSS"), ("sim://?clock=fast", "clock"),
     ("sim://?seed=x", "seed"), ("sim://?imu=maybe", "imu"), ("sim://host/path", "query"),
-    ("sim://?baud=-5", "SIM_LINK_BAUD"), ("sim://?loop_dt=1", "loop_dt"),
+    ("sim://?baud=-5", "SIM_LINK_BAUD"), ("sim://?loop_us=0", "loop_us"), ("sim://?step_us=1e6", "step_us"),
 ])
 def test_bad_sim_url_names_the_option(url: str, needle: str) -> None:
     with pytest.raises(ConfigError, match=needle):
@@ -46,7 +46,8 @@ def test_hello_reply_says_simulated() -> None:
         reply = link.wait_for(lambda m: isinstance(m, HelloReply), 1.0, since=0)
         assert reply is not None
         assert reply.board == Board.SIMULATED
-        assert reply.capabilities == Capability.SIMULATED | Capability.IMU | Capability.BIDIRECTIONAL
+        # the firmware's capabilities on a simulated board: the rig's one-way switches by default
+        assert reply.capabilities == Capability.SIMULATED | Capability.IMU | Capability.SERIAL1
         # the first 8 bytes of a commit of this repository (others may have committed since it was read)
         prefix = reply.build_hash.hex()
         assert prefix != "00" * 8
@@ -55,11 +56,18 @@ def test_hello_reply_says_simulated() -> None:
 
 
 def test_device_options_change_capabilities_and_behaviour() -> None:
+    with open_transport("sim://?clock=virtual&imu=1&bidirectional=1") as tr:
+        link = HostLink(tr)
+        link.command(Hello())
+        reply = link.wait_for(lambda m: isinstance(m, HelloReply), 1.0, since=0)
+        assert reply is not None and reply.capabilities & Capability.BIDIRECTIONAL
+        link.command(Arm())
+        assert isinstance(link.command(SetCoil(coil=4, current_ma=-2000)), Ack)
     with open_transport("sim://?clock=virtual&imu=0&bidirectional=0") as tr:
         link = HostLink(tr)
         link.command(Hello())
         reply = link.wait_for(lambda m: isinstance(m, HelloReply), 1.0, since=0)
-        assert reply is not None and reply.capabilities == Capability.SIMULATED
+        assert reply is not None and reply.capabilities == Capability.SIMULATED | Capability.SERIAL1
         nack = link.command(TareTilt())
         assert isinstance(nack, Nack) and nack.error == ErrorCode.NO_IMU
         link.command(Arm())
@@ -103,7 +111,7 @@ def test_latency_delays_the_ack_by_the_round_trip() -> None:
         assert link.now() - t0 >= 0.1
 
 
-def test_9600_baud_paces_bytes_and_the_device_drops_stream_frames() -> None:
+def test_9600_baud_paces_bytes_and_the_firmware_throttles_its_streams() -> None:
     with open_transport("sim://?clock=virtual&baud=9600") as tr:
         link = HostLink(tr, reply_timeout_s=1.0)
         link.command(Hello())
@@ -112,10 +120,9 @@ def test_9600_baud_paces_bytes_and_the_device_drops_stream_frames() -> None:
         # never more than the line carries (960 bytes/s), and near it: TILT_SAMPLE at 100 Hz alone needs more
         assert got <= 960 * (link.now() + 0.01)
         assert got >= 0.8 * 960 * (link.now() - 0.3)
-        # the full transmit ring drops frames (whatever they are: heartbeats too); they keep their seq, so
-        # the host counts them as lost although no byte was lost on the wire
-        assert tr.device.counters.tx_dropped > 0
-        assert 0 < link.tracker.seq.lost <= tr.device.counters.tx_dropped
+        # the firmware queues a periodic frame only into a quiet transmitter, so the streams slow down to
+        # what the line carries; any frame it could not queue keeps its seq, and is the only seq loss
+        assert link.tracker.seq.lost == tr.device.status().tx_dropped
         assert tr.engine.link.to_host.stats.bytes_lost == 0
 
 
@@ -174,9 +181,8 @@ def test_serve_rejects_bad_arguments() -> None:
 
 def test_fault_reset_is_sent_after_start() -> None:
     with open_transport("sim://?clock=virtual") as tr:
-        data = tr.read(4096, timeout=0.01)
         link = HostLink(tr)
-        link._ingest(data)
+        link.pump(0.01)
         faults = link.messages(Fault)
         assert faults and faults[0].code == FaultCode.RESET and faults[0].detail == 1
 
@@ -191,6 +197,6 @@ def test_a_scenario_completes_at_9600_baud_with_streams_saturating_the_line() ->
         assert isinstance(link.command(RunScenario.predefined(1, law=ControlLaw.IMPROVED)), Ack)
         end = link.wait_for(lambda m: isinstance(m, ScenarioStatus) and m.state != ScenarioState.RUNNING, 5.0,
                             since=mark)
-        # stream frames are dropped first when the ring fills: replies and statuses get through
+        # periodic frames wait for a quiet transmitter: replies and statuses get through
         assert end is not None and end.result == ScenarioResult.OK
-        assert tr.device.counters.tx_dropped > 0
+        assert link.tracker.seq.lost == tr.device.status().tx_dropped

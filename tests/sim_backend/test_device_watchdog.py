@@ -1,11 +1,12 @@
-"""Issue 4 "Done when": stopping heartbeats de-energises every coil within the watchdog time, checked on the
-virtual clock against the plant's own coil currents (what the coils really carry)."""
+"""Stopping heartbeats de-energises every coil within the watchdog time, checked on the virtual clock against
+the plant's own coil currents (what the coils really carry)."""
 
 from __future__ import annotations
 
 import pytest
 from emass.protocol.messages import (
     Arm,
+    CoilState,
     ControlLaw,
     DeviceState,
     Fault,
@@ -85,4 +86,7 @@ def test_heartbeats_keep_an_armed_device_alive() -> None:
     link.command(SetCoil(coil=5, current_ma=1000, max_on_ms=4000))
     link.pump(3.0)
     assert tr.device.state == DeviceState.ARMED
-    assert tr.device.plant.coil_currents_a[5] == pytest.approx(1.0)
+    # the coil's switch is on (it carries the driver's full current: the set-point is what COIL_STATE says)
+    assert tr.device.plant.coil_currents_a[5] > 0
+    states = [m for m in link.messages(CoilState) if m.energised]
+    assert states and states[-1].energised == 1 << 5 and states[-1].current_ma == (1000,)
