@@ -137,7 +137,7 @@ class Device {
   uint8_t cmd_step_magnet(const uint8_t* p, uint8_t len, uint32_t now);
   uint8_t cmd_set_estimate(const uint8_t* p, uint8_t len, uint32_t now);
   void send_reply(uint16_t seq, uint8_t type, uint8_t error);
-  void note_nack(uint32_t now);
+  void note_nack(uint8_t error, uint32_t now);
 
   // scenarios
   uint8_t start_scenario(uint8_t scenario, uint8_t law, const int32_t target_e4[2], const uint8_t* coils1,

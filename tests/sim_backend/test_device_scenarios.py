@@ -35,9 +35,9 @@ from emass.protocol.messages import (
     SetParam,
 )
 from emass.protocol.transport import open_transport
-from emass.sim_backend.estimator import signed_diff_deg
 from emass.sim_backend.hostlink import HostLink
 from emass.sim_backend.physics import config as pconfig
+from emass.sim_backend.physics.config import wrap_deg
 from emass.sim_backend.physics.dynamics import LawSpec, Model
 
 
@@ -76,7 +76,7 @@ def test_ideal_sensing_matches_the_physics_run(scenario: int) -> None:
     assert abs(device_settle_s - settle_s) <= 0.05, (device_settle_s, settle_s)
     true = tr.device.plant.angles_deg  # type: ignore[attr-defined]
     for i in range(2):
-        assert abs(signed_diff_deg(true[i], final[i])) <= 0.3
+        assert abs(wrap_deg(true[i] - final[i])) <= 0.3
 
 
 @pytest.mark.parametrize("scenario", [1, 2, 3, 4])
@@ -85,12 +85,12 @@ def test_gate_sensing_reaches_table2_targets(scenario: int) -> None:
     assert end.state == ScenarioState.SETTLED and end.result == ScenarioResult.OK
     spec = SCENARIOS[scenario]
     true = tr.device.plant.angles_deg  # type: ignore[attr-defined]
-    assert abs(signed_diff_deg(true[0], spec.target1_deg)) <= 1.0
-    assert abs(signed_diff_deg(true[1], spec.target2_deg)) <= 1.0
+    assert abs(wrap_deg(true[0] - spec.target1_deg)) <= 1.0
+    assert abs(wrap_deg(true[1] - spec.target2_deg)) <= 1.0
     settle_s, _ = physics_run(scenario)
     assert abs((end.elapsed_us / 1e6 - 0.3) - settle_s) <= 0.1
-    est = tr.device.estimator  # type: ignore[attr-defined]
-    assert est.stats.edges > 0 and est.stats.inconsistent == 0
+    # the firmware's estimate is valid for both magnets and neither is lost (MAGNET_STATE.flags)
+    assert tr.device.status().estimate_flags == 0b0011  # type: ignore[attr-defined]
 
 
 def assert_de_energised(tr: object, link: HostLink) -> None:
@@ -136,8 +136,9 @@ def test_duty_limit_faults_and_de_energises() -> None:
     fault = link.wait_for(lambda m: isinstance(m, Fault) and m.code != FaultCode.RESET, 2.0, since=mark)
     assert fault is not None and fault.code == FaultCode.OVER_TEMPERATURE
     assert_de_energised(tr, link)
-    end = link.messages(ScenarioStatus, since=mark)[-1]
-    assert end.state == ScenarioState.FAILED and end.result == ScenarioResult.FAULT
+    end = link.wait_for(lambda m: isinstance(m, ScenarioStatus) and m.state != ScenarioState.RUNNING, 0.5,
+                        since=mark)
+    assert end is not None and end.state == ScenarioState.FAILED and end.result == ScenarioResult.FAULT
 
 
 def test_a_flood_of_bad_commands_is_reported_and_switches_the_coils_off() -> None:
