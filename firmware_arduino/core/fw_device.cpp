@@ -163,8 +163,9 @@ bool Device::on_byte(uint8_t link, uint8_t byte, uint32_t now) {
       r.type != kHeartbeat) {
     // CRC-valid, so its type and seq can be trusted: tell the host why it was refused (SPEC 2.1, 4)
     link_ = link;
-    send_reply(r.seq, r.type, r.reason == kRejectUnknownType ? kErrUnknownType : kErrBadLength);
-    note_nack(now);
+    uint8_t err = r.reason == kRejectUnknownType ? kErrUnknownType : kErrBadLength;
+    send_reply(r.seq, r.type, err);
+    note_nack(err, now);
     return true;
   }
   return r.reason != kRejectNone;
@@ -192,7 +193,7 @@ void Device::handle_frame(uint8_t link, const FrameDecoder& rx, uint32_t now) {
   reply_next_ = static_cast<uint8_t>((reply_next_ + 1) & 7);
   if (err) post_ = kPostNone;
   send_reply(seq, type, err);
-  if (err) note_nack(now);
+  if (err) note_nack(err, now);
 }
 
 void Device::send_reply(uint16_t seq, uint8_t type, uint8_t error) {
@@ -210,12 +211,13 @@ void Device::send_reply(uint16_t seq, uint8_t type, uint8_t error) {
   }
 }
 
-void Device::note_nack(uint32_t now) {
+void Device::note_nack(uint8_t error, uint32_t now) {
   if (dt_us(now, nack_window_us_) > static_cast<int32_t>(kNackWindowUs)) {
     nack_window_us_ = now;
     nack_burst_ = 0;
   }
-  if (++nack_burst_ == kNackBurst) raise_fault(kFaultBadCommand, 0, now);
+  // detail: the error code of the NACK that completed the burst
+  if (++nack_burst_ == kNackBurst) raise_fault(kFaultBadCommand, error, now);
 }
 
 uint8_t Device::execute(uint8_t type, const uint8_t* p, uint8_t len, uint32_t now) {
