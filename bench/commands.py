@@ -241,7 +241,7 @@ def _wait_run(session: Any, run_id: str, timeout_s: float, label: str, status: _
         while True:
             remaining = deadline - session.clock.monotonic()
             if remaining <= 0:
-                return session.wait_for_run(run_id, 0.0)
+                return session.wait_for_run(run_id, 0.0, waited_s=timeout_s)
             result = session.wait_run_done(run_id, min(0.2, remaining))
             if result is not None:
                 return result

@@ -770,8 +770,11 @@ class Session:
                 self._event("safe_stop_error", error=str(exc), why="interlock")
         return run.result if run is not None else self._result_of(run_id)
 
-    def wait_for_run(self, run_id: str, timeout_s: float = 60.0) -> RunResult:
-        """Wait (on the session clock) for a run to end; on timeout the scenario is stopped, the run fails."""
+    def wait_for_run(
+        self, run_id: str, timeout_s: float = 60.0, *, waited_s: float | None = None
+    ) -> RunResult:
+        """Wait (on the session clock) for a run to end; on timeout the scenario is stopped, the run fails.
+        ``waited_s``: the caller's whole timeout when it waited in steps before (the failure names it)."""
         result = self.wait_run_done(run_id, timeout_s)
         if result is not None:
             return result
@@ -779,7 +782,8 @@ class Session:
             self.command(StopScenario(), check=False, priority=True)
         except Exception as exc:  # noqa: BLE001 - the run fails either way; record why
             self._event("stop_error", error=str(exc))
-        self._finish_run("fail", f"host timeout: no result within {timeout_s:g} s")
+        limit = timeout_s if waited_s is None else waited_s
+        self._finish_run("fail", f"host timeout: no result within {limit:g} s")
         result = self.wait_run_done(run_id, 0.0)
         assert result is not None
         return result

@@ -177,11 +177,22 @@ void Device::handle_frame(uint8_t link, const FrameDecoder& rx, uint32_t now) {
   uint8_t type = rx.type();
   if (type == kHeartbeat || type < 0x01 || type > 0x3F) return;
   uint16_t seq = rx.seq();
+  if (type == kHello) {
+    // HELLO starts a session (SPEC 4, 6): the previous session's commands are forgotten, so a new host
+    // that counts its seq from 0 again is not answered with an old reply; HELLO itself changes nothing
+    // that a second execution could repeat, so it is executed every time and not remembered
+    memset(replies_, 0, sizeof replies_);
+    reply_next_ = 0;
+    post_params_ = 0;
+    post_ = kPostNone;
+    execute(type, rx.payload(), rx.payload_len(), now);
+    send_reply(seq, type, 0);
+    return;
+  }
   for (uint8_t i = 0; i < 8; ++i) {
     if (replies_[i].type == type && replies_[i].seq == seq) {
       // a retransmission: not executed again, the remembered reply is sent again (SPEC section 4)
       send_reply(seq, type, replies_[i].error);
-      if (type == kHello && replies_[i].error == 0) post_ = kPostHelloReply;
       return;
     }
   }

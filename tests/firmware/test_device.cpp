@@ -244,6 +244,32 @@ TEST_F(DeviceTest, ARetransmittedCommandIsNotExecutedAgain) {
   EXPECT_EQ(hal.coil_history.size(), writes);
 }
 
+TEST_F(DeviceTest, HelloStartsASessionThatCountsItsSeqAfresh) {
+  // two hosts one after the other on a powered device, each counting its seq from 0 (SPEC 4, 6)
+  Hello h;
+  h.host_protocol = 1;
+  for (int session = 0; session < 3; ++session) {
+    std::vector<Frame> f = send(kHello, {h.host_protocol}, 100);
+    EXPECT_EQ(fwtest::reply_of(f, 100, kHello), 0);
+    EXPECT_EQ(fwtest::of_type(f, kHelloReply).size(), 1u) << "session " << session;
+    f = send(kArm, {}, 101);
+    EXPECT_EQ(fwtest::reply_of(f, 101, kArm), 0);
+    EXPECT_EQ(dev.state(), kDeviceArmed) << "session " << session << ": ARM executed";
+    // within the session a retransmission is still executed once
+    ASSERT_EQ(fwtest::reply_of(send(kDisarm, {}, 102), 102, kDisarm), 0);
+    f = send(kArm, {}, 101);
+    int n = 0;
+    EXPECT_EQ(fwtest::reply_of(f, 101, kArm, &n), 0);
+    EXPECT_EQ(n, 1);
+    EXPECT_EQ(dev.state(), kDeviceIdle) << "session " << session << ": the retransmitted ARM is not executed";
+  }
+  // a retransmitted HELLO is answered again, with its HELLO_REPLY
+  std::vector<Frame> f = send(kHello, {1}, 100);
+  f = send(kHello, {1}, 100);
+  EXPECT_EQ(fwtest::reply_of(f, 100, kHello), 0);
+  EXPECT_EQ(fwtest::of_type(f, kHelloReply).size(), 1u);
+}
+
 TEST_F(DeviceTest, UnknownCommandsAreNackedAndOtherDirectionTypesIgnored) {
   std::vector<Frame> f = send(0x20);
   EXPECT_EQ(fwtest::reply_of(f, last_seq, 0x20), kErrUnknownType);

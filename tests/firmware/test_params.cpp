@@ -12,7 +12,7 @@ TEST(Params, DefaultsMatchTheSpec) {
   Params p;
   EXPECT_FLOAT_EQ(p.get(emass::kParamIMaxA), 10.0f);
   EXPECT_FLOAT_EQ(p.get(emass::kParamDeadBandDeg), 0.1125f);
-  EXPECT_FLOAT_EQ(p.get(emass::kParamControlLaw), 13.0f);
+  EXPECT_FLOAT_EQ(p.get(emass::kParamControlLaw), 2.0f);  // the improved law
   EXPECT_FLOAT_EQ(p.get(emass::kParamHoldCurrentA), 0.0f);
   EXPECT_EQ(p.i_max_ma, 10000);
   EXPECT_EQ(p.dead_band_e4, 1125);  // 0.1125 deg = 1% of a coil's 11.25 deg (Section 3.3.2)

@@ -93,7 +93,13 @@ TEST(Vectors, InvalidToDeviceStreamsAreCountedAsTheVectorsSay) {
                       st["oversize"].as_int();
     EXPECT_EQ(h.rx_frames, 1 + st["frames"].as_int()) << s["name"].str();  // + our ARM
     EXPECT_EQ(h.rx_errors, dropped) << s["name"].str();
-    EXPECT_EQ(hal.coils, 0u) << s["name"].str();
+    // no coil unless a delivered command legitimately started a scenario (the default law drives at once)
+    bool drives = false;
+    const json::Value& ef = s["expect_frames"];
+    for (size_t k = 0; k < ef.size(); ++k) drives = drives || ef[k]["type"].as_int() == kRunScenario;
+    if (!drives) {
+      EXPECT_EQ(hal.coils, 0u) << s["name"].str();
+    }
     ++checked;
   }
   EXPECT_GT(checked, 0);
