@@ -87,7 +87,7 @@ class DeviceOptions:
     mechanism_path: str | None = None
     """A physics TOML file; None = the physics default."""
     record_tx: bool = False
-    """Keep (seq, type, stream counter) of every frame put on the link in ``counters.tx_log`` (tests)."""
+    """Keep every frame put on the link and every valid frame the firmware received (``counters``, tests)."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.loop_us <= 10_000 or int(self.loop_us) != self.loop_us:
@@ -112,11 +112,14 @@ class DeviceCounters:
     """What the device did, for tests and the demo (beyond what its HEARTBEAT reports)."""
 
     frames_sent: int = 0
+    frames_received: int = 0
     tx_dropped: int = 0
     windows: int = 0
     plant_steps: int = 0
     tx_log: list[tuple[int, int, int | None]] = field(default_factory=list)
     """With ``DeviceOptions.record_tx``: (seq, type, stream counter or None) of each frame sent."""
+    rx_log: list[tuple[int, int]] = field(default_factory=list)
+    """With ``DeviceOptions.record_tx``: (seq, type) of each valid frame that reached the firmware."""
 
 
 class SimDevice:
@@ -148,6 +151,7 @@ class SimDevice:
         self._next_imu_us = 0
         self.counters = DeviceCounters()
         self._tx_decoder = Decoder("to_host") if self.options.record_tx else None
+        self._rx_decoder = Decoder("to_device") if self.options.record_tx else None
         gate_levels = sum(1 << g for g, b in enumerate(self.plant.gate_blocked) if b)
         baud = self.options.baud
         self.firmware = Firmware(
@@ -238,6 +242,10 @@ class SimDevice:
         for t0, dt, data in chunks:
             t_us = int(round((t0 - self._boot_s) * 1e6))
             self.firmware.rx(0, data, max(t_us, 0), int(round(dt * 1e9)))
+            if self._rx_decoder is not None:
+                for f in self._rx_decoder.feed(data):
+                    self.counters.frames_received += 1
+                    self.counters.rx_log.append((f.seq, int(f.type)))
 
     def _feed_accel(self) -> None:
         """The plant's tilt as MPU-6050 counts: roll about x, pitch about y (as emu://'s co-simulation)."""

@@ -11,6 +11,7 @@ from emass.protocol.messages import (
     DeviceHeartbeat,
     GetParam,
     Hello,
+    MsgType,
     Param,
     RunScenario,
     ScenarioResult,
@@ -46,26 +47,33 @@ def test_scenario_completes_on_a_lossy_link_and_every_loss_is_accounted() -> Non
     assert tr.engine.link.to_host.stats.bytes_lost > 0 and tr.engine.link.to_host.stats.bytes_flipped > 0
     assert tr.engine.link.to_device.stats.bytes_lost > 0
     assert link.stats.retransmissions > 0
-    assert dev.counters.duplicates_suppressed > 0, "some retransmission reached the device twice"
-    # no command executed twice
-    assert dev.counters.executions and max(dev.counters.executions.values()) == 1
+    rx = dev.counters.rx_log
+    assert len(rx) > len(set(rx)), "some retransmission reached the device twice"
+    # no command executed twice: the firmware answers a repeat with its remembered ACK only, so each of the
+    # 41 GET_PARAM/SET_PARAM commands produced exactly one PARAM_VALUE
+    values = [e for e in dev.counters.tx_log if e[1] == MsgType.PARAM_VALUE]
+    assert len(values) == 41
 
     # every device frame between the first and the last one received was either received or counted lost
     # by the host (what was lost before the first one the host cannot know of: it joins at any time)
     received = {r.frame.seq for r in link.received}
     first, last = link.received[0].frame.seq, max(received)
-    sent = [entry for entry in dev.counters.tx_log if first <= entry[0] <= last]
-    truly_lost = {seq for seq, _, _ in sent} - received
-    assert link.tracker.seq.lost == len(truly_lost) > 0
+    sent = {seq for seq, _, _ in dev.counters.tx_log if first <= seq <= last}
+    missing = set(range(first, last + 1)) - received
+    lost_on_wire = missing & sent
+    never_sent = missing - sent  # frames the firmware could not queue (they keep their seq)
+    assert link.tracker.seq.lost == len(missing)
+    assert len(lost_on_wire) > 0 and len(never_sent) <= dev.status().tx_dropped
     assert link.tracker.seq.received == len(received)
     # and per stream, by the streams' own counters
     for t in STREAM_TYPES:
         got = [r.frame.message.counter for r in link.received if r.frame.type == t]  # type: ignore[union-attr]
         if not got:
             continue
-        stream_sent = [c for _, typ, c in dev.counters.tx_log
-                       if typ == t and c is not None and got[0] <= c <= got[-1]]
-        assert link.tracker.streams.streams[t].lost == len(set(stream_sent) - set(got)), t.name
+        # a counter value that never went out is a frame the firmware could not queue, or for COIL_STATE a
+        # state superseded before it was reported (SPEC 3.2): the host counts both as lost, as it must
+        missing = set(range(got[0], got[-1] + 1)) - set(got)
+        assert link.tracker.streams.streams[t].lost == len(missing), t.name
     # damaged frames were dropped by the decoder, never delivered
     st = link.decoder.stats
     assert st.bad_crc + st.bad_cobs + st.too_short + st.bad_version + st.unknown_type + st.bad_length > 0
