@@ -3,8 +3,9 @@ Table 2, end to end through the protocol against the simulated coil driver.
 
 For each scenario a fresh simulated device (``sim://?clock=virtual``, lockstep, seeded) is opened through
 the ordinary transport interface; the host says HELLO, checks the protocol version, arms, sends
-RUN_SCENARIO and waits for the final SCENARIO_STATUS while sending heartbeats. The controller inside the
-device sees only its gates (unless ``--ideal-sensing``). The table shows, per scenario: the Table 2 targets,
+RUN_SCENARIO and waits for the final SCENARIO_STATUS while sending heartbeats. The device is the firmware
+(its core compiled for this machine, against the physics), whose laws see only its gates (unless
+``--ideal-sensing``). The table shows, per scenario: the Table 2 targets,
 the final angles the device reports (its estimate) and the true ones (the simulator's), the settle time
 (device-reported elapsed time minus SETTLE_TIME_S, i.e. when the magnets entered the 2 mm band for good)
 beside the physics model's own run of the same law, the CoG of eqs. 1-2 and the link statistics.
@@ -46,8 +47,8 @@ from emass.protocol.messages import (
     to_f32,
 )
 from emass.protocol.transport import open_transport
-from emass.sim_backend.physics.config import wrap_deg
 from emass.sim_backend.hostlink import HostLink
+from emass.sim_backend.physics.config import wrap_deg
 
 LAWS = {"improved": ControlLaw.IMPROVED, "eq13": ControlLaw.EQ13, "stepping": ControlLaw.STEPPING}
 SETTLE_TIME_S = to_f32(PARAM_SPECS[Param.SETTLE_TIME_S].default)
@@ -231,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     wall_s = sum(r.wall_s for r in rows)
     cpu_s = sum(r.cpu_s for r in rows)
     print(f"\nsessions: {link_s:.2f} s on the link's clock, {wall_s:.2f} s wall, {cpu_s:.2f} s CPU "
-          f"({link_s / cpu_s:.1f}x real time per CPU second; device loop 1 kHz, physics step "
+          f"({link_s / cpu_s:.1f}x real time per CPU second; firmware control tick 1 kHz, physics step "
           f"{physics_step_ms():g} ms)")
     print("\nall four scenarios reached their targets" if ok
           else "\nNOT all scenarios reached their targets")

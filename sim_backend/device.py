@@ -73,7 +73,7 @@ class DeviceOptions:
 
     imu: bool = True
     bidirectional: bool = False
-    """H-bridge drivers (capability BIDIRECTIONAL); the prototype, like the Mega build, has one-way switches."""
+    """H-bridge drivers (capability BIDIRECTIONAL); the prototype, like the Mega build, switches one way."""
     seed: int = 0
     loop_us: int = 20
     """Device time one main-loop pass takes. The Mega's passes take from ~20 us (an input pass) to ~240 us
@@ -91,7 +91,8 @@ class DeviceOptions:
 
     def __post_init__(self) -> None:
         if not 1 <= self.loop_us <= 10_000 or int(self.loop_us) != self.loop_us:
-            raise ConfigError(f"device option loop_us must be a whole number of 1..10000 us, got {self.loop_us!r}")
+            raise ConfigError(f"device option loop_us must be a whole number of 1..10000 us, "
+                              f"got {self.loop_us!r}")
         if not 1e-5 <= self.step_s <= 0.01:
             raise ConfigError(f"device option step_us must be within 10..10000 us, got {self.step_s * 1e6!r}")
         if self.baud < 0:

@@ -47,7 +47,8 @@ def _sources() -> tuple[list[Path], list[Path], list[Path]]:
     dirs = [fw / "sitl", fw / "core", proto]
     missing = [d for d in dirs if not d.is_dir()]
     if missing:
-        raise FirmwareBuildError(f"the firmware sources are not at {missing[0]} (set EMASS_FIRMWARE_DIR to the "
+        raise FirmwareBuildError(f"the firmware sources are not at {missing[0]} (set EMASS_FIRMWARE_DIR to "
+                                 "the "
                                  "firmware_arduino folder of an E-MASS source tree)")
     srcs = sorted(p for d in dirs for p in d.glob("*.cpp"))
     hdrs = sorted(p for d in dirs for p in d.glob("*.h"))
@@ -110,7 +111,8 @@ class Status(C.Structure):
     _fields_ = [("now_us", C.c_uint32), ("state", C.c_uint8), ("scenario_state", C.c_uint8),
                 ("scenario_result", C.c_uint8), ("scenario_law", C.c_uint8), ("faults", C.c_uint16),
                 ("tx_dropped", C.c_uint16), ("energised", C.c_uint32), ("negative", C.c_uint32),
-                ("angle_e4", C.c_int32 * 2), ("velocity_mdeg_s", C.c_int32 * 2), ("estimate_flags", C.c_uint8),
+                ("angle_e4", C.c_int32 * 2), ("velocity_mdeg_s", C.c_int32 * 2),
+                ("estimate_flags", C.c_uint8),
                 ("ideal_run", C.c_uint8), ("last_fault_code", C.c_uint8), ("last_fault_detail", C.c_uint8),
                 ("passes", C.c_uint32), ("rx_overflows", C.c_uint32), ("gate_overflows", C.c_uint32)]
 
@@ -213,7 +215,8 @@ class Firmware:
         self._take_tx = L.emass_sitl_take_tx
 
     def rx(self, link: int, data: bytes, t_us: int, dt_ns: int = 0) -> int:
-        """Bytes arriving on ``link`` from device time ``t_us``, one every ``dt_ns``; returns how many fitted."""
+        """Bytes arriving on ``link`` from device time ``t_us``, one every ``dt_ns``; returns how many
+        fitted."""
         return int(self._lib.emass_sitl_rx(self._ptr, link, data, len(data), t_us & 0xFFFF_FFFF, dt_ns))
 
     def gate(self, t_us: int, gate: int, blocked: bool) -> None:
@@ -257,7 +260,8 @@ class Firmware:
         s = self._status
         self._lib.emass_sitl_get_status(self._ptr, C.byref(s))
         return FirmwareStatus(
-            now_us=s.now_us, state=s.state, scenario_state=s.scenario_state, scenario_result=s.scenario_result,
+            now_us=s.now_us, state=s.state, scenario_state=s.scenario_state,
+            scenario_result=s.scenario_result,
             scenario_law=s.scenario_law, faults=s.faults, tx_dropped=s.tx_dropped, energised=s.energised,
             negative=s.negative, angle_e4=(s.angle_e4[0], s.angle_e4[1]),
             velocity_mdeg_s=(s.velocity_mdeg_s[0], s.velocity_mdeg_s[1]), estimate_flags=s.estimate_flags,

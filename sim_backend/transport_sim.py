@@ -1,4 +1,4 @@
-"""``sim://``: the simulated coil driver (the firmware core against the physics) behind the transport interface.
+"""``sim://``: the simulated coil driver (the firmware core against the physics) as a transport.
 
 ``open_transport("sim://?clock=virtual&seed=1&loss=0.01")`` gives a transport whose far end is a
 :class:`~emass.sim_backend.device.SimDevice`: the firmware of ``firmware_arduino/core`` compiled for this

@@ -29,7 +29,7 @@ SETTLE_WINDOW_S = 1.0
 
 @dataclass(frozen=True)
 class ImprovedParams:
-    """Tuning of the improved law (see laws.ImprovedLaw for the algorithm)."""
+    """Tuning of the kernel's improved law (kernel.c law_improved)."""
 
     brake_decel_m_s2: float = 9.0
     switch_ahead_m: float = 0.003

@@ -1,4 +1,9 @@
-/* Fixed-step integrator of the E-MASS mechanism (paper eqs. 3-7, 9-13) and its control laws.
+/* Fixed-step integrator of the E-MASS mechanism (paper eqs. 3-7, 9-13) and its control laws on true positions.
+ *
+ * The laws here (eqs. 11-13, the Section 6 stepping, the improved law) exist for the physics study only:
+ * `emass sim reproduce` (the paper's Sections 3.3-3.4 on true positions) and the physics benchmarks. The
+ * coil driver's laws, on gate estimates, are the firmware's (firmware_arduino/core/fw_laws.cpp), which
+ * sim:// and emu:// run; LAW_EXTERNAL is how they drive this integrator (Plant).
  *
  * Built at run time by emass.sim_backend.physics.kernel (cc -O3 -shared) and called through ctypes; the
  * Python side owns all parameters (config.py) and tables (forces.py). Positions are arc lengths s (m) along

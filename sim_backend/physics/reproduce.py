@@ -422,8 +422,9 @@ def render_report(d: dict[str, Any], plots: list[str]) -> str:
         "",
         "## Beyond the paper: our improved law on the machine as built",
         "",
-        "Switching-curve bang-bang with coil commutation and a holding coil (sim_backend/physics/laws.py, "
-        "`ImprovedLaw`); every coil acts on both magnets (machine coupling, H-bridge), i_max = 10 A. On "
+        "Switching-curve bang-bang with coil commutation and a holding coil (kernel.c law_improved on true "
+        "positions; the device runs the firmware's, firmware_arduino/core/fw_laws.cpp); every coil acts on "
+        "both magnets (machine coupling, H-bridge), i_max = 10 A. On "
         "unidirectional switches it pushes magnet 2 (polarity -1) from behind instead of pulling it, and "
         "holds it between the target's two neighbours.",
         "",

@@ -38,8 +38,9 @@ from pathlib import Path  # noqa: E402
 def plant_advance_us(step_s: float, sim_s: float = 0.5) -> float:
     """Mean wall time (us) of Plant.advance(step_s) in the lockstep loop of the simulated driver."""
     from emass.sim_backend.physics.config import SCENARIOS, load_config
-    from emass.sim_backend.physics.laws import scenario_law
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "sim_backend" / "physics"))
     from emass.sim_backend.physics.plant import Plant
+    from kernel_laws import scenario_law
 
     cfg = load_config()
     plant = Plant(cfg, seed=0)
@@ -69,9 +70,10 @@ def main(argv: list[str] | None = None) -> int:
     from emass.sim_backend.physics import kernel
     from emass.sim_backend.physics.config import SCENARIOS, load_config
     from emass.sim_backend.physics.dynamics import LawSpec, Model
-    from emass.sim_backend.physics.laws import scenario_law
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "sim_backend" / "physics"))
     from emass.sim_backend.physics.plant import Plant
     from emass.sim_backend.physics.reference import simulate_reference
+    from kernel_laws import scenario_law
 
     cfg = load_config().replace(**{"drive.coupling": "paper"})
     model = Model(cfg)

@@ -8,8 +8,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-from emass.sim_backend.estimator import PhysicsMotionModel
 from emass.sim_backend.physics.config import load_config
+
+sys.path.insert(0, str(Path(__file__).parent))
+from motion_oracle import PhysicsMotionModel  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 GEN = ROOT / "firmware_arduino" / "core" / "gen_force_tables.py"
@@ -29,7 +31,7 @@ def _table(name: str) -> list[int]:
 
 
 def test_coil_table_is_the_estimator_models_force_in_firmware_units() -> None:
-    # sim_backend/estimator.py's PhysicsMotionModel (what the improved law was validated with) at 1 A on a
+    # the floating-point oracle of the motion model (motion_oracle.py) at 1 A on a
     # +1 magnet, against the firmware's table: 16 x (mdeg/s per 1 ms step) per ampere
     cfg = load_config()
     model = PhysicsMotionModel(cfg)

@@ -5,7 +5,7 @@ magnets bounce off each other's repulsion inside beams. The firmware's estimator
 reversals there and revise a wrong guess instead of declaring the magnet lost.
 
 Acceptance: scenarios I and III settle for 10 of 10 seeds; II and IV (where eq. 13 as printed overruns, a
-physics finding) end without a false MAGNET_LOST and with the estimate in the slot where the magnets really are.
+physics finding) end without a false MAGNET_LOST, the estimate in the slot where the magnets really are.
 """
 
 from __future__ import annotations

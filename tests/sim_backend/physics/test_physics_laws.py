@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from emass.protocol.errors import ConfigError
 from emass.sim_backend.physics.config import SCENARIOS, load_config
-from emass.sim_backend.physics.laws import (
+from kernel_laws import (
     CoilSequenceLaw,
     ImprovedLaw,
     SingleCoilBrakingLaw,

@@ -10,11 +10,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from emass.sim_backend.physics.config import SCENARIOS, gate_deg, load_config
-from emass.sim_backend.physics.laws import scenario_law
 from emass.sim_backend.physics.plant import Plant
 from emass.sim_backend.physics.sensors import gate_edges, gate_states, gates_blocked
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from kernel_laws import scenario_law
 
 CFG = load_config()
 HALF = 0.5 * CFG.geometry.magnet_arc_deg

@@ -1,9 +1,10 @@
-"""Coil control laws of the paper (eqs. 11, 12, 13, Section 6 stepping) and our improved law.
+"""Test helper: the physics kernel's laws (eqs. 11, 12, 13, Section 6 stepping, improved) one tick at a time.
 
-Each law is an object with ``currents(t_s, angles_deg, velocities_deg_s) -> np.ndarray`` (one signed current
-per coil, A) usable on true positions (the simulation) or estimated ones (the simulated driver, the firmware).
-The decision logic runs in the C kernel (``kernel.c``: ``law_eq11`` .. ``law_improved``), the same code the
-fast simulation uses, so a law evaluated here and inside :meth:`Model.simulate` cannot drift apart.
+The device's laws are the firmware's (firmware_arduino/core/fw_laws.cpp); the kernel keeps the same laws on
+true positions for the paper's reproduction. Here each is an object with ``currents(t_s, angles_deg,
+velocities_deg_s) -> np.ndarray`` so that tests and benchmarks can drive the lockstep Plant with them. The
+decision logic runs in the C kernel (``kernel.c``: ``law_eq11`` .. ``law_improved``), the same code
+:meth:`Model.simulate` uses.
 
 Per magnet a law asks each coil for an *attraction* of up to i_max; the requests become coil currents by the
 machine's coupling: with an H-bridge (``bidirectional``) coil c carries p1 * req1[c] + p2 * req2[c] (magnet
@@ -39,11 +40,6 @@ come from the gate estimator (a gate edge gives s exactly, the time between edge
 the smallest braking deceleration the two-coil commutation gives at force scale 0.7 (about 10 m/s^2 with the
 coil profile of forces.py), so a +-30% error in force scale or friction cannot make it overshoot by more
 than the few millimetres the holding coil absorbs.
-
-Measured (``pytest -s tests/sim_backend/physics/test_physics_improved_gates.py``): closed at 1 kHz on the
-gate estimator of emass.sim_backend.estimator (the firmware's algorithm, no true positions), it settled the
-four malfunctions in 0.36-0.50 s with at most 1 deg of overshoot (2.9 deg with a 30 % force or friction
-error), with either driver; on true positions in 0.25-0.39 s.
 """
 
 from __future__ import annotations
@@ -54,10 +50,9 @@ from collections.abc import Sequence
 
 import numpy as np
 from emass.protocol.errors import ConfigError
-
-from . import kernel as K
-from .config import MechanismConfig, Scenario, load_config
-from .dynamics import ImprovedParams, LawSpec, Model
+from emass.sim_backend.physics import kernel as K
+from emass.sim_backend.physics.config import MechanismConfig, Scenario, load_config
+from emass.sim_backend.physics.dynamics import ImprovedParams, LawSpec, Model
 
 
 class ControlLaw:

@@ -1,0 +1,6 @@
+"""Physics tests import their helper modules (kernel_laws) from this folder."""
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
