@@ -25,7 +25,7 @@ import tty
 from typing import TextIO
 
 from emass.protocol.errors import ConfigError, TransportError
-from emass.sim_backend.device import DeviceOptions
+from emass.sim_backend.device import DEFAULT_BAUD, DeviceOptions
 from emass.sim_backend.link import LinkImpairments
 from emass.sim_backend.transport_sim import SimEngine
 
@@ -38,9 +38,9 @@ def add_device_arguments(p: argparse.ArgumentParser) -> None:
                    help="SIM_LINK_LOSS: probability that a byte is lost, per direction (default 0)")
     p.add_argument("--flip", type=float, default=0.0, metavar="P",
                    help="SIM_LINK_FLIP: probability that a byte gets one bit flipped (default 0)")
-    p.add_argument("--baud", type=int, default=0, metavar="BAUD",
-                   help="SIM_LINK_BAUD: pace bytes like a UART at BAUD, 8N1 (9600, 115200; "
-                        "default unlimited)")
+    p.add_argument("--baud", type=int, default=DEFAULT_BAUD, metavar="BAUD",
+                   help="SIM_LINK_BAUD: the UART rate of the link and the firmware, 8N1 (9600, 115200; "
+                        f"0 = unlimited; default {DEFAULT_BAUD})")
     p.add_argument("--latency", type=float, default=0.0, metavar="S",
                    help="SIM_LINK_LATENCY_S: one-way delay of every byte (default 0)")
     p.add_argument("--disconnect", type=float, default=0.0, metavar="S",
@@ -48,8 +48,10 @@ def add_device_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--down", type=float, default=0.0, metavar="S",
                    help="SIM_LINK_DOWN_S: how long it stays down (default for good)")
     p.add_argument("--no-imu", action="store_true", help="a device without IMU (no TILT_SAMPLE, NACK NO_IMU)")
-    p.add_argument("--unidirectional", action="store_true",
-                   help="the prototype's one-way switches instead of H-bridges (no BIDIRECTIONAL)")
+    p.add_argument("--bidirectional", action="store_true",
+                   help="H-bridge coil drivers (capability BIDIRECTIONAL) instead of the prototype's one-way "
+                        "switches")
+    p.add_argument("--unidirectional", action="store_true", help=argparse.SUPPRESS)  # the default
     p.add_argument("--ideal-sensing", action="store_true",
                    help="scenarios use the true magnet positions instead of the gate estimate")
     p.add_argument("--config", metavar="TOML",
@@ -59,7 +61,8 @@ def add_device_arguments(p: argparse.ArgumentParser) -> None:
 def engine_from_args(args: argparse.Namespace) -> SimEngine:
     imp = LinkImpairments(loss=args.loss, flip=args.flip, baud=args.baud, latency_s=args.latency,
                           disconnect_s=args.disconnect, down_s=args.down, seed=args.seed)
-    opts = DeviceOptions(imu=not args.no_imu, bidirectional=not args.unidirectional, seed=args.seed,
+    opts = DeviceOptions(imu=not args.no_imu, bidirectional=args.bidirectional and not args.unidirectional,
+                         seed=args.seed,
                          ideal_sensing=args.ideal_sensing, mechanism_path=args.config)
     return SimEngine(opts, imp)
 
