@@ -120,8 +120,15 @@ demo: deps
 
 # ---------------------------------------------------------------- benchmarks
 BENCHES := $(patsubst tests/benchmarks/bench_%.py,%,$(wildcard tests/benchmarks/bench_*.py))
-bench: $(addprefix bench-,$(BENCHES))
-	@echo "figures in $(BUILD)/bench/"
+# Every benchmark runs even if an earlier one missed a target or failed; the exit status is non-zero if any
+# did (each prints its targets as met / NOT met). bench-NAME runs one.
+bench: deps cpp firmware emulator
+	@mkdir -p $(BUILD)/bench; fail=""; \
+	for b in $(BENCHES); do \
+	  echo "== bench-$$b"; $(PY) tests/benchmarks/bench_$$b.py --out $(BUILD)/bench/$$b.json || fail="$$fail bench-$$b"; \
+	done; \
+	echo "figures in $(BUILD)/bench/"; \
+	if [ -n "$$fail" ]; then echo "FAILED (a target missed or not measured):$$fail"; exit 1; fi
 
 bench-%: deps cpp firmware emulator
 	@mkdir -p $(BUILD)/bench

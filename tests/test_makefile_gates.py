@@ -1,5 +1,6 @@
-"""The Makefile's gates can fail: the fuzz step of make test exits non-zero on a crash, and no recipe filters
-output through a pipe that drops the status of the command before it."""
+"""The Makefile's gates can fail: the fuzz step of make test exits non-zero on a crash, make bench exits
+non-zero when a benchmark does (a missed target), and no recipe filters output through a pipe that drops the
+status of the command before it."""
 
 from __future__ import annotations
 
@@ -88,3 +89,18 @@ def test_no_recipe_pipes_away_an_exit_status() -> None:
             if not after.startswith("grep -q") and "pipefail" not in line[: m.start()]:
                 offending.append(f"Makefile:{n}: {line.strip()}")
     assert not offending, "\n".join(offending)
+
+
+def test_make_bench_fails_when_one_benchmark_does_and_still_runs_the_others(tmp_path: Path) -> None:
+    fake_python = tmp_path / "python"  # stands for a benchmark script's exit status: protocol misses
+    fake_python.write_text('#!/bin/sh\necho "ran $1"\ncase "$1" in *bench_protocol.py) exit 1;; esac\n')
+    fake_python.chmod(0o755)
+    res = subprocess.run(
+        ["make", "-s", "--no-print-directory", "-o", "deps", "-o", "cpp", "-o", "firmware", "-o", "emulator",
+         "bench", f"PY={fake_python}", f"BUILD={tmp_path / 'build'}"],
+        cwd=REPO, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert res.returncode != 0, res.stdout
+    assert "FAILED (a target missed or not measured): bench-protocol" in res.stdout
+    benches = sorted(p.name for p in (REPO / "tests" / "benchmarks").glob("bench_*.py"))
+    assert [line.split("/")[-1] for line in res.stdout.splitlines() if line.startswith("ran ")] == benches

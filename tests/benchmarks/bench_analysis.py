@@ -29,7 +29,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-TARGET_ANALYZE_S_PER_HOUR = 30.0
+from _targets import check, clear, describe, write_json
+
+# the fit's target covers mu, b, force_scale and gate_latency_s (fit_max_rel_error_mechanics)
+TARGETS = {"analyze_s_per_hour_of_log": ("<=", 30.0), "fit_max_rel_error_mechanics": ("<=", 0.05)}
 TRUTH = {"mu": 0.08, "b": 0.2, "force_scale": 0.8, "gate_latency_s": 0.002, "pivot_to_cog_m": 0.2,
          "tilt_damping_ratio": 0.08}
 TRUTH_TOML = """version = 1
@@ -99,7 +102,6 @@ def bench_analyze(work: Path, minutes: float) -> dict[str, Any]:
         "replay_steps": int(len(trace.t_s)),
         "gates_matched": g["matched"], "gates_missing": g["missing"], "gates_extra": g["extra"],
         "gate_error_rms_ms": g["time_error"]["rms_ms"],
-        "target_s": TARGET_ANALYZE_S_PER_HOUR,
     }
 
 
@@ -151,20 +153,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--with-ci", action="store_true",
                     help="also time the fit with leave-one-out confidence intervals (5 fits; minutes)")
     args = ap.parse_args(argv)
+    clear(args.out)
     os.environ.setdefault("RERUN_ANALYTICS", "0")
     with tempfile.TemporaryDirectory(prefix="emass_bench_analysis_") as tmp:
         work = Path(tmp)
         os.environ.setdefault("XDG_CONFIG_HOME", str(work / "xdg"))
-        result: dict[str, Any] = {"machine": machine()}
+        result: dict[str, Any] = {"machine": machine(), "targets": describe(TARGETS)}
         result.update(bench_analyze(work, args.minutes))
         result.update(bench_fit(work, args.with_ci))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
-    ok = result["analyze_s_per_hour_of_log"] <= TARGET_ANALYZE_S_PER_HOUR
+    write_json(args.out, result)
     phases = ", ".join(f"{k} {v:.1f}" for k, v in result["phases_s"].items())
     print(f"analyze_s_per_hour_of_log {result['analyze_s_per_hour_of_log']:.1f} s "
-          f"(CPU {result['analyze_cpu_s_per_hour_of_log']:.1f} s; target <= {TARGET_ANALYZE_S_PER_HOUR:.0f} "
-          f"s: {'met' if ok else 'NOT met'}); phases {phases}")
+          f"(CPU {result['analyze_cpu_s_per_hour_of_log']:.1f} s); phases {phases}")
     lg = result["log"]
     print(f"  log: {lg['records']} records, {lg['gate_events']} gate events, {lg['tilt_samples']} tilt "
           f"samples; replay {result['replay_steps']} steps; gates matched {result['gates_matched']}, missing "
@@ -176,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{result['truth_inside_ci95']}")
     print(f"machine: {result['machine']['cpu']}, load {result['machine']['load_average_1min_at_start']}; "
           f"written to {args.out}")
-    return 0
+    return check(result, TARGETS)
 
 
 if __name__ == "__main__":

@@ -18,13 +18,12 @@ streams valid frames (TILT_SAMPLE and MAGNET_STATE with consistent counters and 
   of the ``fdatasync`` that made it durable, 99th percentile, at 115200 baud; the same at maximal ingest is
   reported as ``frame_to_durable_ms_p99_at_max_ingest``.
 
-Targets (issue 7): ingest >= 50000 frames/s, CPU at 115200 <= 10 %, p99 frame-to-durable <= 50 ms.
+Targets: ``TARGETS`` below (ingest >= 50000 frames/s, CPU at 115200 <= 10 %, p99 frame-to-durable <= 50 ms).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import subprocess
@@ -34,7 +33,14 @@ import time
 from pathlib import Path
 from typing import Any
 
+from _targets import check, clear, describe, write_json
+
 DEVICE = Path(__file__).with_name("streaming_device.py")
+TARGETS = {
+    "ingest_frames_per_s": (">=", 50_000),
+    "cpu_percent_at_115200": ("<=", 10.0),
+    "frame_to_durable_ms_p99": ("<=", 50.0),
+}
 
 
 def _start_device(mode: str, rate_bytes_s: float) -> tuple[subprocess.Popen[str], int]:
@@ -104,11 +110,16 @@ def _measure(mode: str, rate_bytes_s: float, seconds: float, data_dir: Path) -> 
     }
 
 
+def _rounded(value: float | None, digits: int) -> float | None:
+    return None if value is None else round(value, digits)  # None: no frame was made durable
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="build/bench/bench.json")
     ap.add_argument("--seconds", type=float, default=5.0, help="measurement window of each case")
     args = ap.parse_args()
+    clear(Path(args.out))
     os.environ.setdefault("RERUN_ANALYTICS", "0")
     load_before = os.getloadavg()  # other work on the machine shifts every figure: recorded with them
     with tempfile.TemporaryDirectory() as tmp:
@@ -118,13 +129,9 @@ def main() -> int:
     result = {
         "ingest_frames_per_s": round(ingest["frames_per_s"]),
         "cpu_percent_at_115200": round(paced["cpu_percent"], 2),
-        "frame_to_durable_ms_p99": round(paced["durable_ms_p99"], 2),
-        "frame_to_durable_ms_p99_at_max_ingest": round(ingest["durable_ms_p99"], 2),
-        "targets": {
-            "ingest_frames_per_s": ">= 50000",
-            "cpu_percent_at_115200": "<= 10",
-            "frame_to_durable_ms_p99": "<= 50",
-        },
+        "frame_to_durable_ms_p99": _rounded(paced["durable_ms_p99"], 2),
+        "frame_to_durable_ms_p99_at_max_ingest": _rounded(ingest["durable_ms_p99"], 2),
+        "targets": describe(TARGETS),
         "max_ingest": ingest,
         "at_115200_baud": paced,
         "machine": {
@@ -136,8 +143,7 @@ def main() -> int:
         },
         "command": "make bench-bench",
     }
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=2))
+    write_json(Path(args.out), result)
     for k in (
         "ingest_frames_per_s",
         "cpu_percent_at_115200",
@@ -153,7 +159,7 @@ def main() -> int:
     print(f"load average (1/5/15 min) before {result['machine']['load_average_1_5_15_before']}, "
           f"after {result['machine']['load_average_1_5_15_after']} on {os.cpu_count()} CPUs")
     print(f"written {args.out}")
-    return 0
+    return check(result, TARGETS)
 
 
 if __name__ == "__main__":

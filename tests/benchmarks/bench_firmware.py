@@ -9,23 +9,25 @@
 * ``gate_isr_cycles``: cycles of one pass of the 50 kHz gate-sampling interrupt when no gate changed (the
   common case), counted from the disassembly of its vector (interrupt response and vector jump included),
   and the CPU share that costs (``gate_isr_cpu_pct``).
-* The emulator's cycle figures (issue 6: ``loop_cycles_max``, ``loop_cycles_mean``,
-  ``decode_cycles_per_byte``, ``gate_timestamp_error_us_max``, ``gate_to_event_us_max``) come from
-  ``firmware_cycles.measure()`` next to this file, when the emulator is built; ``--no-emulator`` skips them.
+* The emulator's cycle figures (``loop_cycles_max``, ``loop_cycles_mean``, ``decode_cycles_per_byte``,
+  ``gate_timestamp_error_us_max``, ``gate_to_event_us_max``) come from ``firmware_cycles.measure()`` next
+  to this file; ``--no-emulator`` skips them (and their targets).
 
-The output file is *merged*: keys already in it that this run does not produce are kept, so figures written
-by another tool survive a re-run.
+The output file is written fresh: a figure this run could not measure is null (with a note), never left
+from an earlier run. The exit status is non-zero if a target (``TARGETS``) is missed or not measured.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import re
 import subprocess
 import sys
 from pathlib import Path
 from typing import Any
+
+import firmware_cycles
+from _targets import check, clear, describe, write_json
 
 ROOT = Path(__file__).resolve().parents[2]
 FW = ROOT / "firmware_arduino"
@@ -40,6 +42,10 @@ GATE_ISR_VECTOR = "__vector_13"  # TIMER2_COMPA on the ATmega2560
 CYCLES = {"push": 2, "pop": 2, "in": 1, "out": 1, "lds": 2, "sts": 2, "cp": 1, "mov": 1, "inc": 1, "andi": 1,
           "clr": 1, "lsl": 1, "subi": 1, "sbci": 1, "st": 2, "rjmp": 2, "reti": 5}
 INTERRUPT_RESPONSE = 5 + 3  # PC push and jump into the vector table (5), the table's jmp (3)
+SIZE_TARGETS = {"flash_pct": ("<=", 50.0), "ram_pct": ("<=", 50.0)}  # firmware_arduino/Makefile size-check
+TARGETS = {**SIZE_TARGETS, **firmware_cycles.TARGETS}
+EMULATOR_FIGURES = ("loop_cycles_max", "loop_cycles_mean", "decode_cycles_per_byte",
+                    "gate_timestamp_error_us_max", "gate_to_event_us_max")
 
 
 def build() -> None:
@@ -95,15 +101,11 @@ def gate_isr_cycles(elf: Path) -> int:
 
 
 def emulator_figures(elf: Path) -> dict[str, Any]:
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    try:
-        import firmware_cycles  # noqa: PLC0415 - optional, owned by the emulator
-    except ImportError as exc:
-        return {"emulator_note": f"emulator figures not measured: {exc}"}
     try:
         return firmware_cycles.measure(elf)
-    except Exception as exc:  # noqa: BLE001 - a missing emulator must not lose the size figures
-        return {"emulator_note": f"emulator figures not measured: {type(exc).__name__}: {exc}"}
+    except Exception as exc:  # noqa: BLE001 - a failed emulator run must not lose the size figures
+        note = f"emulator figures not measured: {type(exc).__name__}: {exc}"
+        return {**dict.fromkeys(EMULATOR_FIGURES), "emulator_note": note}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -111,28 +113,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=ROOT / "build" / "bench" / "firmware.json")
     parser.add_argument("--no-emulator", action="store_true", help="only the size and static cycle figures")
     args = parser.parse_args(argv)
+    clear(args.out)
     build()
     figures: dict[str, Any] = sizes(ELF)
     isr = gate_isr_cycles(ELF)
     figures["gate_isr_cycles"] = isr
     figures["gate_isr_cpu_pct"] = round(100.0 * isr * GATE_SAMPLE_HZ / F_CPU_HZ, 2)
     figures["gate_sample_hz"] = GATE_SAMPLE_HZ
+    targets = SIZE_TARGETS if args.no_emulator else TARGETS
     if not args.no_emulator:
         figures.update(emulator_figures(ELF))
-    merged: dict[str, Any] = {}
-    if args.out.exists():
-        try:
-            merged = json.loads(args.out.read_text())
-        except json.JSONDecodeError:
-            merged = {}
-    merged.update(figures)
+    figures["targets"] = describe(targets)
     for key, value in figures.items():
         if not isinstance(value, dict):
             print(f"{key:30s} {value}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(merged, indent=2, sort_keys=True) + "\n")
+    write_json(args.out, figures)
     print(f"written {args.out}")
-    return 0
+    return check(figures, targets)
 
 
 if __name__ == "__main__":

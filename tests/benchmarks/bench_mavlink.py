@@ -27,7 +27,6 @@ stamped after its arrival.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import socket
@@ -40,7 +39,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-TARGET_P99_MS = 5.0  # issue 8
+from _targets import check, clear, describe, write_json
+
+TARGETS = {"trigger_to_command_ms_p99": ("<=", 5.0)}
+TARGET_P99_MS = TARGETS["trigger_to_command_ms_p99"][1]
 
 
 # ---------------------------------------------------------------- relay (runs as its own process)
@@ -258,8 +260,7 @@ def run_benchmark(cycles: int, workdir: Path) -> dict[str, Any]:
         "trigger_to_command_ms_p50": summary(off_ms)["p50"],
         "trigger_to_command_ms_p90": summary(off_ms)["p90"],
         "trigger_to_command_ms_p99": summary(off_ms)["p99"],
-        "target_p99_ms": TARGET_P99_MS,
-        "meets_target": summary(off_ms)["p99"] <= TARGET_P99_MS,
+        "targets": describe(TARGETS),
         "off_triggers": summary(off_ms),
         "ok_triggers": summary(ok_ms) if ok_ms else None,
         "all_triggers": summary(both),
@@ -294,10 +295,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.relay:
         return relay_main(args.relay, args.stamps)
+    clear(args.out)
     with tempfile.TemporaryDirectory(prefix="emass-bench-mavlink-") as tmp:
         result = run_benchmark(args.cycles, Path(tmp))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    write_json(args.out, result)
     off, ok = result["off_triggers"], result["ok_triggers"]
     print(f"trigger -> RUN_SCENARIO on the coil-driver link, {off['n']} OFF triggers: "
           f"p50 {off['p50']:.3f} ms, p90 {off['p90']:.3f} ms, p99 {off['p99']:.3f} ms, "
@@ -317,7 +318,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{m['cpu_busy_percent_during']} % busy during the run")
     print(f"  triggers not ACCEPTED {result['failed_triggers']}, re-arms between triggers "
           f"{result['rearms_between_triggers']}, wall {result['wall_s']} s; written {args.out}")
-    return 0
+    return check(result, TARGETS)
 
 
 if __name__ == "__main__":

@@ -12,7 +12,6 @@ figure is the median of several repeats (time.perf_counter) on one core; the JSO
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -21,11 +20,12 @@ import time
 from pathlib import Path
 from typing import Any
 
+from _targets import check, clear, describe, write_json
 from cobs import cobs
 from emass.protocol.frames import Decoder, encode_message
 from emass.protocol.messages import GateEvent, Message, TiltSample
 
-TARGET_DECODE_FRAMES_PER_S = 200_000  # issue 2: the host must never be the bottleneck
+TARGETS = {"decode_frames_per_s": (">=", 200_000)}  # the host must never be the bottleneck
 
 
 def realistic_messages(n_frames: int) -> list[Message]:
@@ -118,8 +118,7 @@ def run(n_frames: int, repeats: int, chunk: int) -> dict[str, Any]:
         "encode_frames_per_s": round(enc_rate),
         "decode_frames_only_per_s": round(raw_rate),
         "decode_bytewise_bytes_per_s": round(byte_rate),
-        "target_decode_frames_per_s": TARGET_DECODE_FRAMES_PER_S,
-        "meets_target": dec_rate >= TARGET_DECODE_FRAMES_PER_S,
+        "targets": describe(TARGETS),
         "stream": {
             "description": "device->host scenario stream: TILT_SAMPLE (100 Hz) and GATE_EVENT "
             "interleaved 2:1, "
@@ -144,17 +143,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--chunk", type=int, default=4096, help="read size fed to the decoder")
     args = ap.parse_args(argv)
+    clear(args.out)
     result = run(args.frames, args.repeats, args.chunk)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    write_json(args.out, result)
     for key in ("decode_frames_per_s", "decode_mb_per_s", "encode_frames_per_s", "decode_frames_only_per_s",
                 "decode_bytewise_bytes_per_s"):  # fmt: skip
         print(f"{key:30s} {result[key]:>14,}")
-    print(f"{'target decode_frames_per_s':30s} {TARGET_DECODE_FRAMES_PER_S:>14,}  "
-          f"{'met' if result['meets_target'] else 'NOT MET'}")  # fmt: skip
     print(f"stream: {result['stream']['frames']} frames, {result['stream']['bytes']} bytes; "
           f"{result['machine']['cpu']}; written to {args.out}")  # fmt: skip
-    return 0
+    return check(result, TARGETS)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Cycle measurements of the real firmware binary in the emulator (issue 6), all in emulated AVR cycles.
 
-``measure()`` returns the figures ``bench_firmware.py`` merges into ``build/bench/firmware.json``; run this
+``measure()`` returns the figures ``bench_firmware.py`` writes into ``build/bench/firmware.json``; run this
 file directly to print them and write them alone (``--out``). Definitions:
 
 * ``loop_cycles_max`` / ``loop_cycles_mean``: cycles between successive passes of the main loop (every
@@ -17,14 +17,14 @@ file directly to print them and write them alone (``--out``). Definitions:
 * ``gate_to_event_us_max``: from the pin edge to the first byte of the frame carrying its GATE_EVENT on
   UART0 at 115200 baud (debounce included).
 
-Targets (issue 6): loop < 4000 cycles, timestamp error <= 20 us, edge to frame <= 3 ms.
+Targets: ``TARGETS`` below (loop < 4000 cycles, timestamp error <= 20 us, edge to frame <= 3 ms), also
+asserted by tests/emulator/test_firmware_cycles.py.
 """
 
 from __future__ import annotations
 
 import argparse
 import bisect
-import json
 import re
 import subprocess
 import sys
@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from _targets import check, clear, describe, write_json
 from emass.protocol.errors import ConfigError
 from emass.protocol.frames import encode_message
 from emass.protocol.messages import (
@@ -61,7 +62,11 @@ from emass.sim_backend.emu.transport import DEFAULT_ELF, EmuTransport
 F = AVR_FREQUENCY_HZ
 TCNT5 = 0x124  # data address of TCNT5L (TCNT5H follows): the firmware's free-running 2 MHz time base
 _STAMP = "gate_timestamp_error_us_max"
-TARGETS = {"loop_cycles_max": 4000, "gate_timestamp_error_us_max": 20.0, "gate_to_event_us_max": 3000.0}
+TARGETS = {
+    "loop_cycles_max": ("<", 4000),
+    "gate_timestamp_error_us_max": ("<=", 20.0),
+    "gate_to_event_us_max": ("<=", 3000.0),
+}
 
 
 def _wdr_addresses_in_main(elf: Path) -> list[int]:
@@ -240,7 +245,7 @@ def measure_gates(elf: Path, pinmap_path: Path, edges: int = 64) -> dict[str, An
     return {
         "gate_timestamp_error_us_max": round(max(stamp_err), 2),
         "gate_timestamp_error_us_median": round(float(np.median(stamp_err)), 2),
-        "gate_timestamp_errors_over_target": sum(e > TARGETS[_STAMP] for e in stamp_err),
+        "gate_timestamp_errors_over_target": sum(e > TARGETS[_STAMP][1] for e in stamp_err),
         "gate_to_event_us_max": round(max(to_event), 1),
         "gate_edges": edges,
     }
@@ -290,7 +295,7 @@ def measure(elf: Path | None = None, pinmap: Path | None = None) -> dict[str, An
         **loop,
         **decode,
         **gates,
-        "targets": TARGETS,
+        "targets": describe(TARGETS),
         "elf": str(elf.relative_to(REPO_ROOT) if elf.is_relative_to(REPO_ROOT) else elf),
         "emulator": "simavr 1.6 (firmware_arduino/emulator/emass_emu), atmega2560 at 16 MHz",
     }
@@ -304,6 +309,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
     parser.add_argument("--speed", action="store_true", help="also time this machine (wall clock)")
     args = parser.parse_args(argv)
+    if args.out:
+        clear(args.out)
     try:
         figures = measure(args.elf, args.pinmap)
         if args.speed:
@@ -313,17 +320,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"firmware_cycles: {exc}", file=sys.stderr)
         return 2
     for key, value in figures.items():
-        if key != "emulator_details":
-            target = TARGETS.get(key)
-            print(f"{key:32s} {value}" + (f"   (target <= {target})" if target is not None else ""))
+        if key not in ("emulator_details", "host_speed"):
+            print(f"{key:32s} {value}")
     for key, value in figures["emulator_details"].items():
         print(f"  {key:30s} {value}")
     for key, value in figures.get("host_speed", {}).items():
         print(f"  {key:30s} {value}")
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(figures, indent=2) + "\n")
-    return 0
+        write_json(args.out, figures)
+    return check(figures, TARGETS)
 
 
 if __name__ == "__main__":
