@@ -160,7 +160,7 @@ class SimDevice:
             reset_cause=int(ResetCause.POWER_ON), gate_levels=gate_levels, start_us=0,
             pass_us=self.options.loop_us, baud=(baud, baud), imu_present=self.options.imu,
             force_ideal=self.options.ideal_sensing)
-        self._rx_dt_ns = 0
+        self._step_us = max(1, int(round(self.options.step_s * 1e6)))
         self._feed_accel()
         self._collect()  # FAULT RESET, the coils-off of begin()
 
@@ -199,15 +199,17 @@ class SimDevice:
         fw = self.firmware
         self.counters.windows += 1
         self._feed_host(end_us)
-        if self.options.ideal_sensing or self._energised:
-            self._feed_truth()
         reached_us = self._unwrap(fw.run(end_us, stop_on_tx))
         events = fw.take_coils()
         if events:
             for t, energised, negative in events:
                 self._advance_plant(self._unwrap(t), force=True)
                 self._set_coils(energised, negative)
-        self._advance_plant(reached_us)
+        # the plant follows at least every step_s (a window cut short by output does not step it)
+        if reached_us - self._plant_us >= self._step_us:
+            self._advance_plant(reached_us)
+            if self._energised or self.options.ideal_sensing:
+                self._feed_truth()
         self._us = reached_us
         self.t_s = self._boot_s + reached_us * 1e-6
         if reached_us >= self._next_imu_us:
@@ -261,7 +263,7 @@ class SimDevice:
                             round(math.cos(r) * math.cos(p) * g))
 
     def _feed_truth(self) -> None:
-        self._advance_plant(self._us, force=True)
+        """The plant's positions for a scenario run with ideal sensing (the firmware ignores them else)."""
         a = self.plant.angles_deg
         v = self.plant.velocities_deg_s
         self.firmware.truth((int(round(a[0] * 1e4)), int(round(a[1] * 1e4))),

@@ -191,6 +191,13 @@ class LinkChannel:
             self.stats.bytes_delivered += ready
         return out
 
+    def next_complete_s(self) -> float | None:
+        """Time the last byte of the next chunk in flight (one write: a frame, as a rule) arrives, or None."""
+        if not self._chunks:
+            return None
+        t0, dt, data = self._chunks[0]
+        return t0 + (len(data) - 1) * dt
+
     def next_arrival_s(self) -> float | None:
         """Time the next byte arrives at the far end, or None if nothing is in flight."""
         return self._chunks[0][0] if self._chunks else None

@@ -89,7 +89,8 @@ class SimEngine:
         """Advance to ``t_s`` and return the time reached.
 
         With ``stop_on_output``, stop when device bytes newly reach the host (so that a host waiting in
-        ``read`` gets them at once): the device runs to the pass that sends them, then on to their arrival.
+        ``read`` gets them at once): the device runs to the pass that sends a frame, then on to the arrival
+        of its last byte.
         Bytes already waiting at the host's time ``t_from`` do not stop it: the host is not reading, the
         bytes queue as in an OS serial buffer.
         """
@@ -101,11 +102,12 @@ class SimEngine:
             dev.run_until(t_s)
             return t_s
         while True:
-            first = to_host.next_arrival_s()
-            if first is not None and first <= dev.t_s + DEVICE_TICK_S:
-                return min(t_s, first)  # (the device counts whole microseconds)
-            end = t_s if first is None else min(t_s, first)
-            reached = dev.run_until(end, stop_on_tx=first is None)
+            # the host takes the bytes of a write (a frame) when its last byte has arrived
+            done = to_host.next_complete_s()
+            if done is not None and done <= dev.t_s + DEVICE_TICK_S:
+                return min(t_s, done)  # (the device counts whole microseconds)
+            end = t_s if done is None else min(t_s, done)
+            reached = dev.run_until(end, stop_on_tx=done is None)
             if reached >= t_s:
                 return t_s
 
