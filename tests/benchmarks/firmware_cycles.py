@@ -8,9 +8,9 @@ file directly to print them and write them alone (``--out``). Definitions:
   (heartbeats at 10 Hz, GET_PARAM(all) every 50 ms, which also keeps the transmit buffer busy) and the IMU
   is read. A pass is marked by the loop's ``wdr`` (the main loop is the only place that pets the hardware
   watchdog, emass_fw.ino); the ``wdr`` in ``main`` executed most often is the loop's.
-* ``decode_cycles_per_byte``: extra cycles spent in ``feed_link`` (bytes from the UART buffer through the
-  frame decoder and the command dispatch) per received byte of a back-to-back stream of valid HEARTBEAT
-  frames, over the same number of calls on an idle link. Interrupts inside those calls are included.
+* ``decode_cycles_per_byte``: cycles spent in ``Device::on_byte`` (the frame decoder, and the handling of
+  each completed HEARTBEAT) per received byte of a back-to-back stream of valid HEARTBEAT frames; the main
+  loop's read of the UART buffer, inlined, is not included. Interrupts inside those calls are included.
 * ``gate_timestamp_error_us_max``: largest |GATE_EVENT.device_time_us - device time of the pin edge| over 64
   edges at pseudo-random sub-sample phases. The device clock is read from the firmware's time base (Timer 5
   and its overflow count) to relate device microseconds to cycles exactly.
@@ -94,13 +94,6 @@ def _data_symbol(elf: Path, pattern: str) -> int | None:
     return None
 
 
-def _function(elf: Path, prefix: str) -> int | None:
-    for name, addr in elf_symbols(elf).items():
-        if name.startswith(prefix):
-            return addr
-    return None
-
-
 def _hot_functions(elf: Path, spots: list[tuple[int, int]], top: int = 8) -> list[tuple[str, float]]:
     ranges = function_ranges(elf)
     starts = [r[0] for r in ranges]
@@ -154,26 +147,28 @@ def measure_loop(elf: Path, pinmap: Path, seconds_s: float = 2.0) -> dict[str, A
 
 
 def measure_decode(elf: Path) -> dict[str, Any]:
-    feed = _function(elf, "feed_link(")
-    if feed is None:
-        return {"decode_cycles_per_byte": None, "decode_note": "no feed_link() symbol in the ELF"}
+    # the compiler may split on_byte (a ".part" clone called for every byte): profile every copy
+    entries = [a for name, a in elf_symbols(elf).items() if name.startswith("emass::fw::Device::on_byte(")]
+    if not entries:
+        return {"decode_cycles_per_byte": None, "decode_note": "no Device::on_byte symbol in the ELF"}
     frames = b"".join(encode_message(HostHeartbeat(host_time_ms=k), k) for k in range(400))
     with EmulatedBoard(elf) as board:
         board.run_until(F // 20)  # boot
-        board.profile_function(feed)
-        board.run_until(board.cycle + F // 4)
-        (idle,) = board.stats()
+        for address in entries:
+            board.profile_function(address)
         board.send_uart(0, frames)
         # 4800 bytes at ~10.7 kB/s arrive within 0.45 s
         board.run_until(board.cycle + int(0.6 * F))
-        (busy,) = board.stats()
-    calls = busy.count - idle.count
-    idle_per_call = idle.sum_cycles / idle.count
-    extra = (busy.sum_cycles - idle.sum_cycles) - calls * idle_per_call
+        stats = board.stats()
+    calls = sum(s.count for s in stats)
+    if calls != len(frames):
+        # on_byte inlined into its caller for some bytes: a figure over the others would be too low
+        return {"decode_cycles_per_byte": None,
+                "decode_note": f"Device::on_byte ran {calls} times for {len(frames)} received bytes"}
     return {
-        "decode_cycles_per_byte": round(extra / len(frames), 1),
+        "decode_cycles_per_byte": round(sum(s.sum_cycles for s in stats) / len(frames), 1),
         "decode_bytes": len(frames),
-        "decode_idle_call_cycles": round(idle_per_call, 1),
+        "decode_call_cycles_max": max(s.max_cycles for s in stats),
     }
 
 
