@@ -1,25 +1,18 @@
 """Pieces of the cycle measurements (tests/benchmarks/firmware_cycles.py) on the AVR test program, and the
-whole measurement on the real firmware once it is there."""
+whole measurement on the real firmware against its budgets (main loop < 4,000 cycles, gate timing): the
+targets are firmware_cycles.TARGETS, the same that make bench-firmware checks."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
+import io
 from pathlib import Path
 
-import pytest
+import _targets
+import firmware_cycles as fc
 from emass.protocol.frames import encode_message
 from emass.protocol.messages import Ack, MsgType
 from emass.sim_backend.emu.board import EmulatedBoard, UartByte
 from emass.sim_backend.emu.host import frames_with_cycles, split_wire
-
-_SPEC = importlib.util.spec_from_file_location(
-    "firmware_cycles", Path(__file__).resolve().parents[1] / "benchmarks" / "firmware_cycles.py"
-)
-assert _SPEC and _SPEC.loader
-fc = importlib.util.module_from_spec(_SPEC)
-sys.modules["firmware_cycles"] = fc
-_SPEC.loader.exec_module(fc)
 
 
 def test_frames_are_split_at_delimiters_with_their_first_byte_cycle() -> None:
@@ -47,9 +40,10 @@ def test_the_loop_marker_is_found_and_counts_loop_passes(echo_elf: Path) -> None
     assert [s.address for s in stats] == marks
 
 
-@pytest.mark.slow
-def test_full_measurement_on_the_firmware(firmware: tuple[Path, Path]) -> None:
+def test_the_firmware_meets_its_cycle_and_timing_budgets(firmware: tuple[Path, Path]) -> None:
     figures = fc.measure(*firmware)
     for key in ("loop_cycles_max", "loop_cycles_mean", "decode_cycles_per_byte"):
-        assert figures[key] is not None and figures[key] > 0
+        assert figures[key] is not None and figures[key] > 0, (key, figures["emulator_details"])
     assert figures["loop_cycles_mean"] <= figures["loop_cycles_max"]
+    report = io.StringIO()
+    assert _targets.check(figures, fc.TARGETS, report) == 0, report.getvalue()
