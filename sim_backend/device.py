@@ -11,7 +11,8 @@ window with the coil outputs the firmware switched, each change at its instant (
 exactly when the firmware switched them); the gate edges of the window go to the firmware's gate sampler
 with their times (it takes them in its next passes, as from the Mega's sampling ISR ring: an edge reaches
 the estimator up to one window late, timestamped exactly); the bytes the firmware sent go onto the link at
-the times it wrote them. While every coil is off and the magnets rest, windows grow to ``IDLE_STEP_S``.
+the times it wrote them. While the magnets rest under unchanged coil outputs, windows grow to
+``IDLE_STEP_S``.
 
 Nothing here reads the wall clock, so the same run gives the same bytes on any machine.
 """
@@ -38,7 +39,7 @@ from emass.sim_backend.link import ImpairedLink
 from emass.sim_backend.sitl import Firmware, FirmwareStatus
 
 IDLE_STEP_S = 0.01
-"""Longest window while every coil is off and both magnets rest (nothing can move; the tilt is damped)."""
+"""Longest window while both magnets rest under unchanged coil outputs (nothing can move)."""
 IMU_PERIOD_S = 0.005
 """The plant's tilt is read for the accelerometer this often (the firmware's TWI reads at 200 Hz)."""
 ACCEL_LSB_PER_G = 16384.0
@@ -149,6 +150,7 @@ class SimDevice:
         self._coil_on_a = mechanism.drive.max_current_a
         self._currents = [0.0] * n
         self._energised = 0
+        self._coils_changed = False  # the outputs changed since the plant's last step
         self._next_imu_us = 0
         self.counters = DeviceCounters()
         self._tx_decoder = Decoder("to_host") if self.options.record_tx else None
@@ -178,7 +180,7 @@ class SimDevice:
         step_us = max(1, int(round(self.options.step_s * 1e6)))
         idle_us = int(IDLE_STEP_S * 1e6)
         while self._us < target:
-            quiet = self._energised == 0 and self._plant_resting()
+            quiet = self._resting_under_same_coils()
             end = min(target, self._us + (idle_us if quiet else step_us))
             if self._window(end, stop_on_tx) and stop_on_tx:
                 break
@@ -193,6 +195,12 @@ class SimDevice:
     def _plant_resting(self) -> bool:
         v = self.plant.velocities_deg_s
         return v[0] == 0.0 and v[1] == 0.0
+
+    def _resting_under_same_coils(self) -> bool:
+        """Both magnets at rest after a step under the coil outputs they still have: a fixed point of the
+        mechanism (static friction holds them, the kernel's stick-slip is exact), so nothing moves until
+        the firmware switches a coil."""
+        return not self._coils_changed and self._plant_resting()
 
     def _window(self, end_us: int, stop_on_tx: bool = False) -> bool:
         """One co-simulation window (the module docstring); True if it sent bytes."""
@@ -217,16 +225,16 @@ class SimDevice:
         return self._collect()
 
     def _advance_plant(self, t_us: int, force: bool = False) -> None:
-        """Bring the plant to ``t_us``. While every coil is off and both magnets rest, nothing can change
-        but the damped tilt, so the plant is then advanced at the latest every IDLE_STEP_S (or when a coil
-        switches on): a simulation-speed measure that delays a magnet pushed off its rest by the other's
-        repulsion by at most that long."""
+        """Bring the plant to ``t_us``. While both magnets rest under unchanged coil outputs, nothing can
+        change but the damped tilt and the coil temperatures (exact exponentials for constant currents), so
+        the plant is then advanced at the latest every IDLE_STEP_S, or when a coil switches."""
         dt_us = t_us - self._plant_us
         if dt_us <= 0:
             return
-        if not force and not self._energised and dt_us < IDLE_STEP_S * 1e6 and self._plant_resting():
+        if not force and dt_us < IDLE_STEP_S * 1e6 and self._resting_under_same_coils():
             return
         self._plant_us = t_us
+        self._coils_changed = False
         self.counters.plant_steps += 1
         fw = self.firmware
         for edge in self.plant.advance(dt_us * 1e-6):
@@ -234,6 +242,7 @@ class SimDevice:
 
     def _set_coils(self, energised: int, negative: int) -> None:
         self._energised = energised
+        self._coils_changed = True
         i = self._coil_on_a
         self._currents = [0.0 if not energised >> c & 1 else (-i if negative >> c & 1 else i)
                           for c in range(self.coil_count)]

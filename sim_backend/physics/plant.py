@@ -27,7 +27,8 @@ from .forces import coil_heat_capacity_j_per_k
 from .sensors import GateEdge, TiltPendulum, gate_edges, gate_states, gate_states_rows, gates_blocked
 
 SCALAR_THERMAL_COILS = 6
-"""Up to this many energised or warm coils the thermal update runs on scalars, beyond on the whole array."""
+"""Up to this many energised coils the thermal update computes them as scalars (the others, which carry no
+current, decay in one array operation); beyond, everything runs on the whole array."""
 TILT_BATCH_ROWS = 4096
 """Pending tilt sub-steps are integrated at the latest once this many have piled up (bounded memory)."""
 
@@ -215,9 +216,9 @@ class Plant:
 
     def _update_temperatures(self, rec: np.ndarray, dt_s: float) -> None:
         """Coil temperature: exact exponential for the mean I^2 R of the interval (R at the start
-        temperature). A coil at ambient without current stays exactly at ambient (t_ss = ambient), so with
-        the ideal source only the energised and the warm coils are computed, as scalars (the same IEEE
-        operations as the array form, which serves the RL coil and long intervals)."""
+        temperature). A coil without current relaxes towards t_ss = ambient exactly, so with the ideal source
+        only the energised coils need their I^2 from the record, as scalars (the same IEEE operations as the
+        array form, which serves the RL coil and long intervals)."""
         cfg = self.config
         rth = cfg.thermal.thermal_resistance_k_per_w
         tau = rth * self._heat_capacity
@@ -225,26 +226,25 @@ class Plant:
         rows = rec.shape[0]
         if self._ideal_source and not self._on and not self._hot:
             return
-        active = self._hot.union(self._on) if self._ideal_source and rows <= 16 else None
-        if active is not None and len(active) <= SCALAR_THERMAL_COILS:
+        if self._ideal_source and rows <= 16 and len(self._on) <= SCALAR_THERMAL_COILS:
             decay = math.exp(-dt_s / tau)
+            old = self._temps
+            # every coil without current: t_ss = ambient exactly, one array operation
+            temps = ambient + (old - ambient) * decay
             r0 = self._model.coil_r_ohm
             coeff = self.config.drive.copper_temp_coeff_per_k
-            temps = self._temps
-            for c in sorted(active):
+            for c in self._on:
                 col = rec[:, K.REC_FIXED + c].tolist()
                 acc = col[0] * col[0]
                 for v in col[1:]:
                     acc += v * v  # np.mean over rows: sequential sum, then / n
                 i2 = acc / rows
-                res = r0 * (1.0 + coeff * (float(temps[c]) - 25.0))
+                t_old = float(old[c])
+                res = r0 * (1.0 + coeff * (t_old - 25.0))
                 t_ss = ambient + i2 * res * rth
-                t_new = t_ss + (float(temps[c]) - t_ss) * decay
-                temps[c] = t_new
-                if t_new == ambient:
-                    self._hot.discard(c)
-                else:
-                    self._hot.add(c)
+                temps[c] = t_ss + (t_old - t_ss) * decay
+            self._temps = temps
+            self._hot = set(np.flatnonzero(temps != ambient).tolist())
             self._res = None
             return
         res = self._resistances() if self._res is None else self._res
