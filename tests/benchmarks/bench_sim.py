@@ -13,7 +13,12 @@ Figures (all printed and written to --out as JSON):
                     switching the target coil at the dead band's edge.
   scipy_ratio       wall time of the solve_ivp implementation of the same model and scenario / ours
   warmup_s          building/loading the C kernel and the force tables (outside the timed regions)
-  lockstep_sim_s_per_wall_s  Plant driven at 1 kHz through its lockstep API with the improved law
+  lockstep_sim_s_per_wall_s  a full sim:// session through the protocol (the firmware core against the
+                    Plant, link at 115200 baud): HELLO, ARM, then each Table 2 scenario and the return to
+                    neutral with the default law, heartbeats throughout; simulated s per wall s, the device
+                    opened beforehand (session_open_s: opening it, force tables cached)  (target >= 50)
+  plant_lockstep_sim_s_per_wall_s  Plant alone driven at 1 kHz through its lockstep API with the kernel's
+                    improved law
   plant_advance_us_100us, plant_advance_us_1ms
                     mean wall time of one Plant.advance call at 100 us steps (the emulator co-simulation)
                     and 1 ms steps (the simulated driver's loop), improved law on motor I, 0.5 s simulated,
@@ -53,6 +58,33 @@ def plant_advance_us(step_s: float, sim_s: float = 0.5) -> float:
         plant.advance(step_s)
         spent += time.perf_counter() - t
     return spent / calls * 1e6
+
+
+def sim_session() -> tuple[float, float, float]:
+    """(simulated s, wall s, open s) of a full sim:// session through the protocol (module docstring)."""
+    import emass.sim_backend.transport_sim  # noqa: F401  (registers sim://)
+    from emass.protocol.messages import Arm, Hello, RunScenario, ScenarioResult, ScenarioState, ScenarioStatus
+    from emass.protocol.transport import open_transport
+    from emass.sim_backend.hostlink import HostLink
+
+    t = time.perf_counter()
+    tr = open_transport("sim://?clock=virtual&seed=1")
+    open_s = time.perf_counter() - t
+    wall0 = time.perf_counter()
+    link = HostLink(tr, reply_timeout_s=0.3, retries=15)
+    t0 = link.now()
+    link.command(Hello())
+    link.command(Arm())
+    for sc in (1, 5, 2, 5, 3, 5, 4, 5):
+        mark = link.mark()
+        link.command(RunScenario.predefined(sc))
+        end = link.wait_for(lambda m: isinstance(m, ScenarioStatus) and m.state != ScenarioState.RUNNING, 10.0,
+                            since=mark)
+        assert end is not None and end.result == ScenarioResult.OK, (sc, end)
+    sim_s = link.now() - t0
+    wall = time.perf_counter() - wall0
+    tr.close()
+    return sim_s, wall, open_s
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -123,6 +155,7 @@ def main(argv: list[str] | None = None) -> int:
         plant.set_coil_currents(plaw.currents(plant.time_s, plant.angles_deg, plant.velocities_deg_s))
         plant.advance(0.001)
     lockstep_wall = time.perf_counter() - t
+    session_sim_s, session_wall_s, session_open_s = sim_session()
     advance_100us = plant_advance_us(1e-4)
     advance_1ms = plant_advance_us(1e-3)
 
@@ -143,10 +176,14 @@ def main(argv: list[str] | None = None) -> int:
         "scipy_wall_s": scipy_wall,
         "scipy_ratio": (scipy_wall / scenario_wall) if scipy_wall else None,
         "warmup_s": warmup,
-        "lockstep_sim_s_per_wall_s": 1.0 / lockstep_wall,
+        "lockstep_sim_s_per_wall_s": session_sim_s / session_wall_s,
+        "session_sim_s": session_sim_s,
+        "session_wall_s": session_wall_s,
+        "session_open_s": session_open_s,
+        "plant_lockstep_sim_s_per_wall_s": 1.0 / lockstep_wall,
         "plant_advance_us_100us": advance_100us,
         "plant_advance_us_1ms": advance_1ms,
-        "targets": {"realtime_factor": 1000, "batch_runs_per_s": 1000},
+        "targets": {"realtime_factor": 1000, "batch_runs_per_s": 1000, "lockstep_sim_s_per_wall_s": 50},
         "load_average_at_end": os.getloadavg(),
         "python": sys.version.split()[0],
     }
