@@ -415,7 +415,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
             pass
         finally:
             status.done()
-        summary = s.link.summary(s.decoder.stats)
+        summary = s.link_summary()
         s.end_run("success", "monitor ended")
     finally:
         s.close()

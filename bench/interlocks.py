@@ -9,8 +9,12 @@ explicitly (``--disable-interlock NAME``), and the session logs that it was.
   ``coil_temp_limit_c`` (see :class:`CoilThermalModel`).
 * ``magnet_lost``: the device flags a magnet lost (MAGNET_STATE flags bits 2-3), or a gate is blocked far
   from both estimated magnets (the gate sequence is inconsistent with the estimate).
-* ``stream_gap``: a device stream skipped more than ``max_stream_gap`` messages at once, or a stream that
-  should flow (tilt, magnet state) was silent for ``stream_silence_s`` while a scenario runs.
+* ``stream_gap``: the link lost more than ``max_stream_gap`` device frames at once (a gap in the frames'
+  ``seq``), a stream lost more than that many messages at once, or a stream that should flow (tilt, magnet
+  state) was silent for ``stream_silence_s`` while a scenario runs. A COIL_STATE counter gap is not loss by
+  itself: a change-driven state superseded on the device before it was reported still takes a counter value
+  (SPEC §3.2). Of such a gap, only as many states as the link lost frames meanwhile may have been lost; the
+  rest were superseded, and are counted (:class:`StreamAccounting`), not tripped on.
 """
 
 from __future__ import annotations
@@ -83,6 +87,27 @@ class InterlockConfig:
 
 
 @dataclass(slots=True)
+class StreamAccounting:
+    """What the ``stream_gap`` interlock has seen since the session began."""
+
+    frames_lost: int = 0  # device frames missing from the link's seq
+    largest_frame_gap: int = 0
+    coil_states_superseded: int = 0  # COIL_STATE counter values superseded on the device: not loss
+    largest_superseded_burst: int = 0
+    coil_states_lost: int = 0  # COIL_STATE counter values that may have been lost on the link
+
+
+@dataclass(slots=True)
+class Superseded:
+    """A COIL_STATE counter gap read as states superseded on the device (SPEC §3.2), not as loss."""
+
+    count: int  # counter values superseded
+    lost: int  # counter values of the gap that the link may have lost
+    counter_from: int
+    counter_to: int
+
+
+@dataclass(slots=True)
 class Trip:
     """Why an interlock fired."""
 
@@ -144,19 +169,30 @@ class Interlocks:
         self.velocities_deg_s = (0.0, 0.0)
         self._last_counter: dict[str, int] = {}
         self._last_seen_s: dict[str, float] = {}
+        self._last_seq: int | None = None
+        self._lost_at: dict[str, int] = {}  # accounting.frames_lost at a stream's previous message
+        self.accounting = StreamAccounting()
+        self.last_superseded: Superseded | None = None  # of the latest message (None if it had no gap)
         self.scenario_running = False
         self.expected_streams: set[str] = set()  # streams whose silence trips while a scenario runs
 
     def enabled(self, name: str) -> bool:
         return name not in self.cfg.disabled
 
-    def on_message(self, msg: Any, t_s: float) -> Trip | None:
-        """Update the state with one device message received at host time ``t_s``."""
+    def on_message(self, msg: Any, t_s: float, seq: int | None = None) -> Trip | None:
+        """Update the state with one device message received at host time ``t_s`` in a frame of ``seq``.
+
+        Without ``seq`` the link's losses are unknown, and a COIL_STATE counter gap counts as superseded.
+        """
         kind = type(msg).__name__
         trip = None
+        self.last_superseded = None
+        if seq is not None:
+            trip = self._check_seq(int(seq))
         counter = getattr(msg, "counter", None)
         if counter is not None:
-            trip = self._check_gap(kind, int(counter), t_s)
+            gap_trip = self._check_gap(kind, int(counter), t_s, seq is not None)  # always: it counts
+            trip = trip or gap_trip
         if kind == "TiltSample":
             trip = trip or self._check_tilt(msg)
         elif kind == "CoilState":
@@ -202,24 +238,61 @@ class Interlocks:
         return None
 
     def reset_streams(self) -> None:
-        """Forget stream counters (after a reconnect the device may have restarted its counters)."""
+        """Forget seq and stream counters (after a reconnect the device may have restarted them)."""
         self._last_counter.clear()
         self._last_seen_s.clear()
+        self._last_seq = None
+        self._lost_at.clear()
 
-    def _check_gap(self, kind: str, counter: int, t_s: float) -> Trip | None:
+    def _check_seq(self, seq: int) -> Trip | None:
+        last = self._last_seq
+        self._last_seq = seq
+        if last is None:
+            return None
+        lost = (seq - last - 1) & 0xFFFF
+        if lost >= 0x8000:  # an old or repeated frame (or a reset device), not a gap
+            return None
+        acc = self.accounting
+        acc.frames_lost += lost
+        acc.largest_frame_gap = max(acc.largest_frame_gap, lost)
+        if lost > self.cfg.max_stream_gap and self.enabled("stream_gap"):
+            return Trip(
+                "stream_gap",
+                f"the link lost {lost} device frames at once (seq {last} -> {seq}, "
+                f"limit {self.cfg.max_stream_gap})",
+            )
+        return None
+
+    def _check_gap(self, kind: str, counter: int, t_s: float, seq_known: bool) -> Trip | None:
         last = self._last_counter.get(kind)
         self._last_counter[kind] = counter
         self._last_seen_s[kind] = t_s
-        if last is None or not self.enabled("stream_gap"):
+        acc = self.accounting
+        link_lost = acc.frames_lost - self._lost_at.get(kind, acc.frames_lost) if seq_known else 0
+        self._lost_at[kind] = acc.frames_lost
+        if last is None:
             return None
-        lost = (counter - last - 1) & 0xFFFF
-        if lost >= 0x8000:  # an old or repeated message, not a gap
+        gap = (counter - last - 1) & 0xFFFF
+        if gap == 0 or gap >= 0x8000:  # no gap, or an old or repeated message
             return None
-        if lost > self.cfg.max_stream_gap:
+        if kind == "CoilState":
+            # SPEC §3.2: a superseded change-driven state takes a counter value; at most as many states as
+            # the link lost frames since the previous COIL_STATE can have been lost, the rest were superseded
+            lost = min(gap, link_lost)
+            superseded = gap - lost
+            acc.coil_states_lost += lost
+            if superseded:
+                acc.coil_states_superseded += superseded
+                acc.largest_superseded_burst = max(acc.largest_superseded_burst, superseded)
+                self.last_superseded = Superseded(superseded, lost, last, counter)
+        else:
+            lost, superseded = gap, 0
+        if lost > self.cfg.max_stream_gap and self.enabled("stream_gap"):
+            also = f", {superseded} more superseded on the device" if superseded else ""
             return Trip(
                 "stream_gap",
                 f"{kind} stream lost {lost} messages at once (counter {last} -> "
-                f"{counter}, limit {self.cfg.max_stream_gap})",
+                f"{counter}{also}, limit {self.cfg.max_stream_gap})",
             )
         return None
 

@@ -488,7 +488,7 @@ class Session:
             if self.log is not None:
                 self._event(
                     "session_stop",
-                    link=self.link.summary(self.decoder.stats),
+                    link=self.link_summary(),
                     clock_map=self._mapping_dict(),
                     counters=dict(self.counters),
                 )
@@ -1093,7 +1093,7 @@ class Session:
                 "stopped_host_mono_s": now_s,
                 "duration_s": now_s - run.started_mono_s,
                 "clock_map": self._mapping_dict(),
-                "link": self.link.summary(self.decoder.stats),
+                "link": self.link_summary(),
                 "device_state": _name(self.device_state),
             }
             self._event("run_stop", **stop)
@@ -1312,7 +1312,7 @@ class Session:
             self._next_stats_s = now + self.config.stats_period_s
             self._event(
                 "link_stats",
-                **self.link.summary(self.decoder.stats),
+                **self.link_summary(),
                 retransmits=self.counters["retransmit"],
                 tx_frames=self.counters["tx"],
                 view_dropped=getattr(self._view, "dropped", 0),
@@ -1402,7 +1402,7 @@ class Session:
             parts.append(self._rx_partial)
             self._rx_partial = b""
         records: list[tuple[int, int, int, int | None, bytes, int]] = []
-        messages: list[Any] = []
+        messages: list[tuple[Any, int]] = []
         lead = b""
         decoder = self.decoder
         for part in parts:
@@ -1425,7 +1425,7 @@ class Session:
                     flags = RecordFlag.DEVICE_TIME_ESTIMATED
                 records.append((RecordKind.RX_FRAME, mono_ns, wall, dev, seg, flags))
                 self.link.observe(fr)
-                messages.append(msg)
+                messages.append((msg, fr.seq))
             else:
                 records.append((RecordKind.RX_BAD, mono_ns, wall, None, seg, 0))
         if lead:
@@ -1434,13 +1434,13 @@ class Session:
             self.log.write_batch(records, arrival)
         if messages:
             self._last_rx_s = now
-        for msg in messages:
-            self._dispatch(msg, now)
+        for msg, seq in messages:
+            self._dispatch(msg, now, seq)
         if messages:
             with self._cond:
                 self._cond.notify_all()
 
-    def _dispatch(self, msg: Any, now: float) -> None:
+    def _dispatch(self, msg: Any, now: float, seq: int | None = None) -> None:
         t = type(msg)
         if t is Ack or t is Nack:
             with self._tx_lock:  # the in-flight table is shared with callers' direct writes
@@ -1478,7 +1478,18 @@ class Session:
             self.angles_deg = (msg.angle1_cdeg / 100.0, msg.angle2_cdeg / 100.0)
         elif t is Fault:
             self._on_fault(msg)
-        trip = self.interlocks.on_message(msg, now)
+        trip = self.interlocks.on_message(msg, now, seq)
+        sup = self.interlocks.last_superseded
+        if sup is not None and sup.count > self.interlocks.cfg.max_stream_gap:
+            # more than a loss would be allowed: logged, so that a reader of the log sees why it did not trip
+            self._event(
+                "coil_state_superseded",
+                False,
+                superseded=sup.count,
+                lost=sup.lost,
+                counter_from=sup.counter_from,
+                counter_to=sup.counter_to,
+            )
         if trip:
             self._on_trip(trip)
         if self._view is not None:
@@ -1790,6 +1801,21 @@ class Session:
         if event_name in ("run_start", "run_stop"):
             for cb in self._event_cbs:
                 _safe_cb(cb, event_name, fields)
+
+    def link_summary(self) -> dict[str, Any]:
+        """The link's loss statistics; COIL_STATE counter values superseded on the device are not lost.
+
+        SPEC §3.2 lets a superseded change-driven COIL_STATE show as a counter gap: of the stream's counter
+        gaps, ``lost`` keeps those the link may have lost and ``superseded`` counts the others.
+        """
+        out = self.link.summary(self.decoder.stats)
+        acc = self.interlocks.accounting
+        coil = out.get("streams", {}).get("COIL_STATE")
+        if coil is not None:
+            coil["lost"] = max(0, coil["lost"] - acc.coil_states_superseded)
+            coil["superseded"] = acc.coil_states_superseded
+            coil["largest_superseded_burst"] = acc.largest_superseded_burst
+        return out
 
     def _mapping_dict(self) -> dict[str, Any] | None:
         m = self.clock_est.mapping()

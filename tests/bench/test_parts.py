@@ -144,6 +144,58 @@ def test_stream_gap_interlock() -> None:
     assert trip is not None and "no TiltSample" in trip.reason
 
 
+def _coil(counter: int) -> CoilState:
+    return CoilState(counter=counter, device_time_us=0, energised=1 << 4, current_ma=(10000,))
+
+
+def _gate(counter: int) -> GateEvent:
+    return GateEvent(counter=counter, device_time_us=0, gate=8, blocked=0)
+
+
+def test_superseded_coil_states_do_not_trip_but_are_counted() -> None:
+    """SPEC 3.2: a burst of superseded COIL_STATEs is a counter gap while the link's seq has none."""
+    il = Interlocks(InterlockConfig(max_stream_gap=10))
+    assert il.on_message(_coil(100), 0.0, seq=500) is None
+    assert il.on_message(_coil(120), 0.01, seq=501) is None  # 19 counter values, no frame missing
+    assert il.last_superseded is not None and il.last_superseded.count == 19
+    assert il.on_message(_gate(0), 0.02, seq=502) is None and il.last_superseded is None
+    assert il.on_message(_coil(123), 0.03, seq=503) is None
+    acc = il.accounting
+    assert acc.coil_states_superseded == 21 and acc.largest_superseded_burst == 19
+    assert acc.coil_states_lost == 0 and acc.frames_lost == 0
+    # without the frames' seq the link's losses are unknown: the gap is taken as superseded
+    bare = Interlocks(InterlockConfig(max_stream_gap=10))
+    bare.on_message(_coil(0), 0.0)
+    assert bare.on_message(_coil(50), 0.1) is None and bare.accounting.coil_states_superseded == 49
+
+
+def test_real_loss_trips_the_stream_gap_interlock() -> None:
+    cfg = InterlockConfig(max_stream_gap=10)
+    # a burst of lost frames on the link (whatever their types)
+    il = Interlocks(cfg)
+    il.on_message(_coil(0), 0.0, seq=65530)
+    trip = il.on_message(_coil(12), 0.1, seq=7)  # seq wraps: 12 frames lost
+    assert trip is not None and trip.name == "stream_gap"
+    assert trip.reason == "the link lost 12 device frames at once (seq 65530 -> 7, limit 10)"
+    # COIL_STATEs lost in small link bursts add up between two COIL_STATEs
+    il = Interlocks(cfg)
+    il.on_message(_coil(0), 0.0, seq=0)
+    for k in range(1, 5):
+        assert il.on_message(_gate(k), 0.01 * k, seq=4 * k) is None  # 3 frames lost before each
+    trip = il.on_message(_coil(14), 0.1, seq=17)  # 13 counter values: 12 possibly lost, 1 superseded
+    assert trip is not None and "CoilState stream lost 12 messages at once" in trip.reason
+    assert il.accounting.coil_states_superseded == 1 and il.accounting.frames_lost == 12
+    # GATE_EVENTs are never superseded: their counter gap is loss even when the seq shows none
+    il = Interlocks(cfg)
+    il.on_message(_gate(0), 0.0, seq=0)
+    trip = il.on_message(_gate(12), 0.1, seq=1)
+    assert trip is not None and "GateEvent stream lost 11 messages" in trip.reason
+    # a switched-off interlock still counts
+    off = Interlocks(InterlockConfig(max_stream_gap=10, disabled=frozenset({"stream_gap"})))
+    off.on_message(_gate(0), 0.0, seq=0)
+    assert off.on_message(_gate(1), 0.1, seq=50) is None and off.accounting.frames_lost == 49
+
+
 def test_magnet_lost_interlock() -> None:
     il = Interlocks()
     il.on_message(MagnetState(counter=0, device_time_us=0, angle1_cdeg=9000, velocity1_ddeg_s=0,
