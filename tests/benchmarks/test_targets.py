@@ -110,3 +110,16 @@ def test_a_benchmark_that_fails_half_way_leaves_no_output(tmp_path: Path,
 
 def test_bench_firmware_shares_the_emulator_targets() -> None:
     assert bench_firmware.TARGETS["loop_cycles_max"] is firmware_cycles.TARGETS["loop_cycles_max"]
+
+
+def test_the_output_says_which_commit_and_load_it_was_measured_at(tmp_path: Path) -> None:
+    out = tmp_path / "x.json"
+    _targets.write_json(out, {"loop_cycles_max": 3999})
+    written = json.loads(out.read_text())
+    head = subprocess.run(["git", "-C", str(_targets.ROOT), "rev-parse", "--short=12", "HEAD"],
+                          capture_output=True, text=True, check=True).stdout.strip()  # fmt: skip
+    assert written["loop_cycles_max"] == 3999
+    assert written["provenance"]["commit"] == head
+    assert isinstance(written["provenance"]["uncommitted_changes"], bool)
+    assert len(written["provenance"]["load_average_1_5_15_at_end"]) == 3
+    assert not list(tmp_path.glob("*.tmp"))
