@@ -28,7 +28,7 @@ CREATE TABLE IF NOT EXISTS runs (
     session_id        TEXT NOT NULL,
     kind              TEXT NOT NULL,          -- scenario | neutral | custom | monitor | step | coil
     scenario          INTEGER,                -- SPEC §3.3 scenario id (1..4 motor I..IV, 0 custom, 5 neutral)
-    law               INTEGER,
+    law               INTEGER,                -- SPEC §3.3 law the device ran (SCENARIO_STATUS.law)
     started_wall      TEXT NOT NULL,          -- ISO 8601 UTC
     stopped_wall      TEXT,
     status            TEXT NOT NULL,          -- running | success | abort | fail
@@ -208,15 +208,17 @@ class Catalogue:
         log_offset_end: int,
         stop: dict[str, Any],
         results: dict[str, float | None] | None = None,
+        law: int | None = None,
     ) -> None:
+        """Record a run's outcome; ``law``: the law the device reported running (kept as begun if None)."""
         if status not in ("success", "abort", "fail"):
             raise CatalogueError(f"run status must be success, abort or fail, not {status!r}")
         res = {k: (results or {}).get(k) for k in RESULT_COLUMNS}
         with self._tx() as db:
             cur = db.execute(
                 "UPDATE runs SET status=?, reason=?, stopped_wall=?, log_offset_end=?, stop_json=?,"
-                " settle_time_s=?, final_angle1_deg=?, final_angle2_deg=?, cog_x_m=?, cog_y_m=?"
-                " WHERE run_id=?",
+                " settle_time_s=?, final_angle1_deg=?, final_angle2_deg=?, cog_x_m=?, cog_y_m=?,"
+                " law=COALESCE(?, law) WHERE run_id=?",
                 (
                     status,
                     reason,
@@ -224,6 +226,7 @@ class Catalogue:
                     log_offset_end,
                     json.dumps(stop, default=str),
                     *[res[k] for k in RESULT_COLUMNS],
+                    law,
                     run_id,
                 ),
             )

@@ -509,6 +509,8 @@ def _catalogue(args: argparse.Namespace) -> Any:
 @_handler
 def cmd_runs_list(args: argparse.Namespace) -> int:
     """List the runs in the catalogue, newest first."""
+    from emass.bench.plan import law_name
+
     cat = _catalogue(args)
     rows = cat.list_runs(limit=args.limit, status=args.status)
     if args.json:
@@ -520,7 +522,8 @@ def cmd_runs_list(args: argparse.Namespace) -> int:
         settle = f"{r.settle_time_s:7.3f} s" if r.settle_time_s is not None else "      -  "
         print(
             f"{r.number:5d} {r.run_id[:8]} {r.started_wall[:19]} {r.kind:8s} "
-            f"{'' if r.scenario is None else r.scenario!s:>2} {r.status:8s} {settle}  {r.reason or ''}"
+            f"{'' if r.scenario is None else r.scenario!s:>2} {law_name(r.law):8s} {r.status:8s} {settle}  "
+            f"{r.reason or ''}"
         )
     return 0
 
@@ -528,6 +531,8 @@ def cmd_runs_list(args: argparse.Namespace) -> int:
 @_handler
 def cmd_runs_show(args: argparse.Namespace) -> int:
     """Show one run's metadata and results."""
+    from emass.bench.plan import law_name
+
     r = _catalogue(args).get_run(args.id)
     if args.json:
         _emit(args, r.as_dict())
@@ -535,6 +540,8 @@ def cmd_runs_show(args: argparse.Namespace) -> int:
     for k, v in r.as_dict().items():
         if k in ("start", "stop"):
             continue
+        if k == "law" and v is not None:
+            v = f"{v} ({law_name(v)})"
         print(f"{k:18s} {v}")
     params = (r.start or {}).get("params") or {}
     if params:

@@ -59,6 +59,16 @@ LAW_NAMES: dict[str, ControlLaw] = {
 }
 
 
+def law_name(value: int | None) -> str:
+    """The name of a SPEC §3.3 law number as ``--law`` takes it (``-`` for none)."""
+    if value is None:
+        return "-"
+    for name, law in LAW_NAMES.items():
+        if law == value:
+            return name
+    return f"law {value}"
+
+
 def parse_law(value: Any, where: str = "law") -> ControlLaw:
     """A control law from its name (eq11, eq12, eq13, stepping, improved, default) or SPEC number."""
     if isinstance(value, bool):

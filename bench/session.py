@@ -127,6 +127,7 @@ READ_TIMEOUT_S = 0.02
 HANDSHAKE_ATTEMPTS = 3
 REPLY_DATA_TIMEOUT_S = 0.5  # data that follows an ACK (HELLO_REPLY, PARAM_VALUE) is due within this
 CATALOGUE_WAIT_S = 30.0  # a new run's catalogue row (SQLite may wait this long for another writer)
+FAULT_FRAME_WAIT_S = 0.5  # a status FAILED by a fault waits this long for the FAULT frame that names it
 _TERMINAL = {ScenarioState.SETTLED, ScenarioState.ABORTED, ScenarioState.FAILED}
 # a scenario that ended like this leaves the device ARMED (SPEC §3.2: RUNNING = "armed, scenario active")
 _ENDED_ARMED = {ScenarioState.SETTLED, ScenarioState.ABORTED}
@@ -255,6 +256,7 @@ class RunResult:
     final_angles_deg: tuple[float, float] | None = None
     cog_m: tuple[float, float] | None = None
     number: int | None = None
+    law: int | None = None  # the law the device ran (SCENARIO_STATUS.law), else the one requested
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -294,6 +296,9 @@ class _Run:
     start: dict[str, Any] = field(default_factory=dict)
     catalogue_row: dict[str, Any] = field(default_factory=dict)
     announced: bool = False
+    law_ran: int | None = None  # SCENARIO_STATUS.law: the law the device runs (its default resolved)
+    failed_status: ScenarioStatus | None = None  # FAILED by a fault whose FAULT frame has not arrived yet
+    fault_wait_until_s: float | None = None
 
 
 _live_sessions: weakref.WeakSet[Session] = weakref.WeakSet()
@@ -382,7 +387,7 @@ class Session:
         self._free_run = True
         self._trip: Trip | None = None
         self._starting = False
-        self._last_fault: str | None = None
+        self._last_fault: str | None = None  # the run's latest latching fault (_fault_text)
         self._safety_pending: list[_Pending] = []
         self._last_rx_before_loss_s = 0.0
         self._results: dict[str, RunResult] = {}
@@ -783,7 +788,7 @@ class Session:
         except Exception as exc:  # noqa: BLE001 - the run fails either way; record why
             self._event("stop_error", error=str(exc))
         limit = timeout_s if waited_s is None else waited_s
-        self._finish_run("fail", f"host timeout: no result within {limit:g} s")
+        self._finish_run("fail", f"host timeout: no result within {limit:g} s", hint=True)
         result = self.wait_run_done(run_id, 0.0)
         assert result is not None
         return result
@@ -1051,11 +1056,17 @@ class Session:
                 self._event("stop_error", error=str(exc))
         raise err
 
-    def _finish_run(self, status: str, reason: str, st: ScenarioStatus | None = None) -> None:
+    def _finish_run(
+        self, status: str, reason: str, st: ScenarioStatus | None = None, *, hint: bool = False
+    ) -> None:
+        """End the active run; ``hint``: the device's behaviour ended it (a law known to fail is named)."""
         with self._run_lock:
             run = self._run
             if run is None or run.result is not None:
                 return
+            law = run.law_ran if run.law_ran is not None else run.law
+            if hint and status != "success":
+                reason += _law_hint(run.kind, run.scenario, law, self.params.get("CONTROL_LAW"))
             self._announce_run(run)  # ended before its command went out: its start comes first everywhere
             st = st or self.last_status
             angles = self.angles_deg
@@ -1084,6 +1095,7 @@ class Session:
                 angles,
                 cog,
                 run.number,
+                law,
             )
             assert self.log is not None and self.catalogue is not None
             now_s = self.clock.monotonic()
@@ -1116,6 +1128,7 @@ class Session:
                     log_offset_end=self.log.tell(),
                     stop=stop,
                     results=results,
+                    law=law,
                 )
             )
             self._results[run.run_id] = result
@@ -1146,6 +1159,7 @@ class Session:
             (row.final_angle1_deg, row.final_angle2_deg) if row.final_angle1_deg is not None else None,
             (row.cog_x_m, row.cog_y_m) if row.cog_x_m is not None else None,
             row.number,
+            row.law,
         )
 
     # ------------------------------------------------------------------------------------------ waiting
@@ -1308,6 +1322,17 @@ class Session:
         trip = self.interlocks.poll(now)
         if trip:
             self._on_trip(trip)
+        run = self._run
+        if run is not None and run.fault_wait_until_s is not None and now >= run.fault_wait_until_s:
+            latched = ", ".join(_name(c) for c in fault_codes(self.device_faults)) or "none reported"
+            st = run.failed_status
+            self._finish_run(
+                "fail",
+                f"the scenario failed: {_name(st.result) if st else 'FAULT'} "
+                f"(no FAULT frame arrived; latched faults: {latched})",
+                st,
+                hint=True,
+            )
         if now >= self._next_stats_s:
             self._next_stats_s = now + self.config.stats_period_s
             self._event(
@@ -1502,21 +1527,25 @@ class Session:
         self.angles_deg = (st.angle1_cdeg / 100.0, st.angle2_cdeg / 100.0)
         run = self._run
         if run is not None and run.scenario is not None and int(st.scenario) == run.scenario and run.acked:
+            run.law_ran = int(st.law)
             if st.state == ScenarioState.RUNNING:
                 run.saw_running = True
-            elif st.state in _TERMINAL and (run.saw_running or run.acked):
+            elif st.state in _TERMINAL and run.failed_status is None:
                 run.saw_running = True
                 if st.state == ScenarioState.SETTLED:
                     self._finish_run("success", "settled: both magnets within tolerance of their targets", st)
                 elif st.state == ScenarioState.ABORTED:
                     self._finish_run("abort", f"the device aborted the scenario ({_name(st.result)})", st)
+                elif st.result in (ScenarioResult.FAULT, ScenarioResult.MAGNET_LOST):
+                    self.device_state = DeviceState.FAULT
+                    if self._last_fault is not None:
+                        why = f"device fault {self._last_fault}; coils are off"
+                        self._finish_run("fail", why, st, hint=True)
+                    else:  # the FAULT frame that names the fault follows the status
+                        run.failed_status = st
+                        run.fault_wait_until_s = now + FAULT_FRAME_WAIT_S
                 else:
-                    if st.result in (ScenarioResult.FAULT, ScenarioResult.MAGNET_LOST):
-                        self.device_state = DeviceState.FAULT  # the FAULT frame may follow the status
-                    why = _name(st.result)
-                    if st.result == ScenarioResult.FAULT and self._last_fault:
-                        why += f": device fault {self._last_fault}"
-                    self._finish_run("fail", f"the scenario failed: {why}", st)
+                    self._finish_run("fail", f"the scenario failed: {_name(st.result)}", st, hint=True)
         self._notify_status()
 
     def _on_fault(self, f: Fault) -> None:
@@ -1533,11 +1562,14 @@ class Session:
             if self._run is not None and self._run.acked:
                 self._finish_run("fail", f"the device reset during the run (cause 0x{int(f.detail):02x})")
         if int(f.code) in LATCHING_FAULTS:
-            self._last_fault = f"{code} (detail {int(f.detail)})"
+            self._last_fault = _fault_text(f)
             self.device_faults |= 1 << (int(f.code) - 1)
             self.device_state = DeviceState.FAULT  # latched: do not wait for the next heartbeat to know it
-            if self._run is not None:
-                self._finish_run("fail", f"device fault {code} (detail {int(f.detail)}): coils are off")
+            run = self._run
+            if run is not None:
+                self._finish_run(
+                    "fail", f"device fault {self._last_fault}; coils are off", run.failed_status, hint=True
+                )
 
     def _on_trip(self, trip: Trip) -> None:
         if (
@@ -1555,7 +1587,7 @@ class Session:
         for cb in self._event_cbs:
             _safe_cb(cb, "interlock_trip", {"name": trip.name, "reason": trip.reason})
         if self._run is not None:
-            self._finish_run("abort", f"interlock {trip.name}: {trip.reason}")
+            self._finish_run("abort", f"interlock {trip.name}: {trip.reason}", hint=True)
 
     def _fail_pending(self, exc: BaseException) -> None:
         # _tx_lock first: a caller's write in progress finishes before its command is failed
@@ -1841,6 +1873,28 @@ def _safe_pred(fn: Callable[[], bool]) -> bool:
         return bool(fn())
     except Exception:  # noqa: BLE001 - a broken predicate keeps time moving rather than freezing the run
         return True
+
+
+def _fault_text(f: Fault) -> str:
+    """A FAULT frame in words, with its detail as SPEC §3.6 defines it (coil, magnet)."""
+    code, detail = int(f.code), int(f.detail)
+    name = f.code.name if isinstance(f.code, FaultCode) else f"code {code}"
+    if code in (FaultCode.OVER_TEMPERATURE, FaultCode.COIL_ON_TIME):
+        return f"{name} on coil {detail} (paper coil {detail + 1})"
+    if code == FaultCode.MAGNET_LOST:
+        return f"{name}: magnet {detail + 1} (detail {detail})"
+    return f"{name} (detail {detail})" if detail else name
+
+
+def _law_hint(kind: str, scenario: int | None, law: int | None, default_law: float | None) -> str:
+    """Why a run of eq. 13 in scenario II or IV failed, and the law that settles it; else ''."""
+    if kind != "scenario" or scenario not in (Scenario.MOTOR_II, Scenario.MOTOR_IV) or law != ControlLaw.EQ13:
+        return ""
+    default = ", the device default" if default_law == ControlLaw.IMPROVED else ""
+    return (
+        "; eq. 13 overruns its coil set in scenarios II and IV: the improved law "
+        f"(--law improved{default}) settles them"
+    )
 
 
 def _name(v: Any) -> str:

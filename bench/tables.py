@@ -10,7 +10,7 @@ None between runs)):
 * ``magnet_states``: counter, angle1_deg, velocity1_deg_s, angle2_deg, velocity2_deg_s, flags,
   cog_x_m, cog_y_m
 * ``scenario_status``: scenario, law, state, result, progress_pct, elapsed_s, angle1_deg, angle2_deg
-* ``scenario_results``: one row per run stop record (status, reason, result, settle_time_s, angles, CoG)
+* ``scenario_results``: one row per run stop record (status, reason, result, law, settle_time_s, angles, CoG)
 * ``faults``: code, detail
 * ``heartbeats``: state, faults, rx_frames, rx_errors, tx_dropped
 * ``link_stats``: the session's periodic link statistics (frames received / lost, decoder counters)
@@ -121,7 +121,7 @@ def read_tables(
                 )
             if name == "run_stop" and "scenario_results" in wanted:
                 r = {**base}
-                for k in ("status", "reason", "result", "settle_time_s", "duration_s", "number"):
+                for k in ("status", "reason", "result", "law", "settle_time_s", "duration_s", "number"):
                     r[k] = ev.get(k)
                 angles = ev.get("final_angles_deg") or [None, None]
                 cog = ev.get("cog_m") or [None, None]

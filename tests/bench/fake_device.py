@@ -28,6 +28,7 @@ from emass.protocol.messages import (
     Disarm,
     ErrorCode,
     Estop,
+    Fault,
     GetParam,
     Hello,
     HelloReply,
@@ -56,6 +57,10 @@ class FakeConfig:
     lose_first_reply_to: set[int] = field(default_factory=set)  # message types whose first ACK is "lost"
     noise_every_s: float | None = None  # send line noise (bytes that are no frame) this often
     streams_stop_after_s: float | None = None  # TILT/MAGNET_STATE stop this long into a scenario
+    fault_after_s: float | None = None  # this long into a scenario the device faults (coils off, FAILED)
+    fault: tuple[int, int] = (2, 9)  # FAULT code and detail (OVER_TEMPERATURE on coil 9)
+    fault_frame: str = "after"  # the FAULT frame goes "after" or "before" the FAILED status, or is "lost"
+    status_law: int = 13  # SCENARIO_STATUS.law: the law the device says it runs
 
 
 class FakeDevice:
@@ -117,6 +122,7 @@ class FakeDevice:
         params = {p: spec.default for p, spec in PARAM_SPECS.items()}
         next_hb = next_tilt = next_status = next_noise = 0.0
         tilt_counter = magnet_counter = 0
+        faults = 0
         lost_once: set[int] = set()
         last = time.monotonic()
 
@@ -135,7 +141,8 @@ class FakeDevice:
             self.sent += data
 
         def status(st: ScenarioState, result: ScenarioResult) -> None:
-            send(ScenarioStatus(device_time_us=dev_us(), scenario=scen, law=13, state=st, result=result,
+            send(ScenarioStatus(device_time_us=dev_us(), scenario=scen, law=self.cfg.status_law, state=st,
+                                result=result,
                                 progress_pct=100 if st == ScenarioState.SETTLED else 50,
                                 elapsed_us=int((time.monotonic() - run_started) * 1e6) & 0xFFFFFFFF,
                                 angle1_cdeg=int(round(angles[0] * 100)) % 36000,
@@ -218,6 +225,19 @@ class FakeDevice:
                     targets = None
                     state = DeviceState.ARMED
                     status(ScenarioState.ABORTED, ScenarioResult.ABORTED)
+            if targets is not None and self.cfg.fault_after_s is not None and \
+                    now - run_started > self.cfg.fault_after_s:
+                code, detail = self.cfg.fault
+                targets = None
+                state = DeviceState.FAULT
+                faults |= 1 << (code - 1)
+                fault = Fault(device_time_us=dev_us(), code=code, detail=detail)
+                if self.cfg.fault_frame == "before":
+                    send(fault)
+                result = ScenarioResult.MAGNET_LOST if code == 4 else ScenarioResult.FAULT
+                status(ScenarioState.FAILED, result)
+                if self.cfg.fault_frame == "after":
+                    send(fault)
             if targets is not None:
                 done = True
                 for i in range(2):
@@ -253,7 +273,7 @@ class FakeDevice:
                 put(b"\x13\x37 line noise \xff\x00\x00")  # not a frame; then a delimiter run
             if now >= next_hb:
                 next_hb = now + 0.2
-                send(DeviceHeartbeat(device_time_us=dev_us(), state=state, faults=0, rx_frames=0,
+                send(DeviceHeartbeat(device_time_us=dev_us(), state=state, faults=faults, rx_frames=0,
                                      rx_errors=0, tx_dropped=0))
 
     def executed_types(self) -> list[int]:

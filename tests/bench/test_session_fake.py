@@ -188,3 +188,50 @@ def test_stream_silence_during_a_scenario_trips(data_dir: Path) -> None:
         d.close()
     assert r.status == "abort" and r.reason.startswith("interlock stream_gap: no "), r.reason
     assert "while a scenario runs" in r.reason
+
+
+HINT = (
+    "; eq. 13 overruns its coil set in scenarios II and IV: the improved law (--law improved, "
+    "the device default) settles them"
+)
+
+
+@pytest.mark.parametrize("order", ["after", "before"])
+def test_a_fault_is_named_whichever_comes_first_its_frame_or_the_failed_status(
+    order: str, data_dir: Path
+) -> None:
+    d = FakeDevice(FakeConfig(speed_deg_s=20.0, fault_after_s=0.2, fault_frame=order))
+    try:
+        with Session(_cfg(d.url, data_dir)) as s:
+            r = s.wait_for_run(s.start_scenario(2), 10.0)
+    finally:
+        d.close()
+    assert r.status == "fail"
+    assert r.reason == "device fault OVER_TEMPERATURE on coil 9 (paper coil 10); coils are off" + HINT
+    assert r.law == 13  # as the device reported it
+    row = Catalogue(data_dir, readonly=True).get_run(r.run_id)
+    assert row.reason == r.reason and row.law == 13 and row.stop["law"] == 13
+
+
+def test_a_fault_without_its_frame_names_the_latched_faults(data_dir: Path) -> None:
+    cfg = FakeConfig(speed_deg_s=20.0, fault_after_s=0.2, fault=(4, 1), fault_frame="lost", status_law=2)
+    d = FakeDevice(cfg)
+    try:
+        with Session(_cfg(d.url, data_dir)) as s:
+            r = s.wait_for_run(s.start_scenario(1), 10.0)
+    finally:
+        d.close()
+    # the heartbeat after the status already reports the latched fault; the improved law gets no hint
+    assert r.status == "fail" and r.law == 2
+    why = "the scenario failed: MAGNET_LOST (no FAULT frame arrived; latched faults: "
+    assert r.reason in (why + "MAGNET_LOST)", why + "none reported)"), r.reason  # a heartbeat came in time?
+
+
+def test_magnet_lost_names_the_magnet(data_dir: Path) -> None:
+    d = FakeDevice(FakeConfig(speed_deg_s=20.0, fault_after_s=0.2, fault=(4, 1), status_law=2))
+    try:
+        with Session(_cfg(d.url, data_dir)) as s:
+            r = s.wait_for_run(s.start_scenario(4), 10.0)
+    finally:
+        d.close()
+    assert r.reason == "device fault MAGNET_LOST: magnet 2 (detail 1); coils are off", r.reason
