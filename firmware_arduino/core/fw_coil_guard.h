@@ -26,8 +26,17 @@ class CoilGuard {
   void set_energised(uint32_t energised, uint32_t now_us, const uint32_t* max_on_us);
 
   // Accounts the time since the last tick. Returns a FAULT code (kFaultCoilOnTime, kFaultOverTemperature)
-  // and sets *coil if a limit is exceeded, else 0.
+  // and sets *coil if a limit is exceeded (the first one), else 0.
   uint8_t tick(uint32_t now_us, const Params& p, uint8_t* coil);
+
+  // The same in pieces, so that a tick with many warm coils (a law that commutes along the tube warms a
+  // dozen) is not one long main-loop pass: begin_tick() starts accounting the time since the last tick,
+  // each step() accounts the next kCoilsPerStep coils (returns a FAULT code and *coil, or 0), pending()
+  // while coils of the tick are left.
+  static const uint8_t kCoilsPerStep = 6;
+  void begin_tick(uint32_t now_us, const Params& p);
+  uint8_t step(const Params& p, uint8_t* coil);
+  bool pending() const { return todo_ != 0; }
 
   // True if the duty budget of `coil` lets it be switched on now (a manual SET_COIL is refused otherwise).
   bool duty_available(uint8_t coil, const Params& p) const;
@@ -42,6 +51,10 @@ class CoilGuard {
   uint32_t max_on_us_[kCoils];
   uint32_t heat_us_[kCoils];
   uint32_t warm_;  // coils with heat left in their bucket
+  // the tick being accounted
+  uint32_t todo_;  // coils still to account
+  uint32_t tick_us_;
+  uint32_t fill_, drain_;
 };
 
 }  // namespace fw

@@ -747,9 +747,8 @@ void Device::set_truth(const int32_t angle_e4[2], const int32_t velocity_mdeg_s[
 }
 
 void Device::safety_tick(uint32_t now) {
-  uint8_t coil = 0;
-  uint8_t code = guard_.tick(now, params_, &coil);
-  if (code) raise_fault(code, coil, now);
+  // the coils' on-time and duty accounting of this tick, a few coils per job pass (guard step, job 9)
+  guard_.begin_tick(now, params_);
 }
 
 // ---------------------------------------------------------------- the loop
@@ -785,6 +784,14 @@ void Device::poll(uint32_t now, bool light) {
     // a tick whose passes have not all run yet (a slow stretch of passes) finishes first: restarting it
     // would never reach the laws
     if (!control_phase_) control_phase_ = 1;
+    return;
+  }
+  // 1b. the safety accounting of the tick, a few coils per pass, ahead of the control passes
+  if (guard_.pending()) {
+    last_job_ = 9;
+    uint8_t coil = 0;
+    uint8_t code = guard_.step(params_, &coil);
+    if (code) raise_fault(code, coil, now);
     return;
   }
   // the control tick in six job passes, each a bounded job: predict magnet 1, predict magnet 2, magnet 1's

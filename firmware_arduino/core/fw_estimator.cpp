@@ -84,7 +84,8 @@ void Estimator::set_drive(uint32_t energised, uint8_t attracted, uint32_t negati
     uint8_t c = pop_lowest(&energised);
     drive_list_[drive_n_] = c;
     drive_angle_[drive_n_] = coil_angle(c);
-    if (test32(negative, c)) drive_negative_ = static_cast<uint8_t>(drive_negative_ | (1u << drive_n_));
+    // (one-way boards never have a negative coil: skip the bit test)
+    if (negative && test32(negative, c)) drive_negative_ = static_cast<uint8_t>(drive_negative_ | (1u << drive_n_));
     ++drive_n_;
   }
 }
