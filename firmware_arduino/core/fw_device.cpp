@@ -76,6 +76,7 @@ void Device::reset_state(const DeviceConfig& config, uint32_t now) {
   rx_[1].reset();
   rx_pending_ = 0;
   edge_pending_ = false;
+  drive_due_ = false;
   est_.reset(params_.park_e4[0], params_.park_e4[1], now);
   // the estimator predicts with the motion model of the mechanism (fw_estimator.h): a switched-on coil
   // carries I_MAX_A
@@ -698,7 +699,7 @@ void Device::set_outputs(uint32_t mask, uint32_t negative, uint32_t now) {
   if (mask == energised_ && negative == negative_) return;
   note_coil_change(now);
   hal_.write_coils(mask, negative);
-  est_.set_drive(mask, (caps_ & kCapBidirectional) ? 0x03 : 0x01, negative);
+  drive_due_ = true;  // the estimator learns the new outputs in the next job pass (job 10)
   guard_.set_energised(mask, now, max_on_us_);
   uint32_t off = energised_ & ~mask;  // their set-points go to 0
   energised_ = mask;
@@ -710,6 +711,7 @@ void Device::all_coils_off(uint32_t now) {
   hal_.write_coils(0, 0);  // unconditionally, even if we believe they are off
   if (energised_) note_coil_change(now);
   est_.set_drive(0, (caps_ & kCapBidirectional) ? 0x03 : 0x01);
+  drive_due_ = false;
   energised_ = negative_ = 0;
   memset(current_ma_, 0, sizeof current_ma_);
   memset(max_on_us_, 0, sizeof max_on_us_);
@@ -784,6 +786,14 @@ void Device::poll(uint32_t now, bool light) {
     // a tick whose passes have not all run yet (a slow stretch of passes) finishes first: restarting it
     // would never reach the laws
     if (!control_phase_) control_phase_ = 1;
+    return;
+  }
+  // 1a. the estimator's motion model takes the outputs set in the previous pass (~500 cycles: with the
+  // output change in one pass, the worst pass of the improved law was 4,450 cycles)
+  if (drive_due_) {
+    last_job_ = 10;
+    drive_due_ = false;
+    est_.set_drive(energised_, (caps_ & kCapBidirectional) ? 0x03 : 0x01, negative_);
     return;
   }
   // 1b. the safety accounting of the tick, a few coils per pass, ahead of the control passes

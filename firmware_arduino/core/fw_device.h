@@ -110,6 +110,7 @@ class Device {
  private:
   uint8_t last_job_ = 0;
   bool ideal_ = false;
+  bool drive_due_ = false;  // the outputs changed: the estimator's set_drive is the next job
   bool force_ideal_ = false;
   uint8_t last_fault_code_ = 0;
   uint8_t last_fault_detail_ = 0;
