@@ -749,7 +749,16 @@ void Device::set_truth(const int32_t angle_e4[2], const int32_t velocity_mdeg_s[
 }
 
 void Device::safety_tick(uint32_t now) {
-  // the coils' on-time and duty accounting of this tick, a few coils per job pass (guard step, job 9)
+  // the coils' on-time and duty accounting of this tick, a few coils per job pass (guard step, job 9); coils
+  // of the previous tick still unaccounted (a stretch of busy passes) are accounted first
+  while (guard_.pending()) {
+    uint8_t coil = 0;
+    uint8_t code = guard_.step(params_, &coil);
+    if (code) {
+      raise_fault(code, coil, now);
+      break;
+    }
+  }
   guard_.begin_tick(now, params_);
 }
 
