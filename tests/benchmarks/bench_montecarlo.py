@@ -125,7 +125,8 @@ def main(argv: list[str] | None = None) -> int:
         fig.update(summarize(f"{backend}_default", runs))
         fig.update(summarize(f"{backend}_eq13_I_III", eq13))
         fig[f"{backend}_sim_s_per_wall_s"] = sum(o.sim_s for o in runs + eq13) / wall
-        ok &= fig[f"{backend}_default_settled"] == len(runs) and fig[f"{backend}_eq13_I_III_settled"] == len(eq13)
+        ok &= (fig[f"{backend}_default_settled"] == len(runs)
+               and fig[f"{backend}_eq13_I_III_settled"] == len(eq13))
     fig["targets"] = {"default law": "every run settles (0 aborts, 0 faults)", "eq. 13": "I and III settle"}
     fig["load_average_at_end"] = os.getloadavg()
     for k, v in fig.items():

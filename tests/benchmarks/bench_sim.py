@@ -33,11 +33,15 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
-import json  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
+
+from _targets import check, clear, describe, write_json  # noqa: E402
+
+TARGETS = {"realtime_factor": (">=", 1000), "batch_runs_per_s": (">=", 1000),
+           "lockstep_sim_s_per_wall_s": (">=", 50)}
 
 
 def plant_advance_us(step_s: float, sim_s: float = 0.5) -> float:
@@ -78,8 +82,8 @@ def sim_session() -> tuple[float, float, float]:
     for sc in (1, 5, 2, 5, 3, 5, 4, 5):
         mark = link.mark()
         link.command(RunScenario.predefined(sc))
-        end = link.wait_for(lambda m: isinstance(m, ScenarioStatus) and m.state != ScenarioState.RUNNING, 10.0,
-                            since=mark)
+        end = link.wait_for(lambda m: isinstance(m, ScenarioStatus) and m.state != ScenarioState.RUNNING,
+                            10.0, since=mark)
         assert end is not None and end.result == ScenarioResult.OK, (sc, end)
     sim_s = link.now() - t0
     wall = time.perf_counter() - wall0
@@ -94,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch", type=int, default=1000)
     ap.add_argument("--no-scipy", action="store_true", help="skip the (slow, ~10 s) scipy comparison")
     args = ap.parse_args(argv)
+    clear(Path(args.out))
     if hasattr(os, "sched_setaffinity"):
         cpus = sorted(os.sched_getaffinity(0))
         os.sched_setaffinity(0, {cpus[-1]})  # one core, as the target says
@@ -183,17 +188,14 @@ def main(argv: list[str] | None = None) -> int:
         "plant_lockstep_sim_s_per_wall_s": 1.0 / lockstep_wall,
         "plant_advance_us_100us": advance_100us,
         "plant_advance_us_1ms": advance_1ms,
-        "targets": {"realtime_factor": 1000, "batch_runs_per_s": 1000, "lockstep_sim_s_per_wall_s": 50},
+        "targets": describe(TARGETS),
         "load_average_at_end": os.getloadavg(),
         "python": sys.version.split()[0],
     }
     for k, v in out.items():
         print(f"{k:28s} {v}")
-    p = Path(args.out)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps(out, indent=2) + "\n")
-    print(f"wrote {p}")
-    return 0
+    write_json(Path(args.out), out)
+    return check(out, TARGETS)
 
 
 if __name__ == "__main__":

@@ -46,4 +46,6 @@ def test_the_firmware_meets_its_cycle_and_timing_budgets(firmware: tuple[Path, P
         assert figures[key] is not None and figures[key] > 0, (key, figures["emulator_details"])
     assert figures["loop_cycles_mean"] <= figures["loop_cycles_max"]
     report = io.StringIO()
-    assert _targets.check(figures, fc.TARGETS, report) == 0, report.getvalue()
+    assert _targets.check(figures, fc.TARGETS_GATED, report) == 0, report.getvalue()
+    # the improved law's loop is measured too (make bench-firmware checks it against the same budget)
+    assert figures["loop_cycles_max_improved"] > 0
