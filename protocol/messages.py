@@ -25,13 +25,13 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import MISSING, dataclass, field, fields
 from enum import IntEnum, IntFlag
 from operator import attrgetter
-from typing import Any, ClassVar, Literal, Self
+from typing import Any, ClassVar, Literal, NamedTuple, Self
 
 from emass.protocol.errors import ConfigError, MessageError
 
 PROTOCOL_VERSION = 1
 """Header ``version`` byte: the protocol major version (SPEC §2, §7)."""
-PROTOCOL_MINOR = 0
+PROTOCOL_MINOR = 1
 """``HELLO_REPLY.protocol_minor`` of this implementation."""
 MAX_PAYLOAD = 96
 """Largest payload in bytes (SPEC §2)."""
@@ -87,6 +87,7 @@ class MsgType(IntEnum):
     MAGNET_STATE = 0x49
     FAULT = 0x4A
     TEXT = 0x4B
+    COIL_RECORD = 0x4C
 
 
 def is_command(msg_type: int) -> bool:
@@ -1250,6 +1251,292 @@ class CoilState(Message):
         return cls(counter=counter, device_time_us=device_time_us, energised=energised, current_ma=tuple(on))
 
 
+# ---------------------------------------------------------------- COIL_RECORD (SPEC §3.2.1)
+
+COIL_RECORD_FIXED = 13
+"""counter, index, lost, t0_us, level_ma, n: the part before the base state."""
+COIL_RECORD_MRU = 6
+"""States a record's references can reach: the current one and the five before it (SPEC §3.2.1)."""
+COIL_RECORD_DT_ESCAPE = 0x1FFF
+"""A token's ``dt`` field value meaning "the time step follows as a u32"."""
+_STATE_RUNS, _STATE_NEG, _STATE_CUR, _STATE_MASK = 0x07, 0x08, 0x10, 0x20
+_RUN_MAX = 8
+_RUNS_MAX = 7
+
+
+@dataclass(frozen=True, slots=True)
+class CoilOutputs:
+    """One state of the coil outputs in a COIL_RECORD: the energised coils (bit i = coil i), the reversed
+    ones (H-bridge), and the current of each energised coil in mA (ascending coil index), or None when
+    every energised coil carries the record's ``level_ma``."""
+
+    energised: int = 0
+    negative: int = 0
+    currents_ma: tuple[int, ...] | None = None
+
+    def current_ma(self, level_ma: int) -> tuple[int, ...]:
+        """Signed set-points of the energised coils in ascending index (as ``COIL_STATE.current_ma``)."""
+        mags = self.currents_ma if self.currents_ma is not None else (level_ma,) * self.energised.bit_count()
+        coils = [i for i in range(COIL_COUNT) if self.energised >> i & 1]
+        return tuple(-m if self.negative >> c & 1 else m for c, m in zip(coils, mags, strict=False))
+
+    def normalised(self, level_ma: int) -> CoilOutputs:
+        """The canonical form: ``currents_ma`` None when every current equals ``level_ma``."""
+        if self.currents_ma is not None and all(c == level_ma for c in self.currents_ma):
+            return CoilOutputs(self.energised, self.negative, None)
+        return self
+
+    def to_fields(self) -> dict[str, Any]:
+        return {"energised": int(self.energised), "negative": int(self.negative),
+                "currents_ma": None if self.currents_ma is None else [int(c) for c in self.currents_ma]}
+
+    @classmethod
+    def from_fields(cls, v: Mapping[str, Any]) -> CoilOutputs:
+        cur = v.get("currents_ma")
+        return cls(int(v["energised"]), int(v.get("negative", 0)), None if cur is None else tuple(cur))
+
+
+class CoilTransition(NamedTuple):
+    """One output change of a COIL_RECORD."""
+
+    index: int
+    """Number of the change since reset (mod 2^16)."""
+    device_time_us: int
+    """When the outputs took this state (device time, u32, wraps)."""
+    energised: int
+    negative: int
+    current_ma: tuple[int, ...]
+    """Signed set-point (mA) of each energised coil, ascending index (as ``COIL_STATE.current_ma``)."""
+
+
+def coil_runs(mask: int) -> list[tuple[int, int]]:
+    """(start, length) of the maximal runs of consecutive set bits of ``mask`` (coils 0..31, no wrap),
+    ascending, each split into pieces of at most 8 coils: a STATE's run bytes (SPEC §3.2.1)."""
+    runs: list[tuple[int, int]] = []
+    i = 0
+    while i < COIL_COUNT:
+        if not mask >> i & 1:
+            i += 1
+            continue
+        j = i
+        while j < COIL_COUNT and mask >> j & 1:
+            j += 1
+        for s in range(i, j, _RUN_MAX):
+            runs.append((s, min(_RUN_MAX, j - s)))
+        i = j
+    return runs
+
+
+def _run_byte(start: int, length: int) -> int:
+    return start | (length - 1) << 5
+
+
+def _state_bytes(s: CoilOutputs) -> bytes:
+    runs = coil_runs(s.energised)
+    if len(runs) <= _RUNS_MAX:
+        code, body = len(runs), bytes(_run_byte(a, n) for a, n in runs)
+    else:
+        code, body = _STATE_MASK, struct.pack("<I", s.energised)
+    if s.negative:
+        code |= _STATE_NEG
+        body += struct.pack("<I", s.negative)
+    if s.currents_ma is not None:
+        code |= _STATE_CUR
+        body += struct.pack(f"<{len(s.currents_ma)}H", *s.currents_ma)
+    return bytes((code,)) + body
+
+
+def _read_runs(p: bytes, pos: int, r: int) -> tuple[int, int]:
+    if pos + r > len(p):
+        raise MessageError("COIL_RECORD ends inside a run list")
+    mask = 0
+    for b in p[pos:pos + r]:
+        start, length = b & 0x1F, (b >> 5) + 1
+        for k in range(length):
+            mask |= 1 << ((start + k) & 31)
+    return mask, pos + r
+
+
+def _read_state(p: bytes, pos: int) -> tuple[CoilOutputs, int]:
+    if pos >= len(p):
+        raise MessageError("COIL_RECORD ends before a state")
+    code = p[pos]
+    pos += 1
+    if code & 0xC0 or (code & _STATE_MASK and code & _STATE_RUNS):
+        raise MessageError(f"COIL_RECORD state code 0x{code:02x} has reserved bits set")
+    if code & _STATE_MASK:
+        if pos + 4 > len(p):
+            raise MessageError("COIL_RECORD ends inside a state's energised mask")
+        (energised,) = struct.unpack_from("<I", p, pos)
+        pos += 4
+    else:
+        energised, pos = _read_runs(p, pos, code & _STATE_RUNS)
+    negative = 0
+    if code & _STATE_NEG:
+        if pos + 4 > len(p):
+            raise MessageError("COIL_RECORD ends inside a state's negative mask")
+        (negative,) = struct.unpack_from("<I", p, pos)
+        pos += 4
+    currents = None
+    if code & _STATE_CUR:
+        n = energised.bit_count()
+        if pos + 2 * n > len(p):
+            raise MessageError("COIL_RECORD ends inside a state's currents")
+        currents = struct.unpack_from(f"<{n}H", p, pos)
+        pos += 2 * n
+    return CoilOutputs(energised, negative, currents), pos
+
+
+@_message(MsgType.COIL_RECORD, TO_HOST, fixed=("counter", "index", "lost", "t0_us", "level_ma"))
+@dataclass(slots=True)
+class CoilRecord(Message):
+    """Every change of the coil outputs, batched (SPEC §3.2.1): the state that began at ``t0_us`` (the
+    ``index``-th change since reset) and the changes after it, each ``dt_us`` after the one before.
+
+    ``entries`` are (dt_us, state) pairs; the wire form references recent states instead of repeating them,
+    which :meth:`to_payload` decides and :meth:`from_payload` resolves. ``lost`` counts the changes the
+    device could not record (its buffer was full) since reset."""
+
+    counter: int = _u16()
+    index: int = _u16()
+    lost: int = _u16()
+    t0_us: int = _u32()
+    level_ma: int = _u16(hi=10000)
+    base: CoilOutputs = CoilOutputs()
+    entries: tuple[tuple[int, CoilOutputs], ...] = ()
+
+    def _validate_extra(self, semantic: bool) -> None:
+        cls = type(self)
+        states = [self.base] + [e[1] if isinstance(e, tuple | list) and len(e) == 2 else None
+                                for e in self.entries]
+        for s in states:
+            if not isinstance(s, CoilOutputs):
+                raise _fail(cls, "entries", self.entries, "must be (dt_us, CoilOutputs) pairs")
+            for name in ("energised", "negative"):
+                v = getattr(s, name)
+                if not isinstance(v, int) or not 0 <= v <= 0xFFFF_FFFF:
+                    raise _fail(cls, name, v, "does not fit in a u32")
+            if s.currents_ma is not None:
+                if len(s.currents_ma) != s.energised.bit_count():
+                    raise _fail(cls, "currents_ma", s.currents_ma,
+                                f"has {len(s.currents_ma)} values for {s.energised.bit_count()} coils")
+                for c in s.currents_ma:
+                    if not isinstance(c, int) or not 0 <= c <= (10000 if semantic else 0xFFFF):
+                        raise _fail(cls, "currents_ma", s.currents_ma, f"value {c!r} is out of range")
+            if semantic and s.negative & ~s.energised:
+                raise _fail(cls, "negative", s.negative, "reverses a coil that is not energised")
+        for e in self.entries:
+            if not isinstance(e[0], int) or not 0 <= e[0] <= 0xFFFF_FFFF:
+                raise _fail(cls, "dt_us", e[0], "does not fit in a u32")
+        if len(self.entries) > 0xFF:
+            raise _fail(cls, "entries", len(self.entries), "more than 255")
+        if semantic and len(self.to_payload()) > MAX_PAYLOAD:
+            raise _fail(cls, "entries", len(self.entries), f"do not fit in {MAX_PAYLOAD} bytes")
+
+    def to_payload(self) -> bytes:
+        """The canonical encoding (the firmware's, protocol/cpp CoilRecordWriter)."""
+        level = self.level_ma
+        base = self.base.normalised(level)
+        out = bytearray(Message.to_payload(self))
+        out.append(len(self.entries))
+        out += _state_bytes(base)
+        mru = [base]
+        for dt, raw in self.entries:
+            s = raw.normalised(level)
+            tok_dt = dt if dt < COIL_RECORD_DT_ESCAPE else COIL_RECORD_DT_ESCAPE
+            ext = struct.pack("<I", dt) if tok_dt == COIL_RECORD_DT_ESCAPE else b""
+            hit = -1
+            if s.currents_ma is None:
+                for j in range(1, len(mru)):
+                    m = mru[j]
+                    if m.currents_ma is None and m.energised == s.energised and m.negative == s.negative:
+                        hit = j
+                        break
+            if hit > 0:
+                out += struct.pack("<H", tok_dt | (hit - 1) << 13) + ext
+                mru.insert(0, mru.pop(hit))
+                continue
+            runs = coil_runs(s.energised)
+            if s.currents_ma is None and not s.negative and len(runs) in (1, 2):
+                out += struct.pack("<H", tok_dt | (4 + len(runs)) << 13) + ext
+                out += bytes(_run_byte(a, n) for a, n in runs)
+            else:
+                out += struct.pack("<H", tok_dt | 7 << 13) + ext + _state_bytes(s)
+            mru.insert(0, s)
+            del mru[COIL_RECORD_MRU:]
+        return bytes(out)
+
+    @classmethod
+    def from_payload(cls, payload: bytes) -> Self:
+        p = bytes(payload)
+        if len(p) < COIL_RECORD_FIXED + 1:
+            raise MessageError(f"COIL_RECORD payload of {len(p)} bytes is shorter than its "
+                               f"{COIL_RECORD_FIXED + 1}-byte fixed part")
+        msg = cls._build(cls._STRUCT.unpack_from(p))
+        n = p[12]
+        base, pos = _read_state(p, COIL_RECORD_FIXED)
+        mru = [base]
+        entries = []
+        for _ in range(n):
+            if pos + 2 > len(p):
+                raise MessageError(f"COIL_RECORD ends before its {n} entries")
+            tok = p[pos] | p[pos + 1] << 8
+            pos += 2
+            dt, ref = tok & COIL_RECORD_DT_ESCAPE, tok >> 13
+            if dt == COIL_RECORD_DT_ESCAPE:
+                if pos + 4 > len(p):
+                    raise MessageError("COIL_RECORD ends inside a time step")
+                (dt,) = struct.unpack_from("<I", p, pos)
+                pos += 4
+            if ref <= 4:
+                if ref + 1 >= len(mru):
+                    raise MessageError(f"COIL_RECORD refers to state {ref + 1} of {len(mru)}")
+                s = mru.pop(ref + 1)
+                mru.insert(0, s)
+            else:
+                if ref == 7:
+                    s, pos = _read_state(p, pos)
+                else:
+                    mask, pos = _read_runs(p, pos, ref - 4)
+                    s = CoilOutputs(mask)
+                mru.insert(0, s)
+                del mru[COIL_RECORD_MRU:]
+            entries.append((dt, s))
+        object.__setattr__(msg, "base", base)
+        object.__setattr__(msg, "entries", tuple(entries))
+        return msg
+
+    def transitions(self) -> list[CoilTransition]:
+        """The base state and every entry as absolute output changes (index, time, currents)."""
+        level = self.level_ma
+        t = self.t0_us
+        out = [CoilTransition(self.index, t, self.base.energised, self.base.negative,
+                              self.base.current_ma(level))]
+        for k, (dt, s) in enumerate(self.entries, 1):
+            t = (t + dt) & 0xFFFF_FFFF
+            out.append(CoilTransition((self.index + k) & 0xFFFF, t, s.energised, s.negative,
+                                      s.current_ma(level)))
+        return out
+
+    def to_fields(self) -> dict[str, Any]:
+        return {"counter": int(self.counter), "index": int(self.index), "lost": int(self.lost),
+                "t0_us": int(self.t0_us), "level_ma": int(self.level_ma), "base": self.base.to_fields(),
+                "entries": [{"dt_us": int(dt), **s.to_fields()} for dt, s in self.entries]}
+
+    @classmethod
+    def from_fields(cls, values: Mapping[str, Any]) -> Self:
+        known = {"counter", "index", "lost", "t0_us", "level_ma", "base", "entries"}
+        unknown = set(values) - known
+        if unknown:
+            raise MessageError(f"COIL_RECORD: unknown fields {sorted(unknown)}")
+        return cls(counter=values["counter"], index=values["index"], lost=values["lost"],
+                   t0_us=values["t0_us"], level_ma=values["level_ma"],
+                   base=CoilOutputs.from_fields(values["base"]),
+                   entries=tuple((int(e["dt_us"]), CoilOutputs.from_fields(e)) for e in values["entries"]))
+
+
+CoilRecord.MIN_PAYLOAD = COIL_RECORD_FIXED + 1  # the fixed fields, n and the base state's code
+
 @_message(MsgType.MAGNET_STATE, TO_HOST)
 @dataclass(slots=True)
 class MagnetState(Message):
@@ -1313,7 +1600,7 @@ class Text(Message):
 
 
 STREAM_TYPES: frozenset[MsgType] = frozenset(
-    {MsgType.GATE_EVENT, MsgType.TILT_SAMPLE, MsgType.COIL_STATE, MsgType.MAGNET_STATE}
+    {MsgType.GATE_EVENT, MsgType.TILT_SAMPLE, MsgType.COIL_STATE, MsgType.MAGNET_STATE, MsgType.COIL_RECORD}
 )
 """Device streams that carry their own ``counter`` (SPEC §4)."""
 

@@ -6,7 +6,7 @@
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 out="${1:-$here/../../build/avr-protocol}"
-FLASH_BUDGET="${FLASH_BUDGET:-6144}"
+FLASH_BUDGET="${FLASH_BUDGET:-9216}"  # 7.9 KB with the COIL_RECORD writer and reader (SPEC 3.2.1)
 CXX="${AVR_CXX:-avr-g++}"
 mkdir -p "$out"
 

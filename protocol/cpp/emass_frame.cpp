@@ -4,6 +4,7 @@
 #include <string.h>
 
 #include "emass_bytes.h"
+#include "emass_messages.h"
 
 #ifdef __AVR__
 #include <avr/pgmspace.h>
@@ -56,6 +57,7 @@ const uint8_t kToHostMinLen[] EMASS_PROGMEM = {
     15,  // 0x49 MAGNET_STATE
     6,   // 0x4A FAULT
     1,   // 0x4B TEXT (+ 0..95 bytes of text)
+    14,  // 0x4C COIL_RECORD (+ the base state's fields and the entries)
 };
 const uint8_t kDeviceHeartbeatLen = 13;
 const int kMaxCoilsInScenario = 64;  // n1 + n2 of RUN_SCENARIO (SPEC 3.3)
@@ -81,6 +83,10 @@ bool payload_length_ok(Direction dir, uint8_t type, const uint8_t* payload, uint
   // accepted (SPEC section 7), like trailing bytes of fixed-size messages.
   if (dir == kToHost && type == kCoilState) {
     return len >= min_len + 2 * popcount32(get_u32(payload + 6));  // energised at offset 6
+  }
+  if (dir == kToHost && type == kCoilRecord) {
+    CoilRecordReader r;
+    return r.begin(payload, len);
   }
   if (dir == kToDevice && type == kRunScenario) {
     const int n = payload[7] + payload[8];  // n1, n2
@@ -136,6 +142,53 @@ size_t encode_frame(uint8_t type, uint16_t seq, const uint8_t* payload, uint8_t 
   *w.code_at = w.code;
   *w.p++ = 0;
   return static_cast<size_t>(w.p - out);
+}
+
+const uint8_t FrameEncoder::kInPlace;
+
+void FrameEncoder::put(uint8_t b) {
+  if (b == 0) {
+    buf_[code_at_] = code_;
+    code_at_ = p_++;
+    code_ = 1;
+  } else {
+    buf_[p_++] = b;
+    ++code_;
+  }
+}
+
+void FrameEncoder::begin(uint8_t* buf, uint8_t type, uint16_t seq, uint8_t len) {
+  buf_ = buf;
+  code_at_ = 0;
+  p_ = 1;
+  code_ = 1;
+  crc_ = 0;
+  in_ = kInPlace;
+  end_ = static_cast<uint8_t>(kInPlace + (len > kMaxPayload ? kMaxPayload : len));
+  done_ = false;
+  const uint8_t header[kHeaderLen] = {kProtocolVersion, type, static_cast<uint8_t>(seq),
+                                      static_cast<uint8_t>(seq >> 8)};
+  for (uint8_t i = 0; i < kHeaderLen; ++i) {
+    crc_ = crc16_step(crc_, header[i]);
+    put(header[i]);
+  }
+}
+
+bool FrameEncoder::step(uint8_t max_bytes) {
+  if (done_) return true;
+  uint8_t stop = static_cast<uint8_t>(end_ - in_ > max_bytes ? in_ + max_bytes : end_);
+  while (in_ != stop) {
+    const uint8_t b = buf_[in_++];  // read before the writes behind it reach this byte
+    crc_ = crc16_step(crc_, b);
+    put(b);
+  }
+  if (in_ != end_) return false;
+  put(static_cast<uint8_t>(crc_));
+  put(static_cast<uint8_t>(crc_ >> 8));
+  buf_[code_at_] = code_;
+  buf_[p_++] = 0;
+  done_ = true;
+  return true;
 }
 
 FrameDecoder::FrameDecoder(Direction dir) : flags_(dir == kToDevice ? kFlagToDevice : 0) { reset(); }

@@ -14,7 +14,7 @@
 namespace emass {
 
 const uint8_t kProtocolVersion = 1;  // header `version` (major)
-const uint8_t kProtocolMinor = 0;    // HELLO_REPLY.protocol_minor of this implementation
+const uint8_t kProtocolMinor = 1;    // HELLO_REPLY.protocol_minor of this implementation (1: COIL_RECORD)
 const uint8_t kMaxPayload = 96;      // MAX_PAYLOAD
 const uint8_t kHeaderLen = 4;        // version, type, seq
 const uint8_t kCrcLen = 2;
@@ -53,6 +53,7 @@ enum MsgType {
   kMagnetState = 0x49,
   kFault = 0x4A,
   kText = 0x4B,
+  kCoilRecord = 0x4C,
 };
 
 // Which way a decoder's frames travel: it selects the known types and the HEARTBEAT layout.
@@ -133,6 +134,33 @@ inline uint16_t crc16_step(uint16_t crc, uint8_t byte) {
   return static_cast<uint16_t>((hi << 8) | lo);
 }
 uint16_t crc16(const uint8_t* data, size_t len);
+
+// Frames a payload in place and in steps, for a sender whose loop cannot afford a whole frame in one pass
+// (the firmware's COIL_RECORD: ~4,800 AVR cycles for 96 bytes). The payload lies at
+// buf[kInPlace .. kInPlace + len); begin() encodes the header, each step() up to max_bytes more payload
+// bytes, the last one also the CRC and the delimiter; then the wire_len(len) wire bytes start at buf[0].
+// COBS writes one byte per byte it reads and starts kInPlace - 3 bytes behind the payload, so it never
+// overwrites a byte it has not read yet. The result is byte for byte encode_frame()'s.
+class FrameEncoder {
+ public:
+  static const uint8_t kInPlace = 8;
+  void begin(uint8_t* buf, uint8_t type, uint16_t seq, uint8_t len);
+  // True once the frame is complete (also for every call after that).
+  bool step(uint8_t max_bytes);
+  bool done() const { return done_; }
+  uint8_t length() const { return done_ ? p_ : 0; }
+
+ private:
+  void put(uint8_t b);
+  uint8_t* buf_ = 0;
+  uint8_t code_at_ = 0;
+  uint8_t p_ = 0;
+  uint8_t code_ = 0;
+  uint8_t in_ = 0;
+  uint8_t end_ = 0;
+  uint16_t crc_ = 0;
+  bool done_ = true;
+};
 
 // Encodes one frame (header, payload, CRC, COBS, trailing 0x00) straight into `out`.
 // Returns the number of bytes written (== wire_len(len)), or 0 if len > kMaxPayload, out is null, or

@@ -404,4 +404,300 @@ uint8_t Text::encode(uint8_t* out, uint8_t cap) const {
   return static_cast<uint8_t>(kLen + text_len);
 }
 
+// ---------------------------------------------------------------- COIL_RECORD (SPEC section 3.2.1)
+
+namespace {
+
+const uint8_t kStateRuns = 0x07, kStateNeg = 0x08, kStateCur = 0x10, kStateMask = 0x20;
+const uint8_t kRefRun1 = 5, kRefRun2 = 6, kRefState = 7;
+
+// The canonical run bytes of a mask: maximal runs of consecutive coils (no wrap), ascending, split into
+// pieces of at most 8; returns their number, 8 if there are more than 7 (then the mask form is used).
+// Byte by byte with 8-bit shifts (a 32-bit shift is four instructions on the AVR), zero bytes skipped.
+uint8_t runs_of(uint32_t mask, uint8_t runs[7]) {
+  uint8_t n = 0;
+  uint8_t start = 0;
+  uint8_t len = 0;
+  for (uint8_t base = 0; base < 32; base = static_cast<uint8_t>(base + 8), mask >>= 8) {
+    uint8_t b = static_cast<uint8_t>(mask);
+    if (b == 0 && len == 0) continue;
+    for (uint8_t i = 0; i < 8; ++i, b = static_cast<uint8_t>(b >> 1)) {
+      if (b & 1u) {
+        if (len == 0) start = static_cast<uint8_t>(base + i);
+        if (++len < 8) continue;
+      } else if (len == 0) {
+        if (b == 0) break;
+        continue;
+      }
+      if (n == 7) return 8;
+      runs[n++] = static_cast<uint8_t>(start | ((len - 1) << 5));
+      len = 0;
+    }
+  }
+  if (len) {
+    if (n == 7) return 8;
+    runs[n++] = static_cast<uint8_t>(start | ((len - 1) << 5));
+  }
+  return n;
+}
+
+uint32_t mask_of_runs(const uint8_t* runs, uint8_t n) {
+  uint32_t mask = 0;
+  for (uint8_t k = 0; k < n; ++k) {
+    uint8_t c = static_cast<uint8_t>(runs[k] & 0x1F);
+    for (uint8_t j = 0; j <= (runs[k] >> 5); ++j) {
+      mask |= static_cast<uint32_t>(1) << c;
+      c = static_cast<uint8_t>((c + 1) & 31);
+    }
+  }
+  return mask;
+}
+
+}  // namespace
+
+bool CoilRecordWriter::custom(const CoilOutputs& s) const {
+  if (!s.current_ma) return false;
+  uint32_t left = s.energised;
+  for (const int16_t* c = s.current_ma; left; c += 8, left >>= 8) {
+    for (uint8_t b = static_cast<uint8_t>(left), i = 0; b; b = static_cast<uint8_t>(b >> 1), ++i) {
+      if ((b & 1u) && static_cast<uint16_t>(c[i]) != level_) return true;
+    }
+  }
+  return false;
+}
+
+uint8_t CoilRecordWriter::put_state(const CoilOutputs& s, bool cust, uint8_t* dst, uint8_t room) const {
+  uint8_t runs[7];
+  const uint8_t r = runs_of(s.energised, runs);
+  const uint8_t n_on = cust ? popcount32(s.energised) : 0;
+  const uint8_t need = static_cast<uint8_t>(1 + (r <= 7 ? r : 4) + (s.negative ? 4 : 0) + 2 * n_on);
+  if (need > room) return 0;
+  uint8_t* q = dst + 1;
+  uint8_t code;
+  if (r <= 7) {
+    code = r;
+    for (uint8_t k = 0; k < r; ++k) *q++ = runs[k];
+  } else {
+    code = kStateMask;
+    put_u32(q, s.energised);
+    q += 4;
+  }
+  if (s.negative) {
+    code |= kStateNeg;
+    put_u32(q, s.negative);
+    q += 4;
+  }
+  if (cust) {
+    code |= kStateCur;
+    uint32_t left = s.energised;
+    for (const int16_t* c = s.current_ma; left; c += 8, left >>= 8) {
+      for (uint8_t b = static_cast<uint8_t>(left), i = 0; b; b = static_cast<uint8_t>(b >> 1), ++i) {
+        if (b & 1u) {
+          put_u16(q, static_cast<uint16_t>(c[i]));
+          q += 2;
+        }
+      }
+    }
+  }
+  dst[0] = code;
+  return need;
+}
+
+void CoilRecordWriter::remember(const CoilOutputs& s, bool cust) {
+  uint8_t n = recent_n_ < kCoilRecordMru ? recent_n_ : static_cast<uint8_t>(kCoilRecordMru - 1);
+  for (uint8_t k = n; k > 0; --k) recent_[k] = recent_[k - 1];
+  recent_[0].energised = s.energised;
+  recent_[0].negative = s.negative;
+  recent_[0].custom = cust ? 1 : 0;
+  recent_n_ = static_cast<uint8_t>(n + 1);
+}
+
+bool CoilRecordWriter::begin(uint8_t* out, uint8_t cap, uint16_t counter, uint16_t index, uint16_t lost,
+                             uint32_t t0_us, uint16_t level_ma, const CoilOutputs& base) {
+  out_ = 0;
+  len_ = 0;
+  recent_n_ = 0;
+  if (cap > kMaxPayload) cap = kMaxPayload;
+  if (cap < kCoilRecordFixed + 1) return false;
+  level_ = level_ma;
+  const bool cust = custom(base);
+  const uint8_t n = put_state(base, cust, out + kCoilRecordFixed, static_cast<uint8_t>(cap - kCoilRecordFixed));
+  if (n == 0) return false;
+  put_u16(out, counter);
+  put_u16(out + 2, index);
+  put_u16(out + 4, lost);
+  put_u32(out + 6, t0_us);
+  put_u16(out + 10, level_ma);
+  out[12] = 0;
+  out_ = out;
+  cap_ = cap;
+  len_ = static_cast<uint8_t>(kCoilRecordFixed + n);
+  remember(base, cust);
+  return true;
+}
+
+bool CoilRecordWriter::add(uint32_t dt_us, const CoilOutputs& s) {
+  if (!out_ || out_[12] == 0xFF) return false;
+  uint8_t room = static_cast<uint8_t>(cap_ - len_);
+  const bool esc = dt_us >= kCoilRecordDtEscape;
+  const uint8_t head = esc ? 6 : 2;
+  if (room < head) return false;
+  uint8_t* q = out_ + len_;
+  const uint16_t dt_field = esc ? kCoilRecordDtEscape : static_cast<uint16_t>(dt_us);
+  if (esc) put_u32(q + 2, dt_us);
+  const bool cust = custom(s);
+  uint8_t ref = kRefState;
+  uint8_t body = 0;
+  if (!cust) {
+    for (uint8_t j = 1; j < recent_n_; ++j) {
+      const Recent& m = recent_[j];
+      if (!m.custom && m.energised == s.energised && m.negative == s.negative) {
+        // a reference: the state moves to the front of the recent ones
+        Recent hit = m;
+        for (uint8_t k = j; k > 0; --k) recent_[k] = recent_[k - 1];
+        recent_[0] = hit;
+        put_u16(q, static_cast<uint16_t>(dt_field | ((j - 1) << 13)));
+        len_ = static_cast<uint8_t>(len_ + head);
+        ++out_[12];
+        return true;
+      }
+    }
+    uint8_t runs[7];
+    const uint8_t r = s.negative ? 8 : runs_of(s.energised, runs);
+    if (r == 1 || r == 2) {
+      if (room < head + r) return false;
+      ref = static_cast<uint8_t>(kRefRun1 + r - 1);
+      for (uint8_t k = 0; k < r; ++k) q[head + k] = runs[k];
+      body = r;
+    }
+  }
+  if (ref == kRefState) {
+    body = put_state(s, cust, q + head, static_cast<uint8_t>(room - head));
+    if (body == 0) return false;
+  }
+  put_u16(q, static_cast<uint16_t>(dt_field | (ref << 13)));
+  len_ = static_cast<uint8_t>(len_ + head + body);
+  ++out_[12];
+  remember(s, cust);
+  return true;
+}
+
+int16_t CoilRecordTransition::current_of(uint8_t coil) const {
+  if (coil >= kCoilCount) return 0;
+  const uint32_t bit = static_cast<uint32_t>(1) << coil;
+  if (!(energised & bit)) return 0;
+  uint16_t mag = level_ma;
+  if (currents) mag = get_u16(currents + 2 * popcount32(energised & (bit - 1)));
+  const int16_t v = static_cast<int16_t>(mag > 0x7FFF ? 0x7FFF : mag);
+  return (negative & bit) ? static_cast<int16_t>(-v) : v;
+}
+
+bool CoilRecordReader::read_state(uint8_t form, State* s) {
+  s->negative = 0;
+  s->currents = 0;
+  if (form != kRefState) {  // one or two run bytes
+    const uint8_t r = static_cast<uint8_t>(form - kRefRun1 + 1);
+    if (pos_ + r > len_) return false;
+    s->energised = mask_of_runs(p_ + pos_, r);
+    pos_ = static_cast<uint8_t>(pos_ + r);
+    return true;
+  }
+  if (pos_ >= len_) return false;
+  const uint8_t code = p_[pos_++];
+  if ((code & 0xC0) || ((code & kStateMask) && (code & kStateRuns))) return false;
+  if (code & kStateMask) {
+    if (pos_ + 4 > len_) return false;
+    s->energised = get_u32(p_ + pos_);
+    pos_ = static_cast<uint8_t>(pos_ + 4);
+  } else {
+    const uint8_t r = code & kStateRuns;
+    if (pos_ + r > len_) return false;
+    s->energised = mask_of_runs(p_ + pos_, r);
+    pos_ = static_cast<uint8_t>(pos_ + r);
+  }
+  if (code & kStateNeg) {
+    if (pos_ + 4 > len_) return false;
+    s->negative = get_u32(p_ + pos_);
+    pos_ = static_cast<uint8_t>(pos_ + 4);
+  }
+  if (code & kStateCur) {
+    const uint8_t need = static_cast<uint8_t>(2 * popcount32(s->energised));
+    if (pos_ + need > len_) return false;
+    s->currents = p_ + pos_;
+    pos_ = static_cast<uint8_t>(pos_ + need);
+  }
+  return true;
+}
+
+bool CoilRecordReader::walk(bool resolve, CoilRecordTransition* out) {
+  State s;
+  if (!base_read_) {
+    pos_ = kCoilRecordFixed;
+    time_ = t0_us;
+    if (!read_state(kRefState, &s)) return false;
+    base_read_ = true;
+    recent_[0] = s;
+    recent_n_ = 1;
+  } else {
+    if (done_ >= n) return false;
+    if (pos_ + 2 > len_) return false;
+    const uint16_t tok = get_u16(p_ + pos_);
+    pos_ = static_cast<uint8_t>(pos_ + 2);
+    uint32_t dt = tok & kCoilRecordDtEscape;
+    const uint8_t ref = static_cast<uint8_t>(tok >> 13);
+    if (dt == kCoilRecordDtEscape) {
+      if (pos_ + 4 > len_) return false;
+      dt = get_u32(p_ + pos_);
+      pos_ = static_cast<uint8_t>(pos_ + 4);
+    }
+    time_ += dt;
+    if (ref < kRefRun1) {
+      const uint8_t j = static_cast<uint8_t>(ref + 1);
+      if (j >= recent_n_) return false;  // a state the record does not have
+      s = recent_[j];
+      for (uint8_t k = j; k > 0; --k) recent_[k] = recent_[k - 1];
+      recent_[0] = s;
+    } else {
+      if (!read_state(ref, &s)) return false;
+      uint8_t m = recent_n_ < kCoilRecordMru ? recent_n_ : static_cast<uint8_t>(kCoilRecordMru - 1);
+      for (uint8_t k = m; k > 0; --k) recent_[k] = recent_[k - 1];
+      recent_[0] = s;
+      recent_n_ = static_cast<uint8_t>(m + 1);
+    }
+    ++done_;
+  }
+  if (resolve) {
+    out->index = static_cast<uint16_t>(index + done_);
+    out->time_us = time_;
+    out->energised = s.energised;
+    out->negative = s.negative;
+    out->currents = s.currents;
+    out->level_ma = level_ma;
+  }
+  return true;
+}
+
+bool CoilRecordReader::begin(const uint8_t* p, uint8_t len) {
+  p_ = p;
+  len_ = len;
+  if (len < kCoilRecordFixed + 1) return false;
+  counter = get_u16(p);
+  index = get_u16(p + 2);
+  lost = get_u16(p + 4);
+  t0_us = get_u32(p + 6);
+  level_ma = get_u16(p + 10);
+  n = p[12];
+  // one pass over everything checks it; then the reader starts again at the base state
+  base_read_ = false;
+  done_ = 0;
+  do {
+    if (!walk(false, 0)) return false;
+  } while (done_ < n);
+  base_read_ = false;
+  done_ = 0;
+  return true;
+}
+
+bool CoilRecordReader::next(CoilRecordTransition* out) { return walk(true, out); }
+
 }  // namespace emass

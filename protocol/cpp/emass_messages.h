@@ -382,6 +382,104 @@ struct Text {
   uint8_t encode(uint8_t* out, uint8_t cap) const;
 };
 
+// ---------------------------------------------------------------- COIL_RECORD (SPEC section 3.2.1)
+//
+// Every change of the coil outputs, batched: the state that began at t0_us, then entries each dt_us after the
+// previous one. An entry names a recent state by reference or carries it as a literal; the writer chooses
+// exactly as the SPEC's canonical encoding (and the Python encoder) does, so both produce the same bytes.
+
+const uint8_t kCoilRecordFixed = 13;       // counter, index, lost, t0_us, level_ma, n
+const uint8_t kCoilRecordMru = 6;          // states an entry can refer to (the current one and five before)
+const uint16_t kCoilRecordDtEscape = 0x1FFF;  // token dt value: the time step follows as a u32
+
+// One state of the coil outputs as the writer takes it. current_ma: the set-point magnitude (mA) of every
+// coil, indexed by coil (32 entries; only energised coils are read), or 0 when every energised coil carries
+// the record's level_ma.
+struct CoilOutputs {
+  uint32_t energised;
+  uint32_t negative;       // reversed coils (H-bridge), a subset of energised
+  const int16_t* current_ma;
+};
+
+class CoilRecordWriter {
+ public:
+  // Starts a record in out[0 .. cap) (cap <= kMaxPayload) with the base state that began at t0_us (the
+  // index-th output change since reset); false if even that does not fit.
+  bool begin(uint8_t* out, uint8_t cap, uint16_t counter, uint16_t index, uint16_t lost, uint32_t t0_us,
+             uint16_t level_ma, const CoilOutputs& base);
+  // Appends the state the outputs took dt_us after the previous one. False, and nothing written, if it does
+  // not fit in cap or the record has 255 entries. The payload is complete after every call.
+  bool add(uint32_t dt_us, const CoilOutputs& s);
+  uint8_t length() const { return len_; }
+  uint8_t entries() const { return out_ ? out_[12] : 0; }
+
+ private:
+  struct Recent {
+    uint32_t energised;
+    uint32_t negative;
+    uint8_t custom;  // its currents differ from level_: never referred to
+  };
+  bool custom(const CoilOutputs& s) const;
+  // Writes the state's bytes at dst (at most room bytes); returns their number, 0 if they do not fit.
+  uint8_t put_state(const CoilOutputs& s, bool custom, uint8_t* dst, uint8_t room) const;
+  void remember(const CoilOutputs& s, bool custom);
+
+  uint8_t* out_ = 0;
+  uint8_t cap_ = 0;
+  uint8_t len_ = 0;
+  uint16_t level_ = 0;
+  uint8_t recent_n_ = 0;
+  Recent recent_[kCoilRecordMru];
+};
+
+// One output change read from a record. currents: the u16 set-point magnitudes (little-endian, one per
+// energised coil in ascending index) inside the payload, or 0 when every energised coil carries level_ma.
+struct CoilRecordTransition {
+  uint16_t index;
+  uint32_t time_us;
+  uint32_t energised;
+  uint32_t negative;
+  const uint8_t* currents;
+  uint16_t level_ma;
+  // Signed set-point of coil `coil` (0 if it is not energised), as COIL_STATE reports it.
+  int16_t current_of(uint8_t coil) const;
+};
+
+class CoilRecordReader {
+ public:
+  // Checks the whole payload against SPEC section 3.2.1 (the bad_length rules of section 2.1) and reads the
+  // header; false if it is not a complete record. Trailing bytes after the n entries are ignored.
+  bool begin(const uint8_t* p, uint8_t len);
+  // The base state, then every entry in order; false after the last.
+  bool next(CoilRecordTransition* out);
+
+  uint16_t counter;
+  uint16_t index;
+  uint16_t lost;
+  uint32_t t0_us;
+  uint16_t level_ma;
+  uint8_t n;  // entries after the base state
+
+ private:
+  struct State {
+    uint32_t energised;
+    uint32_t negative;
+    const uint8_t* currents;
+  };
+  // Parses the state at pos_ (a literal of `form`: 5 one run, 6 two runs, 7 a STATE); false if malformed.
+  bool read_state(uint8_t form, State* s);
+  bool walk(bool resolve, CoilRecordTransition* out);
+
+  const uint8_t* p_;
+  uint8_t len_;
+  uint8_t pos_;
+  uint8_t done_;  // entries read so far (0: the base is next)
+  bool base_read_;
+  uint32_t time_;
+  uint8_t recent_n_;
+  State recent_[kCoilRecordMru];
+};
+
 // Encodes a message struct as a complete frame (payload via a stack buffer of kMaxPayload bytes).
 // Returns the wire length, 0 if the message does not encode or out_cap is too small.
 template <class M>

@@ -14,6 +14,7 @@ byte, before it writes anything.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import random
 import struct
@@ -34,6 +35,8 @@ from emass.protocol.messages import (
     Board,
     Capability,
     ClearFaults,
+    CoilOutputs,
+    CoilRecord,
     CoilState,
     ControlLaw,
     DeviceHeartbeat,
@@ -358,6 +361,35 @@ def message_vectors() -> list[tuple[Message, int]]:
         (CoilState(3, 300, 0xFFFF_FFFF, (32767,) * 16 + (-32768,) * 16), 3),
         (CoilState.from_currents(4, 400, [0] * 9 + [5000, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, -5000]), 4),
     ]
+    # COIL_RECORD (SPEC 3.2.1): references, one- and two-run literals, the STATE forms (mask, reversed
+    # coils, custom currents), the time-step escape, the all-off state, 96 bytes, and the improved law's
+    # drive/brake alternation the firmware records most
+    off, drive, brake = CoilOutputs(), CoilOutputs(0b11 << 9), CoilOutputs(0b11 << 11)
+    both = CoilOutputs((0b11 << 9) | (0b11 << 20))
+    v += [
+        (CoilRecord(0, 0, 0, 0, 0, off, ()), 0),
+        (CoilRecord(65535, 65535, 65535, 0xFFFF_FFFF, 10000, CoilOutputs(0xFFFF_FFFF), ()), 65535),
+        (CoilRecord(1, 17, 0, 1_000_000, 10000, off,
+                    ((1040, drive), (980, brake), (1000, drive), (1020, brake), (2000, both), (960, drive),
+                     (8190, off), (8191, drive), (0xFFFF_FFFF, off))), 1),
+        (CoilRecord(2, 300, 4, 5000, 10000, drive,
+                    ((10, CoilOutputs(0x5555_5555)),  # more than 7 runs: the mask form
+                     (20, CoilOutputs((1 << 0) | (1 << 31), 1 << 31)),  # a reversed coil
+                     (30, CoilOutputs(0b111 << 4, 0, (3000, 10000, 250))),  # custom currents
+                     (40, CoilOutputs(0xFF << 8)),  # a run of 8
+                     (50, CoilOutputs(0x1FF << 8)),  # 9 coils: two runs
+                     (60, CoilOutputs(0b111 << 4, 0, (3000, 10000, 250))),  # custom again: never a reference
+                     (70, drive))), 2),
+        (CoilRecord(3, 7, 0, 123, 5000, CoilOutputs(0b11, 0b10, (5000, 7000)),
+                    ((1, CoilOutputs(0b11, 0b10)),)), 3),
+    ]
+    chatter = tuple((1000 + 7 * k, (drive, brake, both)[k % 3] if k % 5 else off) for k in range(60))
+    full = CoilRecord(4, 1000, 0, 42, 10000, brake, ())
+    n = 0
+    while len(CoilRecord.unchecked(4, 1000, 0, 42, 10000, brake, chatter[: n + 1]).to_payload()) <= 96:
+        n += 1
+    v += [(dataclasses.replace(full, entries=chatter[:n]), 4)]
+    assert len(v[-1][0].to_payload()) >= 95
     all_flags = MagnetFlags(0xF)
     v += [
         (MagnetState(0, 0, 0, 0, 0, 0, MagnetFlags.NONE), 0),
@@ -458,6 +490,7 @@ MIN_LEN_TO_HOST = {
     0x49: 15,
     0x4A: 6,
     0x4B: 1,
+    0x4C: 14,  # COIL_RECORD: counter index lost t0_us level_ma n, and the base state's code
 }
 
 
@@ -474,6 +507,55 @@ def ref_cobs_decode(enc: bytes) -> bytes | None:
         if code < 0xFF and i < len(enc):
             out.append(0)
     return bytes(out)
+
+
+def ref_coil_record_ok(p: bytes) -> bool:
+    """Whether a COIL_RECORD payload holds its n entries (SPEC 3.2.1), by a walk written from the SPEC."""
+    pos = 13
+
+    def state(kind: int) -> bool:
+        nonlocal pos
+        if kind in (5, 6):
+            pos += kind - 4
+            return pos <= len(p)
+        if pos >= len(p):
+            return False
+        code = p[pos]
+        pos += 1
+        if code >= 0x40 or (code & 0x20 and code & 0x07):
+            return False
+        if code & 0x20:
+            energised = int.from_bytes(p[pos:pos + 4], "little")
+            pos += 4
+        else:
+            energised = 0
+            for b in p[pos:pos + (code & 7)]:
+                for k in range((b >> 5) + 1):
+                    energised |= 1 << ((b & 31) + k) % 32
+            pos += code & 7
+        pos += 4 if code & 0x08 else 0
+        pos += 2 * bin(energised).count("1") if code & 0x10 else 0
+        return pos <= len(p)
+
+    if not state(7):
+        return False
+    known = 1
+    for _ in range(p[12]):
+        if pos + 2 > len(p):
+            return False
+        tok = p[pos] | p[pos + 1] << 8
+        pos += 2 + (4 if tok & 0x1FFF == 0x1FFF else 0)
+        ref = tok >> 13
+        if ref <= 4:
+            if ref + 1 >= known:
+                return False
+        elif not state(ref):
+            return False
+        else:
+            known = min(known + 1, 6)
+        if pos > len(p):
+            return False
+    return True
 
 
 def ref_outcome(enc: bytes, direction: str) -> str:
@@ -500,6 +582,8 @@ def ref_outcome(enc: bytes, direction: str) -> str:
         energised = int.from_bytes(p[6:10], "little")
         if len(p) < 10 + 2 * bin(energised).count("1"):
             return "bad_length"
+    if direction == "to_host" and t == 0x4C and not ref_coil_record_ok(p):
+        return "bad_length"
     if direction == "to_device" and t == 0x09:
         n1, n2 = p[7], p[8]
         if n1 + n2 > 64 or len(p) < 9 + n1 + n2:
@@ -649,11 +733,22 @@ def stream_defs() -> list[tuple[str, str, str, bytes]]:
         encode_frame(0x4B, 56, b""),
         encode_frame(0x4A, 57, b"\x00" * 5),
     ]
+    rec = CoilRecord(1, 2, 0, 3, 10000, CoilOutputs(0b11),
+                     ((1000, CoilOutputs(0b1100)), (1000, CoilOutputs(0b11))))
+    rec_p = rec.to_payload()
+    short_to_host += [
+        encode_frame(0x4C, 58, rec_p[:13]),  # no base state
+        encode_frame(0x4C, 59, rec_p[:-2]),  # n = 2 but one entry
+        encode_frame(0x4C, 60, rec_p[:12] + b"\x01\x00" + struct.pack("<H", 1000 | 1 << 13)),  # state 2 of 1
+        encode_frame(0x4C, 61, rec_p[:12] + b"\x00\x40"),  # reserved bits of a state code
+        encode_frame(0x4C, 62, rec_p[:12] + b"\x00\x11\x09\x10"),  # custom currents cut short
+    ]
     s.append(
         (
             "bad_length_to_host",
             "to_host",
-            "CRC-valid frames too short for their type (fixed part, COIL_STATE currents vs popcount, TEXT)",
+            "CRC-valid frames too short for their type (fixed part, COIL_STATE currents vs popcount, TEXT, "
+            "COIL_RECORD entries, references and states)",
             b"".join(short_to_host) + gate,
         )
     )
@@ -685,8 +780,9 @@ def stream_defs() -> list[tuple[str, str, str, bytes]]:
             "longer_payload_accepted_to_host",
             "to_host",
             "payloads longer than the known fields are delivered (SPEC §7): "
-            "GATE_EVENT +4, COIL_STATE +1, TEXT 96",
+            "GATE_EVENT +4, COIL_STATE +1, TEXT 96, COIL_RECORD +2",
             encode_frame(0x46, 70, GateEvent(1, 2, 3, 1).to_payload() + b"\x00\xaa\x00\xbb")
+            + encode_frame(0x4C, 74, rec_p + b"\x01\x02")
             + encode_frame(0x48, 71, CoilState(1, 2, 0b11, (5, -5)).to_payload() + b"\x07")
             + encode_frame(0x4B, 72, b"\x01" + b"t" * 95)
             + encode_frame(0x02, 73, DeviceHeartbeat(1, 0, 0, 0, 0, 0).to_payload() + b"\x00" * 10),

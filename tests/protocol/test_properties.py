@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import fields
 from enum import IntFlag
 from typing import Any
@@ -12,6 +13,8 @@ from emass.protocol.messages import (
     ALL_MESSAGES,
     GET_PARAM_ALL,
     PARAM_SPECS,
+    CoilOutputs,
+    CoilRecord,
     CoilState,
     GetParam,
     Message,
@@ -106,6 +109,36 @@ def _coil_state(draw: st.DrawFn) -> CoilState:
     )
 
 
+@st.composite
+def _coil_record(draw: st.DrawFn) -> CoilRecord:
+    """Records whose states repeat (so references are made), with masks, runs, reversed coils, currents."""
+    level = draw(st.integers(0, 10000))
+
+    def state() -> CoilOutputs:
+        energised = draw(st.sampled_from([0, 0x300, 0xC00, 0x3 << 30, 1, 0x55555555, 0xFFFF_FFFF])
+                         | st.integers(0, 0xFFFF_FFFF))
+        negative = draw(st.sampled_from([0, energised, energised & 0x0F0F_0F0F]))
+        currents = None
+        if draw(st.booleans()) and energised.bit_count() <= 8:
+            n = energised.bit_count()
+            currents = tuple(draw(st.lists(st.integers(0, 10000), min_size=n, max_size=n)))
+        return CoilOutputs(energised, negative, currents).normalised(level)
+
+    pool = [state() for _ in range(draw(st.integers(1, 8)))]
+    base = draw(st.sampled_from(pool))
+    dts = st.sampled_from([0, 1, 1000, 8190, 8191, 0xFFFF_FFFF]) | st.integers(0, 0xFFFF_FFFF)
+    entries: list[tuple[int, CoilOutputs]] = []
+    rec = CoilRecord(draw(st.integers(0, 0xFFFF)), draw(st.integers(0, 0xFFFF)), draw(st.integers(0, 0xFFFF)),
+                     draw(st.integers(0, 0xFFFF_FFFF)), level, base, ())
+    for _ in range(draw(st.integers(0, 40))):
+        more = (*entries, (draw(dts), draw(st.sampled_from(pool))))
+        trial = CoilRecord.unchecked(rec.counter, rec.index, rec.lost, rec.t0_us, level, base, more)
+        if len(trial.to_payload()) > 96:
+            break
+        entries = list(more)
+    return dataclasses.replace(rec, entries=tuple(entries))
+
+
 _TEXT = st.text(max_size=95).filter(lambda s: len(s.encode("utf-8", "surrogatepass")) <= 95)
 
 
@@ -116,6 +149,8 @@ def _message_strategy(cls: type[Message]) -> st.SearchStrategy[Message]:
         return _run_scenario()
     if cls is CoilState:
         return _coil_state()
+    if cls is CoilRecord:
+        return _coil_record()
     if cls is Text:
         return st.builds(
             Text,

@@ -176,6 +176,39 @@ int emass_probe(void (*put)(char)) {
   t.set(kTextWarning, "the quick brown fox jumps over the lazy dog 0123456789 the quick brown fox jumps over the lazy");
   round_trip("text", t, 18, kToHost);
 
+  // COIL_RECORD: the writer's bytes and the reader's transitions (16-bit int and u32 shifts on the AVR)
+  {
+    int16_t cur[32];
+    for (uint8_t i = 0; i < 32; ++i) cur[i] = 10000;
+    cur[5] = 2500;
+    const uint32_t masks[] = {0x600UL, 0x1800UL, 0x600UL, 0x55555555UL, 0xFF00UL, 0x1FF00UL, 0x20UL, 0, 0x80000001UL};
+    uint8_t rec[kMaxPayload];
+    CoilRecordWriter w;
+    CoilOutputs base = {0x1800UL, 0, 0};
+    w.begin(rec, kMaxPayload, 7, 65530, 3, 0xFFFFFF00UL, 10000, base);
+    for (uint8_t k = 0; k < 40; ++k) {
+      CoilOutputs s = {masks[k % 9], static_cast<uint32_t>(k % 9 == 8 ? 0x80000000UL : 0), cur};
+      uint32_t dt = k == 13 ? 0x12345UL : static_cast<uint32_t>(900 + 17 * k);
+      if (!w.add(dt, s)) break;
+    }
+    put_str("coil_record ");
+    put_bytes(rec, w.length());
+    nl();
+    CoilRecordReader r;
+    failures += !r.begin(rec, w.length());
+    CoilRecordTransition tr;
+    put_str("coil_record_read");
+    while (r.next(&tr)) {
+      g_put(' ');
+      put_hex16(tr.index);
+      put_hex32(tr.time_us);
+      put_hex32(tr.energised);
+      put_hex16(static_cast<uint16_t>(tr.current_of(5)));
+      put_hex16(static_cast<uint16_t>(tr.current_of(31)));
+    }
+    nl();
+  }
+
   // A noisy stream: random bytes (many zeros and 0xFF) with valid frames in between, through both directions.
   FrameDecoder to_host(kToHost);
   FrameDecoder to_device(kToDevice);
@@ -288,6 +321,32 @@ static void avr_timing() {
   volatile uint16_t crc = crc16(wire, 100);
   (void)crc;
   put_info("crc_100_bytes_cycles", static_cast<uint16_t>(cycles_now() - a));
+  // The firmware's costs of the coil record: one add() (worst over a chattering record) and the framing of
+  // a full 96-byte payload.
+  {
+    int16_t cur[32];
+    for (uint8_t i = 0; i < 32; ++i) cur[i] = 10000;
+    uint8_t rec[kMaxPayload];
+    CoilRecordWriter w;
+    CoilOutputs base = {0x600UL, 0, cur};
+    w.begin(rec, kMaxPayload, 1, 1, 0, 0, 10000, base);
+    uint16_t worst_add = 0;
+    const uint32_t masks[] = {0x1800UL, 0x600UL, 0x300600UL, 0xC00600UL, 0x601800UL};
+    for (uint8_t k = 0; k < 60; ++k) {
+      CoilOutputs st = {masks[k % 5] << (k / 10), 0, cur};
+      uint16_t b = cycles_now();
+      bool ok = w.add(1000, st);
+      uint16_t c = static_cast<uint16_t>(cycles_now() - b);
+      if (c > worst_add) worst_add = c;
+      if (!ok) break;
+    }
+    put_info("coil_record_add_worst_cycles", worst_add);
+    memset(rec, 0x5A, sizeof rec);
+    uint16_t b = cycles_now();
+    size_t fw = encode_frame(kCoilRecord, 1, rec, kMaxPayload, wire, sizeof wire);
+    put_info("frame_96_encode_cycles", static_cast<uint16_t>(cycles_now() - b));
+    put_info("frame_96_wire_bytes", fw);
+  }
   put_info("sizeof_frame_decoder", sizeof(FrameDecoder));
 }
 

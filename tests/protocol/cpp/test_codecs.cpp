@@ -227,6 +227,106 @@ std::string check_empty(const Bytes&, const json::Value& fields) {
   return fields.size() == 0 ? "" : "an empty command's vector has fields";
 }
 
+
+// COIL_RECORD has no struct: the writer builds it from the fields, the reader gives the transitions back.
+int64_t int_in(const json::Value& v, const char* k, int64_t lo, int64_t hi) {
+  int64_t x = v[k].as_int();
+  if (x < lo || x > hi) throw std::runtime_error(std::string("field '") + k + "' out of range");
+  return x;
+}
+
+struct RecordState {
+  CoilOutputs out{};
+  int16_t currents[32] = {};
+};
+
+void state_from(const json::Value& v, uint16_t level, RecordState* st) {
+  st->out.energised = static_cast<uint32_t>(int_in(v, "energised", 0, 0xFFFFFFFFLL));
+  st->out.negative = static_cast<uint32_t>(int_in(v, "negative", 0, 0xFFFFFFFFLL));
+  const json::Value& cur = v["currents_ma"];
+  for (int i = 0; i < 32; ++i) st->currents[i] = static_cast<int16_t>(level);
+  if (cur.kind != json::Value::kNull) {
+    size_t j = 0;
+    for (int i = 0; i < 32; ++i) {
+      if (!(st->out.energised >> i & 1u)) continue;
+      if (j >= cur.size()) throw std::runtime_error("currents_ma shorter than the energised coils");
+      int64_t c = cur[j++].as_int();
+      if (c < 0 || c > 0x7FFF) throw std::runtime_error("currents_ma value out of range");
+      st->currents[i] = static_cast<int16_t>(c);
+    }
+    if (j != cur.size()) throw std::runtime_error("currents_ma longer than the energised coils");
+  }
+  st->out.current_ma = st->currents;
+}
+
+Bytes encode_coil_record(const json::Value& f) {
+  for (const auto& kv : f.members) {
+    static const std::set<std::string> known = {"counter", "index", "lost", "t0_us", "level_ma", "base", "entries"};
+    if (!known.count(kv.first)) throw std::runtime_error("vector field '" + kv.first + "' is not a COIL_RECORD field");
+  }
+  const uint16_t level = static_cast<uint16_t>(int_in(f, "level_ma", 0, 0xFFFF));
+  RecordState base;
+  state_from(f["base"], level, &base);
+  uint8_t out[kMaxPayload + 8];
+  std::memset(out, 0xEE, sizeof out);
+  CoilRecordWriter w;
+  if (!w.begin(out, kMaxPayload, static_cast<uint16_t>(int_in(f, "counter", 0, 0xFFFF)),
+               static_cast<uint16_t>(int_in(f, "index", 0, 0xFFFF)), static_cast<uint16_t>(int_in(f, "lost", 0, 0xFFFF)),
+               static_cast<uint32_t>(int_in(f, "t0_us", 0, 0xFFFFFFFFLL)), level, base.out))
+    throw std::runtime_error("CoilRecordWriter::begin() returned false");
+  const json::Value& entries = f["entries"];
+  for (size_t k = 0; k < entries.size(); ++k) {
+    RecordState st;
+    state_from(entries[k], level, &st);
+    if (!w.add(static_cast<uint32_t>(int_in(entries[k], "dt_us", 0, 0xFFFFFFFFLL)), st.out))
+      throw std::runtime_error("CoilRecordWriter::add() returned false for entry " + std::to_string(k));
+  }
+  for (size_t i = w.length(); i < sizeof out; ++i)
+    if (out[i] != 0xEE) throw std::runtime_error("CoilRecordWriter wrote past its length");
+  return Bytes(out, out + w.length());
+}
+
+std::string check_coil_record(const Bytes& payload, const json::Value& f) {
+  CoilRecordReader r;
+  if (!r.begin(payload.data(), static_cast<uint8_t>(payload.size()))) return "CoilRecordReader::begin() returned false";
+  std::ostringstream diff;
+  auto expect = [&](const char* k, int64_t got) {
+    if (f[k].as_int() != got) diff << k << ": C++ " << got << " != vector " << f[k].as_int() << "; ";
+  };
+  expect("counter", r.counter);
+  expect("index", r.index);
+  expect("lost", r.lost);
+  expect("t0_us", r.t0_us);
+  expect("level_ma", r.level_ma);
+  const json::Value& entries = f["entries"];
+  if (r.n != entries.size()) diff << "n: C++ " << int(r.n) << " != vector " << entries.size() << "; ";
+  uint32_t t = static_cast<uint32_t>(f["t0_us"].as_int());
+  CoilRecordTransition tr;
+  for (size_t k = 0; k <= entries.size(); ++k) {
+    if (!r.next(&tr)) {
+      diff << "reader stopped at " << k << "; ";
+      break;
+    }
+    const json::Value& v = k == 0 ? f["base"] : entries[k - 1];
+    if (k > 0) t += static_cast<uint32_t>(v["dt_us"].as_int());
+    if (tr.time_us != t) diff << "entry " << k << " time " << tr.time_us << " != " << t << "; ";
+    if (tr.index != static_cast<uint16_t>(r.index + k)) diff << "entry " << k << " index; ";
+    if (tr.energised != static_cast<uint32_t>(v["energised"].as_int())) diff << "entry " << k << " energised; ";
+    if (tr.negative != static_cast<uint32_t>(v["negative"].as_int())) diff << "entry " << k << " negative; ";
+    const json::Value& cur = v["currents_ma"];
+    if ((cur.kind == json::Value::kNull) != (tr.currents == nullptr)) diff << "entry " << k << " currents form; ";
+    size_t j = 0;
+    for (uint8_t c = 0; c < 32; ++c) {
+      if (!(tr.energised >> c & 1u)) continue;
+      int64_t want = cur.kind == json::Value::kNull ? r.level_ma : cur[j++].as_int();
+      if (tr.negative >> c & 1u) want = -want;
+      if (tr.current_of(c) != want) diff << "entry " << k << " coil " << int(c) << " current; ";
+    }
+  }
+  if (r.next(&tr)) diff << "reader has more entries than the vector; ";
+  return diff.str();
+}
+
 #define CODEC(NAME, DIR, M) \
   { NAME, DIR, M::kType, &encode_with<M, &visit_##M<Filler, M>>, &check_with<M, &visit_##M<Checker, M>> }
 #define EMPTY(NAME, TYPE) \
@@ -264,6 +364,7 @@ const std::vector<Codec>& codecs() {
       CODEC("MAGNET_STATE", kToHost, MagnetState),
       CODEC("FAULT", kToHost, Fault),
       CODEC("TEXT", kToHost, Text),
+      {"COIL_RECORD", kToHost, kCoilRecord, &encode_coil_record, &check_coil_record},
   };
   return table;
 }

@@ -83,6 +83,29 @@ TEST(Encoder, MatchesReferenceForEveryPayloadLength) {
   EXPECT_EQ(wire_len(kMaxPayload), kMaxWire);
 }
 
+TEST(Encoder, InPlaceInStepsEqualsTheOneShotEncoder) {
+  std::mt19937 rng(11);
+  for (int len = 0; len <= kMaxPayload; ++len) {
+    for (int rep = 0; rep < 4; ++rep) {
+      Bytes p(len);
+      for (auto& b : p) b = static_cast<uint8_t>(rep == 0 ? 0 : rep == 1 ? 0xFF : rng() % 3 == 0 ? 0 : rng());
+      uint16_t seq = static_cast<uint16_t>(rng());
+      uint8_t buf[FrameEncoder::kInPlace + kMaxPayload + 4];
+      std::memset(buf, 0xCC, sizeof buf);
+      std::memcpy(buf + FrameEncoder::kInPlace, p.data(), p.size());
+      FrameEncoder e;
+      e.begin(buf, kCoilRecord, seq, static_cast<uint8_t>(len));
+      const uint8_t step = static_cast<uint8_t>(1 + rng() % 40);
+      int steps = 0;
+      while (!e.step(step)) ++steps;
+      ASSERT_LE(steps, len / step + 1);
+      ASSERT_EQ(e.length(), wire_len(static_cast<uint8_t>(len)));
+      ASSERT_EQ(Bytes(buf, buf + e.length()), encode(kCoilRecord, seq, p)) << "len " << len << " step " << int(step);
+      for (size_t i = FrameEncoder::kInPlace + len; i < sizeof buf; ++i) ASSERT_EQ(buf[i], 0xCC);
+    }
+  }
+}
+
 TEST(Encoder, RefusesOversizePayloadSmallBufferAndNull) {
   uint8_t payload[kMaxPayload + 1] = {0};
   uint8_t out[kMaxWire + 8];

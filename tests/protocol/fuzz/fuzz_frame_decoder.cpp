@@ -44,6 +44,47 @@ void struct_round_trip(const uint8_t* p, uint8_t len, bool must_decode) {
   check(memcmp(out, p, n) == 0, "re-encoded payload differs from the decoded bytes");
 }
 
+// COIL_RECORD: the reader must take what the frame decoder accepted, and the writer re-encoding its
+// transitions must give a record that reads back as the same transitions (the wire form may differ: a
+// peer need not encode canonically).
+void coil_record_round_trip(const uint8_t* p, uint8_t len, bool must_decode) {
+  CoilRecordReader r;
+  bool ok = r.begin(p, len);
+  if (must_decode) check(ok, "COIL_RECORD accepted by the frame decoder but refused by the reader");
+  if (!ok) return;
+  CoilRecordTransition t[256];
+  int16_t cur[256][kCoilCount];
+  int n = 0;
+  while (n < 256 && r.next(&t[n])) {
+    for (uint8_t c = 0; c < kCoilCount; ++c) {
+      int16_t v = t[n].current_of(c);
+      cur[n][c] = static_cast<int16_t>(v < 0 ? -v : v);
+    }
+    ++n;
+  }
+  check(n == r.n + 1, "the reader gave a different number of transitions than n + 1");
+  uint8_t out[kMaxPayload];
+  CoilRecordWriter w;
+  CoilOutputs base = {t[0].energised, t[0].negative, cur[0]};
+  if (!w.begin(out, kMaxPayload, r.counter, r.index, r.lost, r.t0_us, r.level_ma, base)) return;
+  int k = 1;
+  for (; k < n; ++k) {
+    CoilOutputs s = {t[k].energised, t[k].negative, cur[k]};
+    if (!w.add(t[k].time_us - t[k - 1].time_us, s)) break;  // a literal re-encoded may need more room
+  }
+  CoilRecordReader back;
+  check(back.begin(out, w.length()), "the writer produced a record its reader refuses");
+  CoilRecordTransition b;
+  for (int j = 0; j < k; ++j) {
+    check(back.next(&b), "the re-encoded record has fewer transitions");
+    check(b.time_us == t[j].time_us && b.energised == t[j].energised && b.negative == t[j].negative,
+          "a re-encoded transition differs");
+    for (uint8_t c = 0; c < kCoilCount; ++c) {
+      check(b.current_of(c) == t[j].current_of(c), "a re-encoded current differs");
+    }
+  }
+}
+
 // Dispatches on (direction, type) like a receiver does; returns false for types without a struct.
 bool decode_struct(Direction dir, uint8_t type, const uint8_t* p, uint8_t len, bool must_decode) {
   if (dir == kToDevice) {
@@ -73,6 +114,7 @@ bool decode_struct(Direction dir, uint8_t type, const uint8_t* p, uint8_t len, b
     case kMagnetState: struct_round_trip<MagnetState>(p, len, must_decode); return true;
     case kFault: struct_round_trip<Fault>(p, len, must_decode); return true;
     case kText: struct_round_trip<Text>(p, len, must_decode); return true;
+    case kCoilRecord: coil_record_round_trip(p, len, must_decode); return true;
     default: return false;
   }
 }
