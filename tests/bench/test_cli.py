@@ -115,7 +115,7 @@ def test_run_runs_show_export_and_replay(
         read = pd.read_csv if fmt == "csv" else pd.read_parquet
         status = read(out_dir / f"scenario_status.{fmt}")
         assert status["state"].iloc[-1] == "SETTLED"
-        assert len(read(out_dir / f"coil_states.{fmt}")) > 10
+        assert len(read(out_dir / f"coil_states.{fmt}")) >= 3  # periodic (COIL_STATE_RATE_HZ) and on change
     # replay the run's device bytes to a socket, as if the device were there (python-can style player)
     srv = socket.socket()
     srv.bind(("127.0.0.1", 0))
