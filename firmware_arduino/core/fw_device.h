@@ -52,6 +52,12 @@ class Device {
   // Periodic and bulk frames are queued only while at most this many bytes wait in the transmit buffer, so
   // that an urgent frame (ACK/NACK, FAULT, GATE_EVENT) queues behind at most ~1 ms of bytes at 115200 baud.
   static const uint16_t kQuietBytes = 12;
+  // The coil record's buffer (SPEC 3.2.1): records of up to kMaxPayload bytes that wait for the link, the
+  // longest a record waits for more changes while the link is quiet, and the payload bytes framed per pass
+  // (a 96-byte frame is ~4,800 AVR cycles in one piece).
+  static const uint8_t kRecordSlots = 6;
+  static const uint32_t kRecordAgeUs = 20000;
+  static const uint8_t kRecordStepBytes = 32;
 
   explicit Device(Hal& hal);
 
@@ -92,6 +98,9 @@ class Device {
   const CoilGuard& guard() const { return guard_; }
   uint16_t capabilities() const { return caps_; }
   uint16_t tx_dropped() const { return tx_dropped_; }
+  // coil record: output changes so far (the next one's index) and the ones it could not record
+  uint16_t record_changes_count() const { return static_cast<uint16_t>(rec_index_ + 1); }
+  uint16_t record_lost() const { return rec_lost_; }
   uint8_t scenario_state() const { return sc_state_; }
   uint8_t scenario_result() const { return sc_result_; }
   const MagnetPlan& plan(uint8_t magnet) const { return plan_[magnet % kMagnets]; }
@@ -153,7 +162,14 @@ class Device {
   // Drives the outputs (current_ma_ holds the set-points); refuses anything while not armed.
   void set_outputs(uint32_t mask, uint32_t negative, uint32_t now);
   void all_coils_off(uint32_t now);
-  void note_coil_change(uint32_t now);
+  // the coil record (SPEC 3.2.1): an output change is queued here, recorded by the next job pass
+  void note_coil_change(uint32_t energised, uint32_t negative, uint32_t now);
+  void record_changes();
+  void record_close();
+  bool record_due(uint32_t now) const;
+  void record_start_frame(uint32_t now);
+  void record_frame_job();
+  void record_finish_now();
   uint32_t limit_coils(uint32_t mask) const;
   void raise_fault(uint8_t code, uint8_t detail, uint32_t now);
   void safety_tick(uint32_t now);
@@ -221,9 +237,27 @@ class Device {
   uint32_t negative_;
   int16_t current_ma_[kCoils];
   uint32_t max_on_us_[kCoils];
-  bool coils_dirty_;
-  bool coil_change_unreported_;  // a change-driven COIL_STATE is owed (SPEC 3.2)
-  uint32_t coils_changed_us_;    // when the outputs took their present state
+  uint32_t coils_changed_us_;  // when the outputs took their present state
+  bool coils_dirty_;           // COIL_STATE has not shown the present state yet
+
+  // the coil record (SPEC 3.2.1): closed records wait in a ring of slots, oldest at rec_head_; the open
+  // one (rec_open_) is the slot after them. A record is framed in place in its slot, over job passes.
+  struct Change {
+    uint32_t time_us;
+    uint32_t energised;
+    uint32_t negative;
+  };
+  Change rec_queue_[2];  // changes not yet recorded (at most two happen in one pass: off, then hold)
+  uint8_t rec_queued_;
+  uint8_t rec_buf_[kRecordSlots][FrameEncoder::kInPlace + kMaxPayload];
+  uint8_t rec_len_[kRecordSlots];
+  uint8_t rec_head_, rec_ready_;
+  bool rec_open_;
+  CoilRecordWriter rec_writer_;
+  uint32_t rec_open_us_, rec_last_us_;  // the open record's first and last change
+  uint16_t rec_index_, rec_lost_, rec_counter_;
+  FrameEncoder rec_enc_;
+  bool rec_framing_;  // the oldest record is being framed: no other frame goes out before it
 
   // scenario
   bool running_;

@@ -176,19 +176,32 @@ void FrameEncoder::begin(uint8_t* buf, uint8_t type, uint16_t seq, uint8_t len) 
 
 bool FrameEncoder::step(uint8_t max_bytes) {
   if (done_) return true;
-  uint8_t stop = static_cast<uint8_t>(end_ - in_ > max_bytes ? in_ + max_bytes : end_);
-  while (in_ != stop) {
-    const uint8_t b = buf_[in_++];  // read before the writes behind it reach this byte
-    crc_ = crc16_step(crc_, b);
-    put(b);
+  // the state in locals: stores through buf_ may alias the members (char aliasing), which would make the
+  // compiler reload them after every byte (twice the cycles on the AVR)
+  uint8_t* const buf = buf_;
+  CobsWriter w = {buf + code_at_, buf + p_, code_};
+  uint16_t crc = crc_;
+  const uint8_t* q = buf + in_;
+  const uint8_t* const end = buf + end_;
+  const uint8_t* const stop = end - q > max_bytes ? q + max_bytes : end;
+  while (q != stop) {
+    const uint8_t b = *q++;  // read before the writes behind it reach this byte
+    crc = crc16_step(crc, b);
+    cobs_put(w, b);
   }
-  if (in_ != end_) return false;
-  put(static_cast<uint8_t>(crc_));
-  put(static_cast<uint8_t>(crc_ >> 8));
-  buf_[code_at_] = code_;
-  buf_[p_++] = 0;
-  done_ = true;
-  return true;
+  in_ = static_cast<uint8_t>(q - buf);
+  if (q == end) {
+    cobs_put(w, static_cast<uint8_t>(crc));
+    cobs_put(w, static_cast<uint8_t>(crc >> 8));
+    *w.code_at = w.code;
+    *w.p++ = 0;
+    done_ = true;
+  }
+  code_at_ = static_cast<uint8_t>(w.code_at - buf);
+  p_ = static_cast<uint8_t>(w.p - buf);
+  code_ = w.code;
+  crc_ = crc;
+  return done_;
 }
 
 FrameDecoder::FrameDecoder(Direction dir) : flags_(dir == kToDevice ? kFlagToDevice : 0) { reset(); }

@@ -504,12 +504,22 @@ uint8_t CoilRecordWriter::put_state(const CoilOutputs& s, bool cust, uint8_t* ds
 }
 
 void CoilRecordWriter::remember(const CoilOutputs& s, bool cust) {
-  uint8_t n = recent_n_ < kCoilRecordMru ? recent_n_ : static_cast<uint8_t>(kCoilRecordMru - 1);
-  for (uint8_t k = n; k > 0; --k) recent_[k] = recent_[k - 1];
-  recent_[0].energised = s.energised;
-  recent_[0].negative = s.negative;
-  recent_[0].custom = cust ? 1 : 0;
-  recent_n_ = static_cast<uint8_t>(n + 1);
+  // the new state takes the slot of the oldest one when the list is full
+  uint8_t n = recent_n_;
+  uint8_t slot;
+  if (n < kCoilRecordMru) {
+    slot = n;
+    recent_n_ = static_cast<uint8_t>(n + 1);
+  } else {
+    n = static_cast<uint8_t>(kCoilRecordMru - 1);
+    slot = order_[n];
+  }
+  for (uint8_t k = n; k > 0; --k) order_[k] = order_[k - 1];
+  order_[0] = slot;
+  Recent& r = recent_[slot];
+  r.energised = s.energised;
+  r.negative = s.negative;
+  r.custom = cust ? 1 : 0;
 }
 
 bool CoilRecordWriter::begin(uint8_t* out, uint8_t cap, uint16_t counter, uint16_t index, uint16_t lost,
@@ -549,13 +559,14 @@ bool CoilRecordWriter::add(uint32_t dt_us, const CoilOutputs& s) {
   uint8_t ref = kRefState;
   uint8_t body = 0;
   if (!cust) {
+    const uint32_t e = s.energised, neg = s.negative;
     for (uint8_t j = 1; j < recent_n_; ++j) {
-      const Recent& m = recent_[j];
-      if (!m.custom && m.energised == s.energised && m.negative == s.negative) {
+      const uint8_t slot = order_[j];
+      const Recent& m = recent_[slot];
+      if (m.energised == e && m.negative == neg && !m.custom) {
         // a reference: the state moves to the front of the recent ones
-        Recent hit = m;
-        for (uint8_t k = j; k > 0; --k) recent_[k] = recent_[k - 1];
-        recent_[0] = hit;
+        for (uint8_t k = j; k > 0; --k) order_[k] = order_[k - 1];
+        order_[0] = slot;
         put_u16(q, static_cast<uint16_t>(dt_field | ((j - 1) << 13)));
         len_ = static_cast<uint8_t>(len_ + head);
         ++out_[12];

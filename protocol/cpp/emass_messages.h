@@ -429,6 +429,7 @@ class CoilRecordWriter {
   uint8_t len_ = 0;
   uint16_t level_ = 0;
   uint8_t recent_n_ = 0;
+  uint8_t order_[kCoilRecordMru];  // recent_ slots, most recent first (moving a byte, not a state)
   Recent recent_[kCoilRecordMru];
 };
 

@@ -2,7 +2,7 @@
 # size budget of the firmware itself (the same sources compiled by avr-g++ for the ATmega2560).
 add_executable(emass_fw_tests
   fw_test_support.cpp test_params.cpp test_gates.cpp test_estimator.cpp test_laws.cpp test_coil_guard.cpp
-  test_tilt.cpp test_device.cpp test_vectors.cpp test_closed_loop.cpp
+  test_tilt.cpp test_device.cpp test_vectors.cpp test_closed_loop.cpp test_coil_record.cpp
   ${CMAKE_SOURCE_DIR}/tests/protocol/cpp/json_reader.cpp)
 set_target_properties(emass_fw_tests PROPERTIES CXX_STANDARD 17 CXX_STANDARD_REQUIRED ON)
 target_include_directories(emass_fw_tests PRIVATE ${CMAKE_SOURCE_DIR}/tests/protocol/cpp)

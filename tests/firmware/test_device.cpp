@@ -133,9 +133,22 @@ TEST_F(DeviceTest, NoCoilWithoutArm) {
   EXPECT_EQ(hal.coils, 0u);
   EXPECT_EQ(cmd(kArm), 0);
   EXPECT_EQ(dev.state(), kDeviceArmed);
+  uint32_t on_us = now;
   EXPECT_EQ(cmd_msg(coil(5, 2000)), 0);
   EXPECT_EQ(hal.coils, 1u << 5);
-  std::vector<Frame> cs = fwtest::of_type(last, kCoilState);
+  // the change is in the coil record (sent once it is 20 ms old), with its instant and set-point, and the
+  // periodic COIL_STATE (10 Hz) shows it
+  run_for(150000, true);
+  std::vector<Frame> rec = fwtest::of_type(streamed, kCoilRecord);
+  ASSERT_FALSE(rec.empty());
+  CoilRecordReader r;
+  ASSERT_TRUE(r.begin(rec.back().payload.data(), static_cast<uint8_t>(rec.back().payload.size())));
+  CoilRecordTransition t;
+  ASSERT_TRUE(r.next(&t));
+  EXPECT_EQ(t.energised, 1u << 5);
+  EXPECT_EQ(t.time_us, on_us);
+  EXPECT_EQ(t.current_of(5), 2000);
+  std::vector<Frame> cs = fwtest::of_type(streamed, kCoilState);
   ASSERT_FALSE(cs.empty());
   CoilState c;
   ASSERT_TRUE(c.decode(cs.back().payload.data(), static_cast<uint8_t>(cs.back().payload.size())));
