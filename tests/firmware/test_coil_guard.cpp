@@ -10,7 +10,7 @@ TEST(CoilGuard, MaxOnTimeFaultsWithTheCoilAsDetail) {
   ASSERT_EQ(p.set(emass::kParamCoilDutyLimit, 1.0f), 0);  // isolate the on-time limit
   CoilGuard g;
   g.reset(0);
-  g.set_energised(1u << 7, 0, nullptr);
+  g.set_energised(1u << 7, 0, nullptr, p);
   uint8_t coil = 0xFF;
   uint32_t t = 0;
   for (; t < 4999000; t += 1000) ASSERT_EQ(g.tick(t, p, &coil), 0) << t;
@@ -27,7 +27,7 @@ TEST(CoilGuard, ACoilsOwnShorterOnTimeApplies) {
   g.reset(0);
   uint32_t max_on[32] = {};
   max_on[3] = 250000;
-  g.set_energised(1u << 3, 0, max_on);
+  g.set_energised(1u << 3, 0, max_on, p);
   uint8_t coil = 0, code = 0;
   uint32_t t = 1000;
   for (; t < 1000000 && !code; t += 1000) code = g.tick(t, p, &coil);
@@ -42,7 +42,7 @@ TEST(CoilGuard, DutyBudgetOfAColdCoilIsDTimesTheWindow) {
   ASSERT_EQ(p.set(emass::kParamCoilDutyLimit, 0.25f), 0);  // 2.5 s of every 10 s
   CoilGuard g;
   g.reset(0);
-  g.set_energised(1u << 0, 0, nullptr);
+  g.set_energised(1u << 0, 0, nullptr, p);
   uint8_t coil = 0, code = 0;
   uint32_t t = 0;
   while (!code && t < 20000000) {
@@ -66,7 +66,7 @@ TEST(CoilGuard, DutyBelowTheLimitRunsForeverAndAboveItTrips) {
     while (!code && t < 300000000u) {  // 300 s
       bool want = (t % period) < static_cast<uint32_t>(duty * period);
       if (want != on) {
-        g.set_energised(want ? 1u : 0u, t, nullptr);
+        g.set_energised(want ? 1u : 0u, t, nullptr, p);
         on = want;
       }
       t += 1000;
@@ -85,14 +85,14 @@ TEST(CoilGuard, HeatDrainsWhileOffSoAManualCoilCanBeRefusedThenAllowed) {
   ASSERT_EQ(p.set(emass::kParamCoilMaxOnS, 60.0f), 0);
   CoilGuard g;
   g.reset(0);
-  g.set_energised(1u << 9, 0, nullptr);
+  g.set_energised(1u << 9, 0, nullptr, p);
   uint8_t coil = 0;
   uint32_t t = 0;
   while (g.tick(t += 1000, p, &coil) == 0) {
   }
-  EXPECT_FALSE(g.duty_available(9, p));
-  EXPECT_TRUE(g.duty_available(10, p));
-  g.set_energised(0, t, nullptr);
+  EXPECT_FALSE(g.duty_available(9, p, t));
+  EXPECT_TRUE(g.duty_available(10, p, t));
+  g.set_energised(0, t, nullptr, p);
   for (uint32_t k = 0; k < 200; ++k) g.tick(t += 1000, p, &coil);
-  EXPECT_TRUE(g.duty_available(9, p));
+  EXPECT_TRUE(g.duty_available(9, p, t));
 }
