@@ -101,9 +101,15 @@ void Device::reset_state(const DeviceConfig& config, uint32_t now) {
   tx_dropped_ = 0;
   nack_burst_ = 0;
   nack_window_us_ = now;
-  coils_dirty_ = false;  // all off since .init3: the first COIL_STATE is the periodic one (or a change)
-  coil_change_unreported_ = false;
   coils_changed_us_ = now;
+  coils_dirty_ = false;  // all off since .init3: the first COIL_STATE is the periodic one (or a change)
+  rec_queued_ = 0;
+  rec_head_ = rec_ready_ = 0;
+  rec_open_ = false;
+  rec_open_us_ = rec_last_us_ = now;
+  rec_index_ = 0xFFFF;  // the first output change after reset is number 0
+  rec_lost_ = rec_counter_ = 0;
+  rec_framing_ = false;
   running_ = false;
   sc_id_ = sc_law_ = 0;
   sc_state_ = kScenarioIdle;
@@ -678,14 +684,83 @@ uint32_t Device::limit_coils(uint32_t mask) const {
   return mask;
 }
 
-void Device::note_coil_change(uint32_t now) {
-  // SPEC 3.2: a change-driven COIL_STATE carries the instant of the change, so the host can rebuild the
-  // coil currents exactly however late the frame goes out; a change superseded before it was reported still
-  // takes a counter value, so the host sees the lost state as a counter gap instead of never knowing.
-  if (coil_change_unreported_) ++coil_counter_;
-  coil_change_unreported_ = true;
+void Device::note_coil_change(uint32_t energised, uint32_t negative, uint32_t now) {
+  // SPEC 3.2.1: every change goes into the coil record with the instant the outputs were written; adding it
+  // to the record (~1,700 AVR cycles at worst) is a job of its own in the next pass (record_changes)
   coils_changed_us_ = now;
   coils_dirty_ = true;
+  if (rec_queued_ == sizeof rec_queue_ / sizeof rec_queue_[0]) record_changes();  // (not seen: two at most)
+  Change& c = rec_queue_[rec_queued_++];
+  c.time_us = now;
+  c.energised = energised;
+  c.negative = negative;
+}
+
+void Device::record_changes() {
+  // One change per job pass (an add is up to ~1,700 AVR cycles). The set-points are the ones of now: a
+  // change queued behind another in the same pass reads them too, which is exact for the changes that
+  // happen together (all off, then the hold coils).
+  const Change c = rec_queue_[0];
+  if (--rec_queued_) rec_queue_[0] = rec_queue_[1];
+  ++rec_index_;
+  CoilOutputs s = {c.energised, c.negative, current_ma_};
+  if (rec_open_ && rec_writer_.add(c.time_us - rec_last_us_, s)) {
+    rec_last_us_ = c.time_us;
+    return;
+  }
+  if (rec_open_) record_close();
+  if (rec_ready_ >= kRecordSlots) {
+    ++rec_lost_;  // the buffer is full: this change is not recorded (the host sees the index gap)
+    return;
+  }
+  uint8_t slot = static_cast<uint8_t>(rec_head_ + rec_ready_);
+  if (slot >= kRecordSlots) slot = static_cast<uint8_t>(slot - kRecordSlots);
+  rec_writer_.begin(rec_buf_[slot] + FrameEncoder::kInPlace, kMaxPayload, rec_counter_++, rec_index_, rec_lost_,
+                    c.time_us, static_cast<uint16_t>(params_.i_max_ma), s);
+  rec_open_ = true;
+  rec_open_us_ = rec_last_us_ = c.time_us;
+}
+
+void Device::record_close() {
+  uint8_t slot = static_cast<uint8_t>(rec_head_ + rec_ready_);
+  if (slot >= kRecordSlots) slot = static_cast<uint8_t>(slot - kRecordSlots);
+  rec_len_[slot] = rec_writer_.length();
+  rec_open_ = false;
+  ++rec_ready_;
+}
+
+bool Device::record_due(uint32_t now) const {
+  return rec_ready_ > 0 || (rec_open_ && dt_us(now, rec_open_us_) >= static_cast<int32_t>(kRecordAgeUs));
+}
+
+void Device::record_start_frame(uint32_t now) {
+  (void)now;
+  if (!rec_ready_) record_close();  // the open record, due by its age
+  rec_enc_.begin(rec_buf_[rec_head_], kCoilRecord, tx_seq_, rec_len_[rec_head_]);
+  rec_enc_.step(kRecordStepBytes);
+  rec_framing_ = true;
+}
+
+void Device::record_frame_job() {
+  if (!rec_enc_.done()) {
+    rec_enc_.step(kRecordStepBytes);
+    return;
+  }
+  // framed: onto the link, in a pass of its own (the copy into the UART ring is ~12 cycles a byte)
+  const uint8_t n = rec_enc_.length();
+  if (hal_.tx_free(link_) >= n) {
+    hal_.tx_write(link_, rec_buf_[rec_head_], n);
+  } else {
+    ++tx_dropped_;
+  }
+  ++tx_seq_;
+  rec_head_ = static_cast<uint8_t>(rec_head_ + 1 == kRecordSlots ? 0 : rec_head_ + 1);
+  --rec_ready_;
+  rec_framing_ = false;
+}
+
+void Device::record_finish_now() {
+  while (rec_framing_) record_frame_job();
 }
 
 void Device::set_outputs(uint32_t mask, uint32_t negative, uint32_t now) {
@@ -697,7 +772,7 @@ void Device::set_outputs(uint32_t mask, uint32_t negative, uint32_t now) {
   }
   negative &= mask;
   if (mask == energised_ && negative == negative_) return;
-  note_coil_change(now);
+  note_coil_change(mask, negative, now);
   hal_.write_coils(mask, negative);
   drive_due_ = true;  // the estimator learns the new outputs in the next job pass (job 10)
   guard_.set_energised(mask, now, max_on_us_, params_);
@@ -709,7 +784,7 @@ void Device::set_outputs(uint32_t mask, uint32_t negative, uint32_t now) {
 
 void Device::all_coils_off(uint32_t now) {
   hal_.write_coils(0, 0);  // unconditionally, even if we believe they are off
-  if (energised_) note_coil_change(now);
+  if (energised_) note_coil_change(0, 0, now);
   est_.set_drive(0, (caps_ & kCapBidirectional) ? 0x03 : 0x01);
   drive_due_ = false;
   energised_ = negative_ = 0;
@@ -726,7 +801,6 @@ void Device::raise_fault(uint8_t code, uint8_t detail, uint32_t now) {
   if (were_on) {
     send_coil_state(coils_changed_us_);
     coils_dirty_ = false;
-    coil_change_unreported_ = false;
     last_coil_us_ = now;
   }
   if (running_) end_scenario(kScenarioFailed, code == kFaultMagnetLost ? kResultMagnetLost : kResultFault, now);
@@ -766,7 +840,19 @@ void Device::poll(uint32_t now, bool light) {
   }
   last_job_ = 1;
   if (light) return;
-  // 0. a frame built in the previous pass
+  // 0. the coil record being framed: it has its seq, so no other frame goes out before it
+  if (rec_framing_) {
+    last_job_ = 31;
+    record_frame_job();
+    return;
+  }
+  // 0a. the output changes of the previous pass into the coil record
+  if (rec_queued_) {
+    last_job_ = 32;
+    record_changes();
+    return;
+  }
+  // 0b. a frame built in the previous pass
   if (out_valid_) {
     last_job_ = 2;
     flush_outbox();
@@ -817,7 +903,6 @@ void Device::poll(uint32_t now, bool light) {
     if (running_) {
       // (only energised coils' set-points are ever read; set_outputs zeroes the ones it switches off)
       for (uint32_t left = next_mask_; left;) current_ma_[pop_lowest(&left)] = params_.i_max_ma;
-      coils_dirty_ = true;
       set_outputs(next_mask_, next_negative_, now);
     }
     return;
@@ -910,16 +995,23 @@ bool Device::stream_job(uint32_t now) {
     last_status_us_ = now;
     return send_status(now);
   }
-  if (coils_dirty_) {
+  // a changed state in COIL_STATE, stamped with the instant of the change, at most at COIL_STATE_RATE_HZ
+  // (SPEC 3.2: the states in between are in the coil record)
+  if (coils_dirty_ && (!params_.coil_state_period_us ||
+                       dt_us(now, last_coil_us_) >= static_cast<int32_t>(params_.coil_state_period_us))) {
     coils_dirty_ = false;
-    coil_change_unreported_ = false;
     last_coil_us_ = now;
     return send_coil_state(coils_changed_us_);
   }
-  // the periodic streams take turns so that none starves the others; they wait for a quiet transmitter
+  // the periodic streams and the coil record take turns so that none starves the others; they wait for a
+  // quiet transmitter; the coil record goes first while half of its buffer is full (SPEC 3.2.1)
   if (!quiet()) return false;
+  if (rec_ready_ >= kRecordSlots / 2) {
+    record_start_frame(now);
+    return true;
+  }
   uint8_t s = stream_rr_;
-  for (uint8_t k = 0; k < 5; ++k, s = static_cast<uint8_t>(s == 4 ? 0 : s + 1)) {
+  for (uint8_t k = 0; k < 6; ++k, s = static_cast<uint8_t>(s == 5 ? 0 : s + 1)) {
     bool due = false;
     switch (s) {
       case 0:
@@ -966,9 +1058,13 @@ bool Device::stream_job(uint32_t now) {
           queue_msg(t);
         }
         break;
+      case 5:
+        due = record_due(now);
+        if (due) record_start_frame(now);
+        break;
     }
     if (due) {
-      stream_rr_ = static_cast<uint8_t>(s == 4 ? 0 : s + 1);
+      stream_rr_ = static_cast<uint8_t>(s == 5 ? 0 : s + 1);
       return true;
     }
   }
@@ -984,6 +1080,7 @@ void Device::flush_outbox() {
 }
 
 bool Device::send(uint8_t type, const uint8_t* payload, uint8_t len) {
+  if (rec_framing_) record_finish_now();  // it has the seq before this frame's (rare: a fault, a NACK)
   if (out_valid_ && payload != out_payload_) flush_outbox();  // frames leave in the order they were made
   uint8_t wire[kMaxWire];
   size_t n = encode_frame(type, tx_seq_, payload, len, wire, sizeof wire);
