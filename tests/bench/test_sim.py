@@ -56,11 +56,8 @@ def test_plan_of_the_four_scenarios_in_process(data_dir: Path, capsys: pytest.Ca
     assert all(ev["law"] == 2 for ev in stops)  # the plan asks for the improved law; the device says so
 
 
-@pytest.mark.xfail(
-    reason="the firmware core on sim:// drops frames at 115200 baud (HEARTBEAT tx_dropped, GATE_EVENTs "
-    "among them): its change-driven COIL_STATEs, up to one per 1 ms control tick, outrun the link",
-)
 def test_an_unimpaired_sim_link_loses_no_frames(data_dir: Path) -> None:
+    """At 115200 baud the device's streams fit the link: no frame dropped on the device or lost."""
     cfg = SessionConfig(port="sim://?clock=virtual&seed=1", save_rrd=False, install_signal_handlers=False)
     with Session(cfg) as s:
         r = s.wait_for_run(s.start_scenario(1, ControlLaw.IMPROVED), 30.0)
