@@ -154,6 +154,8 @@ class RunLog:
     anchor_gate: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     anchor_blocked: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     """COIL_STATE frames lost on the link in the segment (counter gaps): the replay may miss a change."""
+    coil_record_loss: RecordLoss | None = None
+    """The coil record's missing changes in the segment (None: the log has no COIL_RECORD)."""
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -198,8 +200,62 @@ class RunLog:
             "coil_states": int(len(self.coil_t_s)),
             "tilt_samples": int(len(self.tilt_t_s)),
             "coil_state_gaps": self.coil_state_gaps,
+            "coil_record_loss": self.coil_record_loss.as_dict() if self.coil_record_loss else None,
             "driver": self.driver.as_dict(),
         }
+
+
+@dataclass(frozen=True, slots=True)
+class RecordLoss:
+    """Output changes missing from a segment's coil record (SPEC 3.2.1: gaps in the change index)."""
+
+    changes: int = 0
+    """Changes missing (index gaps)."""
+    overflow: int = 0
+    """Of them, the ones the device could not record (its ``lost`` count grew)."""
+    unknown_s: float = 0.0
+    """Total time from the last change before each gap to the first after it: the currents are unknown."""
+    intervals: tuple[tuple[float, float], ...] = ()
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"changes": self.changes, "overflow": self.overflow, "unknown_s": self.unknown_s,
+                "intervals": [list(x) for x in self.intervals]}
+
+
+def _segment_record(
+    rec: pd.DataFrame | None, seg_host0: float, seg_host1: float, end_s: float
+) -> tuple[np.ndarray, np.ndarray, RecordLoss] | None:
+    """The COIL_RECORD changes of a segment as (device times s, (K, 32) currents A, loss), or None.
+
+    A record frame carries no device time the log can take (its changes have their own): the log maps one
+    from the host clock, good to the clock mapping's milliseconds, and each change's u32 time is unwrapped
+    against it (SPEC 5)."""
+    if rec is None or rec.empty:
+        return None
+    rec = rec[(rec["host_s"] >= seg_host0) & (rec["host_s"] < seg_host1)]
+    rec = rec[rec["device_us"] != NO_DEVICE_TIME]
+    if rec.empty:
+        return None
+    ref = rec["device_us"].to_numpy(np.int64)
+    raw = rec["time_u32"].to_numpy(np.int64)
+    d = (raw - ref) % (1 << 32)
+    t_us = ref + np.where(d >= 1 << 31, d - (1 << 32), d)
+    index = rec["index"].to_numpy(np.int64)
+    lost = rec["lost"].to_numpy(np.int64)
+    t_s = t_us / 1e6
+    # changes in the order the device made them (records arrive in order; index wraps at 2^16)
+    keep = np.ones(len(index), bool)
+    keep[1:] = np.diff(index) % 65536 != 0  # a record received twice
+    t_s, index, lost = t_s[keep], index[keep], lost[keep]
+    cur = rec[[f"current_a_{i:02d}" for i in range(N_COILS)]].to_numpy(float)[keep]
+    gap = (np.diff(index) - 1) % 65536
+    at = np.nonzero(gap)[0]
+    overflow = int(np.sum((np.diff(lost) % 65536)[at])) if len(at) else 0
+    intervals = tuple((float(t_s[k]), float(t_s[k + 1])) for k in at)
+    loss = RecordLoss(changes=int(gap.sum()), overflow=overflow,
+                      unknown_s=float(sum(b - a for a, b in intervals)), intervals=intervals)
+    inside = t_s <= end_s + 1e-9
+    return t_s[inside], cur[inside], loss
 
 
 _TABLE_COLUMNS = {
@@ -207,6 +263,7 @@ _TABLE_COLUMNS = {
     "tilt": ("counter", "roll_deg", "pitch_deg"),
     "magnet_states": ("counter", "angle1_deg", "angle2_deg", "flags"),
     "coil_states": ("counter", "energised"),
+    "coil_record": ("counter", "index", "lost", "time_u32", "energised"),
     "scenario_status": ("scenario", "state", "elapsed_s"),
     "faults": ("code", "detail"),
 }
@@ -262,11 +319,22 @@ def _decode_rx(data: bytes) -> Any | None:
     return cls.from_payload(frame[4:-2]) if cls is not None else False
 
 
+def _currents_row(energised: int, current_ma: tuple[int, ...]) -> list[float]:
+    """32 coil currents (A) from an energised mask and its set-points (mA, ascending coil index)."""
+    row = [0.0] * N_COILS
+    it = iter(current_ma)
+    for i in range(N_COILS):
+        if energised >> i & 1:
+            row[i] = next(it, 0) / 1000.0
+    return row
+
+
 def read_log_tables(path: str | Path) -> dict[str, pd.DataFrame]:
     """The tables the analysis uses (``_TABLES``) with read_tables' columns, in one pass (see the module)."""
     p = Path(path)
     rows: dict[str, list[tuple[Any, ...]]] = {k: [] for k in _TABLE_COLUMNS}
     coil_currents: list[list[float]] = []
+    record_currents: list[list[float]] = []
     events: list[dict[str, Any]] = []
     current: str | None = None
     for kind, flags, mono, dev, data in _records(p):
@@ -302,21 +370,22 @@ def read_log_tables(path: str | Path) -> dict[str, pd.DataFrame]:
         elif t == "CoilState":
             en = int(m.energised)
             rows["coil_states"].append((*base, m.counter, en))
-            row = [0.0] * N_COILS
-            it = iter(m.current_ma)
-            for i in range(N_COILS):
-                if en >> i & 1:
-                    row[i] = next(it, 0) / 1000.0
-            coil_currents.append(row)
+            coil_currents.append(_currents_row(en, m.current_ma))
+        elif t == "CoilRecord":
+            for tr in m.transitions():
+                rows["coil_record"].append((*base, m.counter, tr.index, m.lost, tr.device_time_us,
+                                            tr.energised))
+                record_currents.append(_currents_row(tr.energised, tr.current_ma))
         elif t == "ScenarioStatus":
             rows["scenario_status"].append((*base, int(m.scenario), getattr(m.state, "name", m.state),
                                             m.elapsed_us / 1e6))
         elif t == "Fault":
             rows["faults"].append((*base, getattr(m.code, "name", m.code), m.detail))
     out = {k: pd.DataFrame(v, columns=[*_BASE_COLUMNS, *_TABLE_COLUMNS[k]]) for k, v in rows.items()}
-    cur = np.array(coil_currents).reshape(-1, N_COILS)
-    for i in range(N_COILS):
-        out["coil_states"][f"current_a_{i:02d}"] = cur[:, i]
+    for table, currents in (("coil_states", coil_currents), ("coil_record", record_currents)):
+        cur = np.array(currents).reshape(-1, N_COILS)
+        for i in range(N_COILS):
+            out[table][f"current_a_{i:02d}"] = cur[:, i]
     out["events"] = pd.DataFrame(events, columns=["host_s", "device_us", "run_id", "event", "fields"])
     return out
 
@@ -432,6 +501,18 @@ def _cut_run(
     coil_t = coil_t[keep]
     cur_cols = [f"current_a_{i:02d}" for i in range(N_COILS)]
     coil_a = coils[cur_cols].to_numpy(float) if len(coils) else np.zeros((0, N_COILS))
+    gaps = _counter_gaps(coils["counter"].to_numpy()) if len(coils) else 0
+    record = _segment_record(t.get("coil_record"), seg_host0, seg_host1, replay_end_s)
+    if record is not None:
+        # every change of the outputs (COIL_RECORD); before the segment's first one, the last COIL_STATE
+        rec_t, rec_a, loss = record
+        first = rec_t[0]
+        before_rec = coil_t < first
+        coil_t = np.concatenate([coil_t[before_rec][-1:], rec_t])
+        coil_a = np.concatenate([coil_a[before_rec][-1:], rec_a])
+        gaps = 0
+    else:
+        loss = None
     mags_seg = seg(t["magnet_states"])
     seg_times = [_dev_s(seg(t[k])) for k in ("tilt", "magnet_states", "coil_states", "gate_events")]
     seg_times = [x for x in seg_times if len(x)]
@@ -459,10 +540,15 @@ def _cut_run(
     seg_gates, seg_gate_t = seg_gates[keep_g], seg_gate_t[keep_g]
     tilt = of_run(t["tilt"])
     mags = of_run(t["magnet_states"])
-    gaps = _counter_gaps(coils["counter"].to_numpy()) if len(coils) else 0
     if gaps:
         notes.append(
             f"{gaps} COIL_STATE frame(s) lost in the segment: the replayed currents may miss a change"
+        )
+    if loss is not None and loss.changes:
+        notes.append(
+            f"the coil record lacks {loss.changes} output change(s) in the segment ({loss.overflow} not "
+            f"recorded by the device, its buffer full; the rest lost on the link), over "
+            f"{loss.unknown_s * 1e3:.1f} ms in which the coil currents are not known"
         )
     return RunLog(
         path=path,
@@ -486,6 +572,7 @@ def _cut_run(
         magnet_deg=mags[["angle1_deg", "angle2_deg"]].to_numpy(float) if len(mags) else np.zeros((0, 2)),
         magnet_flags=mags["flags"].to_numpy(int) if len(mags) else np.zeros(0, int),
         coil_state_gaps=gaps,
+        coil_record_loss=loss,
         anchor_t_s=seg_gate_t,
         anchor_gate=seg_gates["gate"].to_numpy(int) if len(seg_gates) else np.zeros(0, int),
         anchor_blocked=seg_gates["blocked"].to_numpy(bool) if len(seg_gates) else np.zeros(0, bool),
