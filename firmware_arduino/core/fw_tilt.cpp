@@ -1,18 +1,48 @@
 #include "fw_tilt.h"
 
+#ifdef __AVR__
+#include <avr/pgmspace.h>
+#define EMASS_TILT_PROGMEM PROGMEM
+#else
+#define EMASS_TILT_PROGMEM
+#endif
+
 namespace emass {
 namespace fw {
 
 namespace {
 
-// atan(z) for z in [0, 1] (Q15) in centidegrees: 45 z + z (1 - z) (14.02 + 3.80 z) degrees, the
-// degree form of atan(z) ~ pi/4 z - z (z - 1)(0.2447 + 0.0663 z) (max error 0.0015 rad).
+// atan(k / 64) in eighths of a centidegree, k = 0..64 (in flash on the AVR).
+const uint16_t kAtanTable[65] EMASS_TILT_PROGMEM = {
+    0, 716, 1432, 2147, 2861, 3574, 4285, 4994, 5700, 6404,
+    7105, 7802, 8496, 9186, 9871, 10552, 11229, 11901, 12567, 13228,
+    13883, 14533, 15176, 15814, 16445, 17069, 17688, 18299, 18904, 19501,
+    20092, 20676, 21252, 21821, 22384, 22939, 23486, 24027, 24560, 25086,
+    25604, 26116, 26620, 27117, 27607, 28090, 28565, 29034, 29496, 29951,
+    30399, 30840, 31275, 31703, 32125, 32540, 32949, 33351, 33748, 34138,
+    34522, 34900, 35272, 35639, 36000,
+};
+
+uint16_t atan_table(uint8_t k) {
+#ifdef __AVR__
+  return pgm_read_word(&kAtanTable[k]);
+#else
+  return kAtanTable[k];
+#endif
+}
+
+// atan(z) for z in [0, 1] (Q15) in centidegrees, interpolated in the table: within 0.002 deg of atan
+// (h^2 max|atan''| / 8 with h = 1/64) before the rounding to a centidegree. (A polynomial of the same cost
+// was 0.09 deg off at 5 deg, a 2 % error in the scale of the tilt, which biased the pendulum's
+// identification from the TILT_SAMPLE stream.)
 int32_t atan_unit_cdeg(int32_t z) {
-  int32_t t1 = (4500 * z + 16384) >> 15;
-  int32_t w = (z * (32768 - z)) >> 15;  // z (1 - z), Q15
-  int32_t inner = 1402 + ((380 * z) >> 15);
-  int32_t t2 = (w * inner + 16384) >> 15;
-  return t1 + t2;
+  const uint8_t k = static_cast<uint8_t>(z >> 9);  // 0..64
+  if (k >= 64) return 4500;
+  const int32_t frac = z & 511;
+  const int32_t lo = atan_table(k);
+  const int32_t hi = atan_table(static_cast<uint8_t>(k + 1));
+  const int32_t v = lo + (((hi - lo) * frac + 256) >> 9);
+  return (v + 4) >> 3;
 }
 
 // floor(num * 2^15 / den) for 0 <= num <= den <= 32767, den > 0: the ratio's 15 fraction bits by long

@@ -7,7 +7,7 @@
 
 using namespace emass::fw;
 
-TEST(Tilt, Atan2IsWithinATenthOfADegreeEverywhere) {
+TEST(Tilt, Atan2IsWithinACentidegreeEverywhere) {
   double worst = 0;
   for (int i = 0; i < 3600; ++i) {
     double a = i * M_PI / 1800.0;
@@ -21,7 +21,7 @@ TEST(Tilt, Atan2IsWithinATenthOfADegreeEverywhere) {
       worst = std::max(worst, err);
     }
   }
-  EXPECT_LT(worst, 10.0);  // centidegrees
+  EXPECT_LE(worst, 1.0);  // centidegrees: the table's 0.2 and the rounding to a centidegree
   EXPECT_EQ(atan2_cdeg(0, 0), 0);
   EXPECT_EQ(atan2_cdeg(0, -5), 18000);
 }
