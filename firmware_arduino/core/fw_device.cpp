@@ -121,6 +121,7 @@ void Device::reset_state(const DeviceConfig& config, uint32_t now) {
   in_tol_ = false;
   in_tol_since_us_ = now;
   status_dirty_ = false;
+  final_repeats_ = 0;
   last_tick_us_ = now;
   control_phase_ = 0;
   outputs_due_ = false;
@@ -507,6 +508,7 @@ void Device::plan_magnet(uint8_t mg, uint32_t now) {
 uint8_t Device::start_scenario(uint8_t scenario, uint8_t law, const int32_t target_e4[2], const uint8_t* coils1,
                                uint8_t n1, const uint8_t* coils2, uint8_t n2, const bool active[2],
                                uint32_t now) {
+  final_repeats_ = 0;  // the previous run's end is not repeated into this one
   all_coils_off(now);  // manual coils never carry over into a scenario
   const uint8_t* coils[2] = {coils1, coils2};
   const uint8_t n[2] = {n1, n2};
@@ -566,6 +568,7 @@ void Device::end_scenario(uint8_t state, uint8_t result, uint32_t now) {
   sc_end_us_ = now;
   if (state_ == kDeviceRunning) state_ = kDeviceArmed;
   status_dirty_ = true;
+  final_repeats_ = kFinalStatusRepeats;  // the end goes out again at STATUS_RATE_HZ: a lossy link rarely loses it
 }
 
 uint8_t Device::progress_pct() const {
@@ -1022,9 +1025,11 @@ bool Device::stream_job(uint32_t now) {
         }
         break;
       case 1:
-        due = running_ && dt_us(now, last_status_us_) >= static_cast<int32_t>(params_.status_period_us);
+        due = (running_ || final_repeats_) &&
+              dt_us(now, last_status_us_) >= static_cast<int32_t>(params_.status_period_us);
         if (due) {
           last_status_us_ = now;
+          if (!running_) --final_repeats_;
           send_status(now);
         }
         break;

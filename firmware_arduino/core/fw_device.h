@@ -282,6 +282,8 @@ class Device {
   bool in_tol_;
   uint32_t in_tol_since_us_;
   bool status_dirty_;
+  static const uint8_t kFinalStatusRepeats = 2;
+  uint8_t final_repeats_;  // copies of the final SCENARIO_STATUS still to send
 
   // timers and stream counters
   uint32_t last_tick_us_;
