@@ -50,8 +50,9 @@ class Device {
   static const uint32_t kTickUs = 1000;        // control and safety tick
   static const uint32_t kHeartbeatUs = 200000; // device HEARTBEAT at 5 Hz (SPEC section 4)
   // Periodic and bulk frames are queued only while at most this many bytes wait in the transmit buffer, so
-  // that an urgent frame (ACK/NACK, FAULT, GATE_EVENT) queues behind at most ~1 ms of bytes at 115200 baud.
-  static const uint16_t kQuietBytes = 12;
+  // that an urgent frame (ACK/NACK, FAULT, GATE_EVENT) queues behind at most one such frame and ~0.5 ms of
+  // bytes at 115200 baud (with 12 bytes, gate edge to GATE_EVENT reached 3.07 ms: make bench-firmware).
+  static const uint16_t kQuietBytes = 6;
   // The coil record's buffer (SPEC 3.2.1): records of up to kMaxPayload bytes that wait for the link, the
   // longest a record waits for more changes while the link is quiet, and the payload bytes framed per pass
   // (a 96-byte frame is ~4,800 AVR cycles in one piece).
