@@ -76,7 +76,7 @@ void Device::reset_state(const DeviceConfig& config, uint32_t now) {
   rx_[1].reset();
   rx_pending_ = 0;
   edge_pending_ = false;
-  drive_due_ = false;
+  drive_due_ = guard_due_ = false;
   est_.reset(params_.park_e4[0], params_.park_e4[1], now);
   // the estimator predicts with the motion model of the mechanism (fw_estimator.h): a switched-on coil
   // carries I_MAX_A
@@ -768,17 +768,19 @@ void Device::record_finish_now() {
 
 void Device::set_outputs(uint32_t mask, uint32_t negative, uint32_t now) {
   if (state_ != kDeviceArmed && state_ != kDeviceRunning) mask = 0;  // never on unless armed
-  if (popcount32(mask) > params_.max_coils_on) {
+  uint8_t n_on = popcount32(mask);
+  if (n_on > params_.max_coils_on) {
     // cannot happen through the callers (they limit first): refuse rather than exceed the supply
-    raise_fault(kFaultSupply, popcount32(mask), now);
+    raise_fault(kFaultSupply, n_on, now);
     return;
   }
   negative &= mask;
   if (mask == energised_ && negative == negative_) return;
   note_coil_change(mask, negative, now);
   hal_.write_coils(mask, negative);
-  drive_due_ = true;  // the estimator learns the new outputs in the next job pass (job 10)
-  guard_.set_energised(mask, now, max_on_us_, params_);
+  // the estimator and the coil guard learn the new outputs in the next job passes (jobs 10, 33): each costs
+  // some hundred cycles per coil, and this pass already switched them
+  drive_due_ = true;
   uint32_t off = energised_ & ~mask;  // their set-points go to 0
   energised_ = mask;
   negative_ = negative;
@@ -789,7 +791,7 @@ void Device::all_coils_off(uint32_t now) {
   hal_.write_coils(0, 0);  // unconditionally, even if we believe they are off
   if (energised_) note_coil_change(0, 0, now);
   est_.set_drive(0, (caps_ & kCapBidirectional) ? 0x03 : 0x01);
-  drive_due_ = false;
+  drive_due_ = guard_due_ = false;
   energised_ = negative_ = 0;
   memset(current_ma_, 0, sizeof current_ma_);
   memset(max_on_us_, 0, sizeof max_on_us_);
@@ -885,6 +887,13 @@ void Device::poll(uint32_t now, bool light) {
     last_job_ = 10;
     drive_due_ = false;
     est_.set_drive(energised_, (caps_ & kCapBidirectional) ? 0x03 : 0x01, negative_);
+    guard_due_ = true;
+    return;
+  }
+  if (guard_due_) {
+    last_job_ = 33;
+    guard_due_ = false;
+    guard_.set_energised(energised_, coils_changed_us_, max_on_us_, params_);  // on-time from the switching
     return;
   }
   // the control tick in six job passes, each a bounded job: predict magnet 1, predict magnet 2, magnet 1's
@@ -962,7 +971,7 @@ void Device::poll(uint32_t now, bool light) {
     return;
   }
   // 4. the data a command produced, after its ACK (when the transmit buffer is nearly empty)
-  if ((post_ != kPostNone || post_params_) && !quiet()) return;
+  if ((post_ != kPostNone || post_params_) && !quiet(kPostQuietBytes)) return;
   if (post_ == kPostHelloReply) {
     if (send_hello_reply(now)) post_ = kPostNone;
     return;
@@ -986,10 +995,10 @@ void Device::poll(uint32_t now, bool light) {
   stream_job(now);
 }
 
-bool Device::quiet() {
+bool Device::quiet(uint16_t bytes) {
   uint16_t cap = tx_capacity_[link_];
   uint16_t free_now = hal_.tx_free(link_);
-  return free_now >= cap || cap - free_now <= kQuietBytes;
+  return free_now >= cap || cap - free_now <= bytes;
 }
 
 bool Device::stream_job(uint32_t now) {
@@ -1008,7 +1017,7 @@ bool Device::stream_job(uint32_t now) {
   }
   // the periodic streams and the coil record take turns so that none starves the others; they wait for a
   // quiet transmitter; the coil record goes first while half of its buffer is full (SPEC 3.2.1)
-  if (!quiet()) return false;
+  if (!quiet(kQuietBytes)) return false;
   if (rec_ready_ >= kRecordSlots / 2) {
     record_start_frame(now);
     return true;

@@ -53,6 +53,9 @@ class Device {
   // that an urgent frame (ACK/NACK, FAULT, GATE_EVENT) queues behind at most one such frame and ~0.5 ms of
   // bytes at 115200 baud (with 12 bytes, gate edge to GATE_EVENT reached 3.07 ms: make bench-firmware).
   static const uint16_t kQuietBytes = 6;
+  // A command's data (HELLO_REPLY, PARAM_VALUE, the SCENARIO_STATUS of a start) waits only for its own ACK
+  // to be nearly out: it answers the host, which is waiting for it.
+  static const uint16_t kPostQuietBytes = 12;
   // The coil record's buffer (SPEC 3.2.1): records of up to kMaxPayload bytes that wait for the link, the
   // longest a record waits for more changes while the link is quiet, and the payload bytes framed per pass
   // (a 96-byte frame is ~4,800 AVR cycles in one piece).
@@ -121,6 +124,7 @@ class Device {
   uint8_t last_job_ = 0;
   bool ideal_ = false;
   bool drive_due_ = false;  // the outputs changed: the estimator's set_drive is the next job
+  bool guard_due_ = false;  // and then the coil guard's set_energised
   bool force_ideal_ = false;
   uint8_t last_fault_code_ = 0;
   uint8_t last_fault_detail_ = 0;
@@ -200,7 +204,7 @@ class Device {
   bool send_hello_reply(uint32_t now);
   bool send_param(uint8_t id);
   bool stream_job(uint32_t now);
-  bool quiet();  // the transmit buffer holds at most kQuietBytes
+  bool quiet(uint16_t bytes);  // the transmit buffer holds at most this many bytes
 
   Hal& hal_;
   Params params_;
