@@ -72,8 +72,11 @@ TILT_STEP_S = 0.001
 """Grid of the tilt filter (the IMU is sampled at 100 Hz; the pendulum's period is ~0.8 s)."""
 REST_PROBE_STEPS = 20
 """Steps integrated to check that stuck magnets stay stuck before the rest of an interval is skipped."""
-ANCHOR_TOL_DEG = 2.0
-"""A magnet is re-anchored at a gate edge only if the replay has it this close to where the edge puts it."""
+ANCHOR_TOL_DEG = 4.0
+"""A magnet is re-anchored at a gate edge only if the replay has it this close to where the edge puts it:
+below half the 8.6 deg between the two places an edge of one beam can put a magnet's centre (half a body
+before and after it), so the side is never in doubt, and wide enough that a replay that fell a few degrees
+behind a fast passage (a 20 % speed error over a gate pitch is 2 deg) is caught again."""
 ANCHOR_EPS_DEG = 1e-7
 ANCHOR_MIN_SPEED_DEG_S = 1.0
 ANCHOR_MAX_WAIT_S = 0.05

@@ -264,7 +264,7 @@ _TABLE_COLUMNS = {
     "magnet_states": ("counter", "angle1_deg", "angle2_deg", "flags"),
     "coil_states": ("counter", "energised"),
     "coil_record": ("counter", "index", "lost", "time_u32", "energised"),
-    "scenario_status": ("scenario", "state", "elapsed_s"),
+    "scenario_status": ("scenario", "state", "elapsed_s", "angle1_deg", "angle2_deg"),
     "faults": ("code", "detail"),
 }
 _BASE_COLUMNS = ("host_s", "device_us", "device_time_estimated", "run_id")
@@ -378,7 +378,7 @@ def read_log_tables(path: str | Path) -> dict[str, pd.DataFrame]:
                 record_currents.append(_currents_row(tr.energised, tr.current_ma))
         elif t == "ScenarioStatus":
             rows["scenario_status"].append((*base, int(m.scenario), getattr(m.state, "name", m.state),
-                                            m.elapsed_us / 1e6))
+                                            m.elapsed_us / 1e6, m.angle1_cdeg / 100.0, m.angle2_cdeg / 100.0))
         elif t == "Fault":
             rows["faults"].append((*base, getattr(m.code, "name", m.code), m.detail))
     out = {k: pd.DataFrame(v, columns=[*_BASE_COLUMNS, *_TABLE_COLUMNS[k]]) for k, v in rows.items()}
@@ -402,6 +402,39 @@ def _real(df: pd.DataFrame) -> pd.DataFrame:
         return df
     keep = (~df["device_time_estimated"].astype(bool)) & (df["device_us"] != NO_DEVICE_TIME)
     return df[keep]
+
+
+INITIAL_LATE_S = 0.05
+"""An estimate this soon after the first energised coil still stands for the magnets' rest position (they
+move a fraction of a degree in the first milliseconds)."""
+
+
+def _initial_estimate(
+    mags: pd.DataFrame, status: pd.DataFrame, first_on_s: float
+) -> tuple[tuple[float, float] | None, str]:
+    """The device's estimate of the magnets at rest before the first energised coil of a segment, and where
+    it comes from: the last MAGNET_STATE before it; else the angles of the first RUNNING SCENARIO_STATUS
+    (sent as the scenario starts) or the first MAGNET_STATE, if within INITIAL_LATE_S of that coil."""
+    if not mags.empty:
+        rest = mags[_dev_s(mags) < first_on_s]
+        if not rest.empty:
+            m0 = rest.iloc[-1]
+            return (float(m0["angle1_deg"]), float(m0["angle2_deg"])), "the last MAGNET_STATE before the run"
+    candidates: list[tuple[float, tuple[float, float], str]] = []
+    if not status.empty and "angle1_deg" in status:
+        running = status[status["state"] == "RUNNING"]
+        if not running.empty:
+            r0 = running.iloc[0]
+            angles = (float(r0["angle1_deg"]), float(r0["angle2_deg"]))
+            candidates.append((float(r0["device_us"]) / 1e6, angles, "the first RUNNING SCENARIO_STATUS"))
+    if not mags.empty:
+        m0 = mags.iloc[0]
+        candidates.append((float(m0["device_us"]) / 1e6, (float(m0["angle1_deg"]), float(m0["angle2_deg"])),
+                           "the first MAGNET_STATE"))
+    for t_s, angles, what in sorted(candidates):
+        if t_s <= first_on_s + INITIAL_LATE_S:
+            return angles, f"{what} ({(t_s - first_on_s) * 1e3:+.1f} ms from the first energised coil)"
+    return None, ""
 
 
 def _counter_gaps(counters: np.ndarray) -> int:
@@ -519,18 +552,19 @@ def _cut_run(
     segment_start_s = min(float(x.min()) for x in seg_times) if seg_times else run_start_s
     notes: list[str] = []
     # the magnets are at rest until a coil is first energised: the device's estimate from then is the
-    # initial state; with no estimate before that (a run started right after power-on) the estimator's
-    # own start, the park positions, is what the device believed
+    # initial state (where the log says they were: a run need not start from the park positions)
     on = np.any(coil_a != 0.0, axis=1) if len(coil_a) else np.zeros(0, bool)
     first_on_s = float(coil_t[np.argmax(on)]) if on.any() else math.inf
-    rest = mags_seg[_dev_s(mags_seg) < first_on_s] if not mags_seg.empty else mags_seg
-    if not rest.empty:
-        m0 = rest.iloc[-1]
-        initial = (float(m0["angle1_deg"]), float(m0["angle2_deg"]))
-    else:
+    initial, source = _initial_estimate(mags_seg, seg(t["scenario_status"]), first_on_s)
+    if initial is None:
+        # no estimate in the segment at all (a run started right after power-on): the estimator's own
+        # start, the park positions, is what the device believed
         p = start.get("params") or {}
         initial = (float(p.get("PARK_DEG_1", 90.0)), float(p.get("PARK_DEG_2", 270.0)))
-        notes.append("no MAGNET_STATE before the first energised coil: initial angles = PARK_DEG_1/2")
+        source = "PARK_DEG_1/2 (the log holds no estimate of the device before the run)"
+        notes.append(f"initial angles = {source}")
+    elif not source.startswith("the last MAGNET_STATE"):
+        notes.append(f"initial angles from {source}")
     if len(coil_t) and coil_t[0] < segment_start_s:
         segment_start_s = float(coil_t[0])
     gates = of_run(t["gate_events"])

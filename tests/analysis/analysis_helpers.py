@@ -22,6 +22,20 @@ TRUTH_PARAMS = {"mu": 0.08, "b": 0.2, "force_scale": 0.8, "gate_latency_s": 0.00
                 "tilt_damping_ratio": 0.08}
 
 
+# How close a replay of a sim:// run comes (test_resim.py says why): the simulated driver is the firmware in
+# a co-simulation whose plant steps on another partition of the time line than the replay, which the open
+# loop amplifies under the improved law's 1 ms switching; re-anchored at every measured edge, what is left is
+# the gates' jitter, the firmware's 20 us gate sampling and one passage of that spread, which is large for
+# the slow passages of a magnet reversing in a beam (a small position error is a long time there).
+OPEN_LOOP_RMS_MS = 2.0
+ANCHORED_RMS_MS = 1.0
+SIM_GATE_STAMP_S = 25e-6
+"""The simulated board stamps a gate edge at the 20 us sample that saw it (the Mega: the sample's middle), so
+its edges are late by up to 20 us: what a fitted gate latency can be off by."""
+SIM_SYSTEMATIC_REL = 0.005
+"""The systematic part (gate stamps, plant partition) a fit of sim:// runs carries beyond its intervals."""
+
+
 def write_config(path: Path, sections: dict[str, dict[str, float]]) -> Path:
     lines = ["version = 1"]
     for name, values in sections.items():

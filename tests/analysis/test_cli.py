@@ -9,7 +9,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from analysis_helpers import TRUTH, write_config
+from analysis_helpers import ANCHORED_RMS_MS, OPEN_LOOP_RMS_MS, SIM_GATE_STAMP_S, TRUTH, write_config
 from emass.bench.cli import main
 from emass.sim_backend.physics.config import load_config
 
@@ -22,7 +22,7 @@ def test_analyze_writes_metrics_report_and_rrd(
     data, runs = nominal_runs
     out = tmp_path / "out"
     # one run by catalogue number, one by its log file
-    rc = main(["analyze", "1", runs[1]["log"], "--out", str(out), "--data-dir", str(data), "--open-loop"])
+    rc = main(["analyze", "1", runs[1]["log"], "--out", str(out), "--data-dir", str(data)])
     text = capsys.readouterr().out
     assert rc == 0, text
     assert "MOTOR_II" in text and "MOTOR_I " in text
@@ -30,15 +30,19 @@ def test_analyze_writes_metrics_report_and_rrd(
     assert [m["run"]["run_id"] for m in metrics["runs"]] == [runs[0]["run_id"], runs[1]["run_id"]]
     for m in metrics["runs"]:
         assert m["gates"]["matched"] == m["gates"]["measured"] > 20
-        assert m["gates"]["time_error"]["rms_ms"] < 0.04
+        assert m["gates"]["time_error"]["rms_ms"] < ANCHORED_RMS_MS
         assert len(m["gates"]["per_gate"]) > 4
         assert m["final_angles"]["simulated_deg"] and m["final_angles"]["measured_deg"]
         assert m["cog"]["rms_mm"] < 0.5 and m["tilt"]["samples"] > 10
     for m, rec in zip(metrics["runs"], runs, strict=True):
         assert m["run"]["status"] == rec["status"] and m["settle"]["measured_s"] == rec["settle_time_s"]
         if rec["status"] == "success":
-            # the device judges on its gate estimates, the replay on true angles: close, not equal
-            assert abs(m["settle"]["simulated_s"] - rec["settle_time_s"]) < 0.3
+            # the device judges on its gate estimates, the replay on true angles: close, not equal (a replay
+            # still in the band when the session's ESTOP ended the run is "cut": no simulated time)
+            st = m["settle"]
+            assert st["simulated_s"] is not None or st["device_rule"]["simulated_status"].startswith("cut")
+            if st["simulated_s"] is not None:
+                assert abs(st["simulated_s"] - rec["settle_time_s"]) < 0.3
     html = (out / "report.html").read_text()
     assert html.count("<img") == len(metrics["files"]["plots"]) >= 8
     for p in metrics["files"]["plots"]:
@@ -77,16 +81,16 @@ def test_fit_cli_writes_a_config_the_simulation_loads(
     assert rc == 0, text
     assert "gate_latency_s" in text and "held-out, fitted" in text
     cfg = load_config(out)
-    assert cfg.sensors.gate_latency_s == pytest.approx(TRUTH["sensors"]["gate_latency_s"], rel=0.01)
+    assert abs(cfg.sensors.gate_latency_s - TRUTH["sensors"]["gate_latency_s"]) <= SIM_GATE_STAMP_S
     # everything else is the start config's
     assert cfg.mechanics.force_scale == TRUTH["mechanics"]["force_scale"]
     assert cfg.sensors.pivot_to_cog_m == load_config().sensors.pivot_to_cog_m
     report = json.loads(out.with_suffix(".fit.json").read_text())
     assert set(report["params"]) == {"gate_latency_s"}
     lo, hi = report["params"]["gate_latency_s"]["ci95"]
-    assert lo <= TRUTH["sensors"]["gate_latency_s"] <= hi
+    assert lo - SIM_GATE_STAMP_S <= TRUTH["sensors"]["gate_latency_s"] <= hi + SIM_GATE_STAMP_S
     assert len(report["fit_runs"]) == 3 and len(report["validation_runs"]) == 1
-    assert report["validation"]["fitted"][0]["gate_rms_ms"] < 0.05
+    assert report["validation"]["fitted"][0]["gate_rms_ms"] < OPEN_LOOP_RMS_MS
     assert "gate_latency_s" in out.read_text().splitlines()[2]
 
 
@@ -184,11 +188,11 @@ def test_analyze_a_plan_of_the_four_scenarios(tmp_path: Path, capsys: pytest.Cap
         ent = st["entry_rule"]
         assert ent["measured_s"] == pytest.approx(st["measured_s"] - st["hold_s"])
         assert 0.0 < ent["simulated_s"] <= st["window_s"] and "difference_s" in ent, ent
-    # the first runs of the session, open loop: exact to the gates' jitter (later ones drift apart, the
-    # replay being chaotic at the level of floating-point rounding under the improved law's chattering)
+    # the first run of the session, open loop: every edge, within the open loop's spread (later runs drift
+    # apart, the replay being chaotic under the improved law's chattering)
     assert main(["analyze", log, "--out", str(tmp_path / "ol"), "--no-rrd", "--json", "--open-loop"]) == 0
     first = json.loads(capsys.readouterr().out)["runs"][0]["gates"]
-    assert first["matched"] == first["measured"] and first["time_error"]["rms_ms"] < 0.04
+    assert first["matched"] == first["measured"] and first["time_error"]["rms_ms"] < OPEN_LOOP_RMS_MS
 
 
 def test_every_help_text_is_printed_as_written() -> None:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from analysis_helpers import record_run
+from analysis_helpers import ANCHORED_RMS_MS, record_run
 from emass.analysis.compare import compare_run
 from emass.analysis.resim import ModelParams, Resimulator
 from emass.analysis.runlog import RunLog, driver_info, load_runs
@@ -152,14 +152,16 @@ def test_the_driver_reaches_the_kernel() -> None:
     assert moved["bidirectional"] > 1.0 and moved["unidirectional"] == 0.0
 
 
-def test_a_one_way_simulated_driver_replays_exactly(tmp_path: Path) -> None:
-    """sim://...&bidirectional=0: the simulated driver without BIDIRECTIONAL (one-way switches)."""
+def test_a_one_way_simulated_driver_replays(tmp_path: Path) -> None:
+    """sim://...&bidirectional=0: the simulated driver without BIDIRECTIONAL (one-way switches, also the
+    default now), replayed as a one-way driver from its HELLO_REPLY, every edge within the replay's spread
+    (analysis_helpers: the firmware in a co-simulation is not replayed to the microsecond)."""
     rec = record_run(tmp_path, "3", "improved", 7, url_extra="&bidirectional=0")
     run = load_runs(rec["log"])[0]
     assert run.driver.driver == "unidirectional" and "HELLO_REPLY" in run.driver.source
-    g = compare_run(run, Resimulator().simulate(run, anchored=False)).as_dict()["gates"]
+    g = compare_run(run, Resimulator().simulate(run)).as_dict()["gates"]
     assert g["measured"] > 20 and g["matched"] == g["measured"] and g["extra"] == 0
-    assert g["time_error"]["rms_ms"] < 0.04
+    assert g["time_error"]["rms_ms"] < ANCHORED_RMS_MS
 
 
 @pytest.mark.slow

@@ -6,44 +6,59 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from analysis_helpers import record_run, write_config
+from analysis_helpers import ANCHORED_RMS_MS, OPEN_LOOP_RMS_MS, record_run, write_config
 from emass.analysis.compare import compare_run
 from emass.analysis.errors import RunDataError
 from emass.analysis.resim import ModelParams, Resimulator
 from emass.analysis.runlog import load_runs
 from emass.sim_backend.physics.config import load_config
 
+# The simulated driver is the firmware against the plant in a co-simulation: the plant is advanced in windows
+# cut where the firmware switched a coil and where the co-simulation's windows end, the replay in intervals
+# between the logged coil changes. The same kernel on two partitions of the time line: at a magnet's
+# breakaway and reversals (stick-slip) the fixed step's error depends on the partition, by up to tens of
+# microseconds per edge, and under the improved law's 1 ms switching the open-loop replay amplifies that
+# into a sub-millisecond spread late in a run. Re-anchored at every measured edge (the comparison's default)
+# each edge is predicted from the one before: the error is the gates' jitter (+-50 us uniform, default.toml,
+# for both edges), the firmware's 20 us gate sampling and one passage of that spread.
+
 
 def test_replay_of_a_nominal_run_matches_every_gate_edge(nominal_runs: tuple[Path, list[dict]]) -> None:
     _, runs = nominal_runs
     for rec in runs:
         run = load_runs(rec["log"])[0]
-        c = compare_run(run, Resimulator().simulate(run, anchored=False))
+        open_loop = compare_run(run, Resimulator().simulate(run, anchored=False)).as_dict()["gates"]
+        assert open_loop["measured"] > 20
+        assert open_loop["matched"] >= 0.9 * open_loop["measured"]
+        assert open_loop["time_error"]["rms_ms"] < OPEN_LOOP_RMS_MS
+        c = compare_run(run, Resimulator().simulate(run))
         d = c.as_dict()
-        assert d["gates"]["measured"] > 20
         assert d["gates"]["missing"] == 0 and d["gates"]["extra"] == 0
         err = d["gates"]["time_error"]
-        # the driver's gates have +-50 us uniform jitter (default.toml): rms 29 us, nothing beyond 50 us
-        assert err["rms_ms"] < 0.04 and abs(err["mean_ms"]) < 0.015 and err["max_abs_ms"] < 0.052
+        assert err["rms_ms"] < ANCHORED_RMS_MS and abs(err["mean_ms"]) < 0.3, err
         # tilt: IMU noise 0.05 deg, bias (0.1, -0.1) deg in default.toml
         assert max(d["tilt"]["rms_deg"]) < 0.07
         assert d["tilt"]["bias_deg"] == pytest.approx([0.1, -0.1], abs=0.03)
         assert d["cog"]["rms_mm"] < 0.5
 
 
-def test_replay_without_jitter_is_exact_to_the_microsecond(tmp_path: Path) -> None:
+def test_replay_without_jitter_agrees_to_the_firmware_s_gate_sampling(tmp_path: Path) -> None:
     cfg = write_config(tmp_path / "nojitter.toml", {"sensors": {"gate_jitter_s": 0.0, "imu_noise_deg": 0.0,
                                                                 "imu_bias_deg": [0.0, 0.0]}})
     rec = record_run(tmp_path / "data", "3", "improved", 4, cfg)
     run = load_runs(rec["log"])[0]
-    c = compare_run(run, Resimulator(load_config(cfg)).simulate(run, anchored=False))
+    c = compare_run(run, Resimulator(load_config(cfg)).simulate(run))
     err = c.match.errors_s(run, c.trace)
     assert len(err) == len(run.gate_t_s) > 20
-    assert np.max(np.abs(err)) <= 1.01e-6  # the wire carries microseconds
+    # the firmware sees a gate at its next 20 us sample; the rest is the two partitions' step error (above)
+    assert np.median(np.abs(err)) <= 15e-6 and np.percentile(np.abs(err), 90) <= 60e-6, err
     # tilt: the linearised, exactly discretised pendulum vs the plant's nonlinear one, both noise-free (the
-    # wire carries centidegrees): ~0.01 deg at the ~4 deg swing of a scenario
+    # wire carries centidegrees): ~0.01 deg at the ~4 deg swing of a scenario; and the simulated board's
+    # accelerometer holds the plant's state of up to 5 ms before the firmware reads it (the co-simulation
+    # feeds it every 5 ms, the firmware reads every 5 ms on its own schedule), 0.16 deg at the swing's
+    # fastest (31 deg/s) for 5 ms, about 2 ms on average
     assert max(c.tilt["measured_range_deg"]) > 3.0
-    assert max(c.tilt["max_abs_deg"]) < 0.02
+    assert max(c.tilt["max_abs_deg"]) < 0.16
 
 
 def test_a_perturbed_model_is_seen_in_the_metrics(nominal_runs: tuple[Path, list[dict]]) -> None:
