@@ -1,6 +1,6 @@
 """Pieces of the cycle measurements (tests/benchmarks/firmware_cycles.py) on the AVR test program, and the
-whole measurement on the real firmware against its budgets (main loop < 4,000 cycles, gate timing): the
-targets are firmware_cycles.TARGETS, the same that make bench-firmware checks."""
+whole measurement on the real firmware against firmware_cycles.TARGETS_GATED: the gate timing targets, and
+regression ceilings for the main loop (make bench-firmware checks the 4,000-cycle target itself)."""
 
 from __future__ import annotations
 
@@ -47,5 +47,3 @@ def test_the_firmware_meets_its_cycle_and_timing_budgets(firmware: tuple[Path, P
     assert figures["loop_cycles_mean"] <= figures["loop_cycles_max"]
     report = io.StringIO()
     assert _targets.check(figures, fc.TARGETS_GATED, report) == 0, report.getvalue()
-    # the improved law's loop is measured too (make bench-firmware checks it against the same budget)
-    assert figures["loop_cycles_max_improved"] > 0
