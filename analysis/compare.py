@@ -11,10 +11,11 @@ Metrics (``compare_run`` -> :class:`RunComparison`, ``as_dict`` for metrics.json
 
 * gate event time error (predicted - measured) statistics, overall and per gate; gates seen vs predicted;
 * final angles (device estimate at the run's end, and the replay's true angles) and their difference;
-* settle times by two rules, each for measured and simulated (:func:`settle_metrics`): the device's
+* settle times by three rules, each for measured and simulated (:func:`settle_metrics`): the device's
   (SPEC §3.3: both magnets within SETTLE_TOL_DEG of their targets for SETTLE_TIME_S; measured = the
-  device's report) and the last entry into the band within the run window (the physics simulation's
-  last-exit rule, which also asks for 1 s in band after it);
+  device's report) on the replay's true angles, the same on what the gates show of them (the device's
+  view: what its report can be compared with), and the last entry into the band within the run window (the
+  physics simulation's last-exit rule, which also asks for 1 s in band after it);
 * the CoG trajectory (eqs. 1-2) from the device's gate-based estimates vs the replay, RMS and max in mm;
 * the tilt: measured vs predicted, with the constant IMU bias / tare estimated as the mean difference.
 """
@@ -27,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from .resim import SimTrace, cog_xy
+from .resim import ANCHOR_TOL_DEG, SimTrace, cog_xy
 from .runlog import RunLog
 
 DEVICE_LOOP_S = 0.001
@@ -184,13 +185,17 @@ SETTLE_WINDOW_S = 1.0
 the band counts only if the record continues this long after it."""
 DEVICE_RULE = ("SPEC §3.3, the device's: the first instant both magnets have been within SETTLE_TOL_DEG "
                "of their targets for SETTLE_TIME_S without a break, counted from the run start")
+GATE_VIEW_RULE = ("the device's rule on what the gates show of the replay: the device sees the magnets only "
+                  "at gate edges, so once the replayed magnets enter the band after an edge they count as in "
+                  "it until the next edge (a swing that leaves the band between edges is invisible to the "
+                  "device, whose estimate then follows its motion model to the target)")
 ENTRY_RULE = ("the last entry of both magnets into the SETTLE_TOL_DEG band within the run window [run "
               "start, run end] (they stay in it to the window's end); the physics simulation's settle rule "
               f"(last exit) when in band for >= {SETTLE_WINDOW_S} s after it (qualifies_physics_rule)")
 
 
 def settle_metrics(run: RunLog, trace: SimTrace, reported_s: float | None) -> dict[str, Any]:
-    """Settle times by two rules, each for measured and simulated on the same window (module docstring).
+    """Settle times by three rules, each for measured and simulated on the same window (module docstring).
 
     * ``device_rule``: measured = what the device reported (it judges its 1 kHz gate estimates); simulated =
       the same rule on the replay's true angles from the run start to the replay end. A replay that
@@ -200,7 +205,10 @@ def settle_metrics(run: RunLog, trace: SimTrace, reported_s: float | None) -> di
       report minus SETTLE_TIME_S (by its rule the band held from then to the run's end), or, for a run the
       device did not settle, the logged MAGNET_STATE estimates (at their rate); with the time in band after
       it, and whether that meets the physics simulation's rule (>= SETTLE_WINDOW_S in band after the last
-      exit), which runs of a plan, ended by the device the moment they settle, never do."""
+      exit), which runs of a plan, ended by the device the moment they settle, never do.
+    * ``gate_view_rule``: the device's rule on what its gates can show of the replay (GATE_VIEW_RULE):
+      the device reports settling on estimates that cannot see a swing between gates, so this, not the true
+      angles' rule, is what a replay of a good model reproduces of the device's report."""
     targets = run.targets_deg
     tol = float(run.params.get("SETTLE_TOL_DEG", 0.573))
     hold = float(run.params.get("SETTLE_TIME_S", 0.3))
@@ -217,7 +225,24 @@ def settle_metrics(run: RunLog, trace: SimTrace, reported_s: float | None) -> di
     out["device_rule"], out["entry_rule"] = dev, ent
     if targets is None:
         return out
-    inside = in_band(trace.angle_deg, targets, tol)  # once: both rules read it
+    inside = in_band(trace.angle_deg, targets, tol)  # once: every rule reads it
+    gate_view: dict[str, Any] = {"rule": GATE_VIEW_RULE, "measured_s": reported_s}
+    out["gate_view_rule"] = gate_view
+    seen = _seen_in_band(trace.t_s, inside, trace.edge_t_s)
+    gate_view["simulated_s"] = _settle_from_inside(trace.t_s, seen, hold, run.run_start_s)
+    if gate_view["simulated_s"] is None:
+        # in the band (as seen) from an entry to the run's end, which came before SETTLE_TIME_S had passed
+        # (the next run of a plan starts the moment the device settles): the settle time the band would give
+        # if it held on, marked as cut by the run's end
+        lo_i = int(np.searchsorted(trace.t_s, run.run_start_s, side="left"))
+        hi_i = int(np.searchsorted(trace.t_s, run.run_end_s, side="right"))
+        entry = _last_entry_from_inside(trace.t_s[lo_i:hi_i], seen[lo_i:hi_i])
+        if entry is not None:
+            gate_view["simulated_s"] = entry + hold - run.run_start_s
+            gate_view["cut_by_run_end"] = True
+    if reported_s and gate_view["simulated_s"] is not None:
+        gate_view["difference_s"] = gate_view["simulated_s"] - float(reported_s)
+        gate_view["relative_difference"] = gate_view["difference_s"] / float(reported_s)
     sim = _settle_from_inside(trace.t_s, inside, hold, run.run_start_s)
     lo = int(np.searchsorted(trace.t_s, run.run_start_s, side="left"))
     hi = int(np.searchsorted(trace.t_s, run.run_end_s, side="right"))
@@ -255,6 +280,19 @@ def settle_metrics(run: RunLog, trace: SimTrace, reported_s: float | None) -> di
     out["simulated_entry_s"] = ent["simulated_s"]
     out["measured_entry_s"] = ent["measured_s"]
     return out
+
+
+def _seen_in_band(t_s: np.ndarray, inside: np.ndarray, edge_t_s: np.ndarray) -> np.ndarray:
+    """GATE_VIEW_RULE's in-band mask: between two gate edges, in the band from the first sample in it on."""
+    if len(t_s) == 0:
+        return inside
+    seg = np.searchsorted(np.sort(edge_t_s), t_s, side="right")  # samples between the same two edges
+    hit = np.where(inside, np.arange(len(t_s)), len(t_s))
+    # first in-band sample of each stretch between edges, carried forward within the stretch
+    starts = np.r_[0, np.nonzero(np.diff(seg))[0] + 1]
+    first = np.minimum.reduceat(hit, starts)
+    first_of = np.repeat(first, np.diff(np.r_[starts, len(t_s)]))
+    return np.arange(len(t_s)) >= first_of
 
 
 def _wrap(a: np.ndarray | float) -> np.ndarray | float:
@@ -377,12 +415,17 @@ def compare_run(run: RunLog, trace: SimTrace, window_s: float = DEFAULT_MATCH_WI
             "not measured"
         )
     notes.extend(run.driver.notes)
+    input_note = ("the logged COIL_STATEs may not be the coils' input (stamped late, or states never "
+                  "reported: see emass.analysis.resim)" if run.coil_record_loss is None else
+                  "the coil record's losses (above)" if run.coil_record_loss.changes else "")
+    why = f"{input_note}, or the model config is far off" if input_note else "the model config is far off"
     if len(run.gate_t_s) >= 10 and len(m.measured) < 0.9 * len(run.gate_t_s):
-        notes.append(
-            f"the replay follows only {len(m.measured)} of {len(run.gate_t_s)} measured gate edges: the "
-            "logged COIL_STATEs may not be the coils' input (stamped late, or states never reported: see "
-            "emass.analysis.resim), or the model config is far off"
-        )
+        notes.append(f"the replay follows only {len(m.measured)} of {len(run.gate_t_s)} measured gate edges: "
+                     f"{why}")
+    elif len(run.gate_t_s) >= 10 and trace.recoveries > 0.1 * len(run.gate_t_s):
+        notes.append(f"the replay drifted off between gate edges and was re-anchored by more than "
+                     f"{ANCHOR_TOL_DEG:g} deg {trace.recoveries} times for {len(run.gate_t_s)} edges (it "
+                     f"follows the run only by re-anchoring): {why}")
     if not math.isfinite(run.duration_s) or run.duration_s <= 0:
         notes.append("the run has no duration on the device clock")
     return RunComparison(run, trace, m, gate_stats, per_gate, final, settle, cog, tilt, notes)

@@ -77,6 +77,11 @@ ANCHOR_TOL_DEG = 4.0
 below half the 8.6 deg between the two places an edge of one beam can put a magnet's centre (half a body
 before and after it), so the side is never in doubt, and wide enough that a replay that fell a few degrees
 behind a fast passage (a 20 % speed error over a gate pitch is 2 deg) is caught again."""
+ANCHOR_RECOVER_DEG = 11.25
+ANCHOR_RECOVER_MARGIN_DEG = 4.0
+"""Beyond ANCHOR_TOL_DEG, up to a coil pitch, a magnet is re-anchored when the edge's next explanation (the
+other side of the beam, the other magnet) is this much farther: the replay is caught again where it had
+drifted off between two edges instead of never following the run again."""
 ANCHOR_EPS_DEG = 1e-7
 ANCHOR_MIN_SPEED_DEG_S = 1.0
 ANCHOR_MAX_WAIT_S = 0.05
@@ -160,6 +165,8 @@ class SimTrace:
     hanging_mass_kg: float
     magnet_mass_kg: float
     radius_m: float
+    recoveries: int = 0
+    """Re-anchorings by more than ANCHOR_TOL_DEG: the replay had drifted off between two edges."""
 
     def angles_at(self, t_s: np.ndarray) -> np.ndarray:
         """(n, 2) angles (deg, wrapped to [0, 360)) at the given device times."""
@@ -224,6 +231,7 @@ class Resimulator:
         self._half = 0.5 * g.magnet_arc_deg
         self._r = g.radius_m
         self._n = g.n_coils
+        self.recoveries = 0
 
     # ---------------------------------------------------------------- integration
 
@@ -350,18 +358,18 @@ class Resimulator:
         face still needed to reach the beam (0 if it was past it), None if no magnet is near enough."""
         r = self._r
         beam = (gate + 0.5) * self._pitch
-        best: tuple[float, int, float, float] | None = None
+        cands: list[tuple[float, int, float, float]] = []
         for j in range(2):
             a = math.degrees(st.s[j] / r)
             beam_u = a + ((beam - a + 180.0) % 360.0 - 180.0)  # the beam on the magnet's unwrapped scale
             for side in (-1.0, 1.0):  # the centre half a body below / above the beam
                 c = beam_u + side * self._half
-                d = abs(a - c)
-                if best is None or d < best[0]:
-                    best = (d, j, c, side)
-        assert best is not None
-        d, j, c, side = best
-        if d > ANCHOR_TOL_DEG:
+                cands.append((abs(a - c), j, c, side))
+        cands.sort()
+        d, j, c, side = cands[0]
+        # near: the edge is this magnet's; farther (a replay that drifted away between edges, e.g. two magnets
+        # pushing each other for a while): only if no other magnet or side comes close to explaining it
+        if d > ANCHOR_TOL_DEG and (d > ANCHOR_RECOVER_DEG or cands[1][0] - d < ANCHOR_RECOVER_MARGIN_DEG):
             return None
         a = math.degrees(st.s[j] / r)
         # covered iff the centre is inside the half body of the beam: put it just on the measured side
@@ -372,6 +380,8 @@ class Resimulator:
         was_covered = abs(a - (c - side * self._half)) < self._half
         late = was_covered != blocked
         wait = min(abs(target - a) / max(v_deg, ANCHOR_MIN_SPEED_DEG_S), ANCHOR_MAX_WAIT_S) if late else 0.0
+        if abs(target - a) > ANCHOR_TOL_DEG:
+            self.recoveries += 1
         st.s[j] = math.radians(target) * r
         return wait
 
@@ -516,6 +526,7 @@ class Resimulator:
         anchors = None
         if anchored and len(run.anchor_t_s):
             anchors = (run.anchor_t_s - p.gate_latency_s, run.anchor_gate, run.anchor_blocked)
+        self.recoveries = 0
         t, s, v, jumps = self.integrate_anchored(run.coil_t_s, run.coil_a, t0, t1, run.initial_deg, p,
                                                  anchors, driver=self.driver_of(run))
         t = np.ascontiguousarray(t)  # searched and interpolated many times by the comparison
@@ -542,4 +553,5 @@ class Resimulator:
             hanging_mass_kg=cfg.sensors.hanging_mass_kg,
             magnet_mass_kg=cfg.masses.magnet_mass_kg,
             radius_m=self._r,
+            recoveries=self.recoveries,
         )

@@ -261,7 +261,7 @@ def _segment_record(
 _TABLE_COLUMNS = {
     "gate_events": ("counter", "gate", "blocked"),
     "tilt": ("counter", "roll_deg", "pitch_deg"),
-    "magnet_states": ("counter", "angle1_deg", "angle2_deg", "flags"),
+    "magnet_states": ("counter", "angle1_deg", "angle2_deg", "flags", "velocity1_deg_s", "velocity2_deg_s"),
     "coil_states": ("counter", "energised"),
     "coil_record": ("counter", "index", "lost", "time_u32", "energised"),
     "scenario_status": ("scenario", "state", "elapsed_s", "angle1_deg", "angle2_deg"),
@@ -366,7 +366,7 @@ def read_log_tables(path: str | Path) -> dict[str, pd.DataFrame]:
             rows["gate_events"].append((*base, m.counter, m.gate, bool(m.blocked)))
         elif t == "MagnetState":
             rows["magnet_states"].append((*base, m.counter, m.angle1_cdeg / 100.0, m.angle2_cdeg / 100.0,
-                                          int(m.flags)))
+                                          int(m.flags), m.velocity1_ddeg_s / 10.0, m.velocity2_ddeg_s / 10.0))
         elif t == "CoilState":
             en = int(m.energised)
             rows["coil_states"].append((*base, m.counter, en))
@@ -574,6 +574,10 @@ def _cut_run(
     seg_gates, seg_gate_t = seg_gates[keep_g], seg_gate_t[keep_g]
     tilt = of_run(t["tilt"])
     mags = of_run(t["magnet_states"])
+    if record is None and len(coil_t):
+        notes.append("no COIL_RECORD in the segment (a device of protocol_minor 0): its COIL_STATEs need not "
+                     "be every change of the coils (stamped late, or states never reported: "
+                     "emass.analysis.resim)")
     if gaps:
         notes.append(
             f"{gaps} COIL_STATE frame(s) lost in the segment: the replayed currents may miss a change"

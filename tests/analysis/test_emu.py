@@ -99,8 +99,10 @@ def test_a_log_whose_coil_states_are_not_the_input_is_flagged(emu_run: tuple[Run
     run, truth = emu_run
     c = compare_run(run, Resimulator().simulate(run)).as_dict()
     g = c["gates"]
-    flagged = any("follows only" in n and "COIL_STATE" in n for n in c["notes"])
-    assert flagged == (g["matched"] < 0.9 * g["measured"]), (g["matched"], g["measured"], c["notes"])
+    flagged = any("COIL_STATE" in n and ("follows only" in n or "re-anchored" in n or "need not be" in n)
+                  for n in c["notes"])
+    if g["matched"] < 0.9 * g["measured"]:
+        assert flagged, (g["matched"], g["measured"], c["notes"])
     lag = coil_state_lag(run, truth)
     if lag["unreported_states"] or lag["lag_ms_max"] > 1.0:
         # this log's firmware stamped COIL_STATE when the frame was built and withdrew states replaced before
