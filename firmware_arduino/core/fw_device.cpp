@@ -740,8 +740,7 @@ void Device::record_start_frame(uint32_t now) {
   (void)now;
   if (!rec_ready_) record_close();  // the open record, due by its age
   rec_enc_.begin(rec_buf_[rec_head_], kCoilRecord, tx_seq_, rec_len_[rec_head_]);
-  rec_enc_.step(kRecordStepBytes);
-  rec_framing_ = true;
+  rec_framing_ = true;  // the payload is framed by the next passes (this one chose the stream)
 }
 
 void Device::record_frame_job() {

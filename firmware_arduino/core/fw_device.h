@@ -59,7 +59,7 @@ class Device {
   // The coil record's buffer (SPEC 3.2.1): records of up to kMaxPayload bytes that wait for the link, the
   // longest a record waits for more changes while the link is quiet, and the payload bytes framed per pass
   // (a 96-byte frame is ~4,800 AVR cycles in one piece).
-  static const uint8_t kRecordSlots = 6;
+  static const uint8_t kRecordSlots = 7;
   static const uint32_t kRecordAgeUs = 20000;
   static const uint8_t kRecordStepBytes = 32;
 

@@ -12,6 +12,8 @@
 * The emulator's cycle figures (``loop_cycles_max``, ``loop_cycles_mean``, ``decode_cycles_per_byte``,
   ``gate_timestamp_error_us_max``, ``gate_to_event_us_max``) come from ``firmware_cycles.measure()`` next
   to this file; ``--no-emulator`` skips them (and their targets).
+* The coil record's worst link use at 115200 and 9600 baud (bytes/s, % of the link) and its dropped
+  changes under the improved law come from ``coil_record_figures.measure()`` (emulator too).
 
 The output file is written fresh: a figure this run could not measure is null (with a note), never left
 from an earlier run. The exit status is non-zero if a target (``TARGETS``) is missed or not measured.
@@ -26,6 +28,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import coil_record_figures
 import firmware_cycles
 from _targets import check, clear, describe, write_json
 
@@ -43,7 +46,9 @@ CYCLES = {"push": 2, "pop": 2, "in": 1, "out": 1, "lds": 2, "sts": 2, "cp": 1, "
           "clr": 1, "lsl": 1, "subi": 1, "sbci": 1, "st": 2, "rjmp": 2, "reti": 5}
 INTERRUPT_RESPONSE = 5 + 3  # PC push and jump into the vector table (5), the table's jmp (3)
 SIZE_TARGETS = {"flash_pct": ("<=", 50.0), "ram_pct": ("<=", 50.0)}  # firmware_arduino/Makefile size-check
-TARGETS = {**SIZE_TARGETS, **firmware_cycles.TARGETS}
+# the coil record (SPEC 3.2.1): every output change of the four malfunctions reaches the host, at both rates
+RECORD_TARGETS = {f"coil_record_dropped_changes_{b}": ("<=", 0) for b in coil_record_figures.BAUDS}
+TARGETS = {**SIZE_TARGETS, **firmware_cycles.TARGETS, **RECORD_TARGETS}
 EMULATOR_FIGURES = ("loop_cycles_max", "loop_cycles_mean", "decode_cycles_per_byte",
                     "gate_timestamp_error_us_max", "gate_to_event_us_max")
 
@@ -123,6 +128,10 @@ def main(argv: list[str] | None = None) -> int:
     targets = SIZE_TARGETS if args.no_emulator else TARGETS
     if not args.no_emulator:
         figures.update(emulator_figures(ELF))
+        try:
+            figures.update(coil_record_figures.measure(ELF))
+        except Exception as exc:  # noqa: BLE001 - as emulator_figures: the other figures stay
+            figures["coil_record_note"] = f"coil record figures not measured: {type(exc).__name__}: {exc}"
     figures["targets"] = describe(targets)
     for key, value in figures.items():
         if not isinstance(value, dict):
