@@ -95,6 +95,8 @@ class StreamAccounting:
     coil_states_superseded: int = 0  # COIL_STATE counter values superseded on the device: not loss
     largest_superseded_burst: int = 0
     coil_states_lost: int = 0  # COIL_STATE counter values that may have been lost on the link
+    coil_changes_lost: int = 0  # coil output changes missing from COIL_RECORD (index gaps, SPEC §3.2.1)
+    coil_changes_not_recorded: int = 0  # of them, the ones the device could not record (its `lost` grew)
 
 
 @dataclass(slots=True)
@@ -173,6 +175,8 @@ class Interlocks:
         self._lost_at: dict[str, int] = {}  # accounting.frames_lost at a stream's previous message
         self.accounting = StreamAccounting()
         self.last_superseded: Superseded | None = None  # of the latest message (None if it had no gap)
+        self._record_next: int | None = None  # the next COIL_RECORD's index in an unbroken history
+        self._record_lost: int | None = None
         self.scenario_running = False
         self.expected_streams: set[str] = set()  # streams whose silence trips while a scenario runs
 
@@ -217,6 +221,8 @@ class Interlocks:
                     "magnet_lost",
                     f"the device lost track of magnet {which} (MAGNET_STATE flags 0x{int(msg.flags):02x})",
                 )
+        elif kind == "CoilRecord":
+            trip = trip or self._check_record(int(msg.index), int(len(msg.entries)), int(msg.lost))
         elif kind == "GateEvent":
             trip = trip or self._check_gate(int(msg.gate), bool(msg.blocked), t_s, int(msg.device_time_us))
         return trip
@@ -243,6 +249,7 @@ class Interlocks:
         self._last_seen_s.clear()
         self._last_seq = None
         self._lost_at.clear()
+        self._record_next = self._record_lost = None
 
     def _check_seq(self, seq: int) -> Trip | None:
         last = self._last_seq
@@ -261,6 +268,28 @@ class Interlocks:
                 f"the link lost {lost} device frames at once (seq {last} -> {seq}, "
                 f"limit {self.cfg.max_stream_gap})",
             )
+        return None
+
+    def _check_record(self, index: int, entries: int, lost: int) -> Trip | None:
+        """COIL_RECORD loss (SPEC §3.2.1): changes missing between records, and how many of them the device
+        could not record; more than ``max_stream_gap`` lost on the link at once trips ``stream_gap``."""
+        expected, last_lost = self._record_next, self._record_lost
+        self._record_next, self._record_lost = (index + entries + 1) & 0xFFFF, lost
+        if expected is None:
+            return None
+        gap = (index - expected) & 0xFFFF
+        if gap == 0 or gap >= 0x8000:
+            return None
+        acc = self.accounting
+        not_recorded = min(gap, (lost - last_lost) & 0xFFFF) if last_lost is not None else 0
+        acc.coil_changes_lost += gap
+        acc.coil_changes_not_recorded += not_recorded
+        # the device's overflow is counted, not tripped on (the history is incomplete, the coils are not
+        # unwatched); what the link lost is a stream gap like any other
+        on_link = gap - not_recorded
+        if on_link > self.cfg.max_stream_gap and self.enabled("stream_gap"):
+            return Trip("stream_gap", f"the link lost {on_link} coil output changes of the coil record at once "
+                        f"(limit {self.cfg.max_stream_gap})")
         return None
 
     def _check_gap(self, kind: str, counter: int, t_s: float, seq_known: bool) -> Trip | None:
