@@ -288,8 +288,8 @@ class Interlocks:
         # unwatched); what the link lost is a stream gap like any other
         on_link = gap - not_recorded
         if on_link > self.cfg.max_stream_gap and self.enabled("stream_gap"):
-            return Trip("stream_gap", f"the link lost {on_link} coil output changes of the coil record at once "
-                        f"(limit {self.cfg.max_stream_gap})")
+            return Trip("stream_gap", f"the link lost {on_link} coil output changes of the coil record at "
+                        f"once (limit {self.cfg.max_stream_gap})")
         return None
 
     def _check_gap(self, kind: str, counter: int, t_s: float, seq_known: bool) -> Trip | None:
