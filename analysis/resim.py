@@ -40,13 +40,16 @@ model config's ``drive.driver``: the kernel then carries the logged currents as 
 currents are positive and, the magnets having opposite polarities (ARCHITECTURE.md), a positive current
 pulls magnet 1 and pushes magnet 2, which the physics does by itself.
 
-What the replay needs of the log: a COIL_STATE stamped with the time its outputs changed, for every state
-the coils were in. The simulated driver does that. The firmware (emulated, tests/analysis/test_emu.py;
-build 734aa14) stamps a COIL_STATE when its frame is built, up to ~7 ms after the change on a busy link,
-and withdraws a built frame whose state is replaced before it went out, so a third of the states the
-coils were in never reach the log: replayed from such a log, the run cannot be followed (26 of 191 gate
-edges), while the same replay driven by the emulator's pin record matches all 191. ``compare`` says so in
-the run's notes rather than reporting a model error.
+What the replay needs of the log: every state the coils were in, stamped with the time the outputs took
+it. A device of protocol_minor 1 sends that as COIL_RECORD (SPEC §3.2.1; :mod:`.runlog` reads it, and reports
+what it lacks as loss). An older firmware (the checked-in emulator log, tests/analysis/test_emu.py) stamped a
+COIL_STATE when its frame was built and withdrew states replaced before they went out, so a third of the
+states never reached the log; ``runlog`` notes that such a log's input may be incomplete.
+
+The simulated driver is the firmware in a co-simulation whose plant is stepped on another partition of the
+time line than the replay's: at stick-slip the fixed step's error differs by tens of microseconds per edge,
+which the open loop amplifies under 1 ms switching. A replay of sim:// or emu:// is therefore exact only to
+its re-anchoring (tests/analysis/analysis_helpers.py says how close).
 
 :class:`ModelParams` are the parameters identification works on; everything else comes from the
 :class:`~emass.sim_backend.physics.config.MechanismConfig`.

@@ -8,10 +8,12 @@ to the bench's own readers), and cuts out, for each run:
 
 * the device-time window of the run (from the first RUNNING ``SCENARIO_STATUS``: ``device time - elapsed``,
   which is when the device executed RUN_SCENARIO, to the last record of the run);
-* every ``COIL_STATE`` of the link segment the run is in, from the segment start (a ``handshake`` event:
-  the device clock's unwrapping restarts there) to the run's end: re-simulation starts at the segment start
-  with the magnets at rest, so that the state at the run's start follows from everything the coils did
-  before (earlier runs of a plan included);
+* every change of the coil outputs in the link segment the run is in, from the segment start (a
+  ``handshake`` event: the device clock's unwrapping restarts there) to the run's end: the ``COIL_RECORD``
+  frames (SPEC §3.2.1; with the loss they show), or for an older device the ``COIL_STATE``s; re-simulation
+  starts at the segment start with the magnets at rest where the device's estimates put them (they need not
+  be the park positions), so that the state at the run's start follows from everything the coils did before
+  (earlier runs of a plan, manual steps);
 * the run's ``GATE_EVENT``, ``TILT_SAMPLE`` and ``MAGNET_STATE`` records.
 
 All times here are device times in seconds (``device_us / 1e6``), the clock the coil driver stamps its
