@@ -1,5 +1,8 @@
 """The bench commands of ``emass``: devices, run, step, coil, monitor, plan, runs, log, replay.
 
+Length: over 800 lines, one handler per subcommand; the seam to split along is one module per command
+group (runs/log/replay, plan, device commands), with the subcommand registry, not yet made.
+
 One ``--port URL`` convention everywhere (a serial device such as /dev/ttyACM0 or /dev/rfcomm0,
 socket://host:port, sim://?clock=virtual, the emulated firmware emu://...; ``$EMASS_PORT`` is the default).
 Every run is logged (``DATA_DIR/logs``), catalogued (``DATA_DIR/runs.sqlite``) and gets an ``.rrd`` next to

@@ -1,5 +1,8 @@
 """MAVLink fault trigger: a motor failure on the vehicle's MAVLink network starts the matching scenario.
 
+Length: over 800 lines; the seams are the MAVLink link and signing, the failure bookkeeping and the
+parameter/telemetry side, not yet split.
+
 The bench joins the MAVLink network as a companion component (HEARTBEAT as MAV_TYPE_ONBOARD_CONTROLLER) and
 reacts to MAV_CMD_INJECT_FAILURE (420, as COMMAND_LONG or COMMAND_INT) with FAILURE_UNIT_SYSTEM_MOTOR:
 FAILURE_TYPE_OFF of autopilot motor N starts the scenario of the paper's motor ``motor_map[N]`` (Table 2),
@@ -10,7 +13,7 @@ The endpoint knows nothing of the coil driver: it drives a :class:`FaultTarget` 
 test double) through a narrow interface, and hands every MAVLink message it receives, sends or rejects to
 ``FaultTarget.log_mavlink`` so that the run log holds the MAVLink traffic next to the coil-driver traffic.
 
-Rules (issue 8; facts checked in shared/notes/mavlink.md):
+Rules (facts checked in shared/notes/mavlink.md):
 
 * instance (param3) is 1-based, 0 = all motors; when param3 is NaN, param4 is a bitmask (bit 0 = motor 1).
 * exactly one COMMAND_ACK per received copy, addressed to the sender (its system and component ids);

@@ -1,5 +1,9 @@
 """The bench session: one link to a coil driver, logged losslessly, with runs, interlocks and a live view.
 
+Length: over 1,900 lines; the seams are the connection (reconnect), the device mirror, the run recorder
+with the catalogue worker and the lifecycle facade, with one host protocol client shared with the
+simulated-driver tools: the split is not yet made.
+
 Use it as a context manager; leaving it (normally, by an exception, by Ctrl-C/SIGTERM, or at interpreter
 exit) always sends ESTOP then DISARM so the coils are de-energised (SPEC §6 step 4)::
 

@@ -1,5 +1,8 @@
 """Message dataclasses of the E-MASS coil-driver protocol v1 (protocol/SPEC.md §3).
 
+Length: over 800 lines: one declarative dataclass per message of the SPEC, with the parameter table and
+the enums, so that a message reads in one place; the generated C++ codecs are to be made from it.
+
 One ``@dataclass(slots=True)`` per message with a class attribute ``TYPE``, ``to_payload()`` and
 ``from_payload()``. Three ways to get a message, on purpose:
 
@@ -770,9 +773,9 @@ def _too_short(cls: type[Message], n: int) -> MessageError:
 def _compile_decoder(cls: type[Message], *, override_from_payload: bool) -> None:
     """Generate straight-line ``_build`` (and ``from_payload`` for fixed layouts) for ``cls``.
 
-    Decoding is the host's hot path (issue 2: >= 200000 frames/s); like :mod:`dataclasses`, we generate
-    the code once per class instead of looping over fields for every frame. Behaviour is that of the
-    generic :meth:`Message._build` / :meth:`Message.from_payload`; field names come from our own classes.
+    Decoding is the host's hot path (target >= 200000 frames/s, make bench-protocol); like
+    :mod:`dataclasses`, we generate the code once per class instead of looping over fields for every
+    frame. Behaviour is that of the generic :meth:`Message._build` / :meth:`Message.from_payload`; field names come from our own classes.
     """
     ns: dict[str, Any] = {
         "_new": object.__new__,

@@ -1,3 +1,5 @@
+// Length: over 800 lines; the seams are command handling, the scenario runner and the streams with the
+// coil record, with poll() over an enum of jobs: the split is not yet made.
 #include "fw_device.h"
 
 #include <string.h>

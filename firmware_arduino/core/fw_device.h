@@ -71,7 +71,7 @@ class Device {
   // One received byte from `link`. Returns true when it completed a frame (valid or NACKed): the caller
   // stops feeding bytes for this loop iteration so that at most one command is executed per iteration.
   // A completed command frame is executed by the next poll() job, not here (a command and its reply's
-  // encoding are a job of their own: issue 6's loop budget); a byte arriving on a link whose frame still
+  // encoding are a job of their own: the main-loop budget); a byte arriving on a link whose frame still
   // waits executes that frame first. A host heartbeat is handled at once (it only feeds the watchdog).
   bool on_byte(uint8_t link, uint8_t byte, uint32_t now_us);
   // False while a received frame on `link` waits for its poll() job: the main loop reads no more of its bytes.

@@ -75,7 +75,7 @@ __attribute__((always_inline)) inline uint32_t bit32(uint8_t i) {
 inline bool test32(uint32_t mask, uint8_t i) { return (mask & bit32(i)) != 0; }
 
 // Index of the lowest set bit of a non-zero mask, which it clears: loops over a mask's set bits cost per set
-// bit (a handful of coils or gates), not 32 passes of 32-bit shifts and tests (issue 6's loop budget).
+// bit (a handful of coils or gates), not 32 passes of 32-bit shifts and tests (the main-loop budget).
 inline uint8_t pop_lowest(uint32_t* mask) {
   uint32_t m = *mask;
   uint8_t base = 0;

@@ -1,4 +1,4 @@
-# The simavr-based board emulator (issue 6): build/emass_emu. Needs libsimavr-dev and libelf-dev.
+# The simavr-based board emulator: build/emass_emu. Needs libsimavr-dev and libelf-dev.
 CC ?= cc
 CFLAGS ?= -O2 -g
 CFLAGS += -std=gnu11 -Wall -Wextra -Werror -I/usr/include/simavr

@@ -1,6 +1,8 @@
 /*
  * emass_emu: the E-MASS coil-driver board (Arduino Mega 2560) emulated on libsimavr 1.6, driven in lockstep
  * by a co-simulation driver (emass.sim_backend.emu) over a line-based control protocol.
+ * Length: over 800 lines: one C program against libsimavr (board set-up, UART/pin/TWI responders, the
+ * control protocol), kept in one file so that the emulator builds with a one-line Makefile rule.
  *
  * The board has no idea of coils, gates or magnets: it reports every change of the output level of every I/O
  * port (PORTx & DDRx) and every byte its UARTs send, and it applies input-pin levels and UART bytes at the

@@ -1,6 +1,9 @@
 #!/usr/bin/env python3
 """Generate the shared protocol test vectors (deterministic): messages.json, streams.json, corpus/.
 
+Length: over 800 lines: an independent reference model of SPEC 2-3 (framing and every message layout),
+kept in one file on purpose, apart from protocol/, so that the vectors do not come from the code they test.
+
     .venv/bin/python protocol/vectors/generate.py          # (re)write the files next to this script
     .venv/bin/python protocol/vectors/generate.py --check  # exit 1 if the checked-in files differ
 

@@ -1,4 +1,4 @@
-"""The real firmware binary in the loop: simavr co-simulation with the physics (issue 6).
+"""The real firmware binary in the loop: simavr co-simulation with the physics.
 
 * :mod:`.board` - the ``emass_emu`` process: an emulated ATmega2560 stepped by cycle;
 * :mod:`.pinmap` - which pins are coils and gates, read from the firmware's pin map;

@@ -23,7 +23,7 @@ from .forces import coil_resistance_ohm, coil_self_inductance_h, tables_for_conf
 LAW_CODES = {"external": K.LAW_EXTERNAL, "eq11": K.LAW_EQ11, "eq12": K.LAW_EQ12, "eq13": K.LAW_EQ13,
              "stepping": K.LAW_STEPPING, "improved": K.LAW_IMPROVED}
 
-# Settle time needs the run to continue at least this long after the last excursion (issue 3).
+# Settle time needs the run to continue at least this long after the last excursion.
 SETTLE_WINDOW_S = 1.0
 
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from emass.bench.cli import main
 
-# Known perturbed parameters of the self-check (issue 9), plus perturbed pendulum parameters
+# Known perturbed parameters of the self-check, plus perturbed pendulum parameters
 TRUTH = {
     "mechanics": {"friction_coefficient": 0.08, "damping_n_s_per_m": 0.2, "force_scale": 0.8},
     "sensors": {"gate_latency_s": 0.002, "pivot_to_cog_m": 0.2, "tilt_damping_ratio": 0.08},

@@ -1,4 +1,4 @@
-"""Self-check of the identification (issue 9): runs of the simulated driver with known perturbed parameters
+"""Self-check of the identification: runs of the simulated driver with known perturbed parameters
 (mu = 0.08, b = 0.2, force scale 0.8, gate latency 2 ms; pendulum 0.2 m, damping ratio 0.08) are identified
 within 5% of the truth, starting from the default config (mu 0.05, b 0.15, force scale 1, latency 0.2 ms,
 pendulum 0.15 m, 0.05). The pendulum's damping ratio is the exception: a run of about one second holds

@@ -1,6 +1,6 @@
 """Commands are written by the thread that issues them, not when the session's I/O thread's read returns.
 
-Why: the MAVLink trigger's budget (issue 8) is 5 ms from a trigger datagram to RUN_SCENARIO on the
+Why: the MAVLink trigger's budget is 5 ms from a trigger datagram to RUN_SCENARIO on the
 coil-driver link; a command that waits for the I/O thread's blocking read misses it. The tests put a
 transport between the session and a real peer that records, for every write, which thread wrote and whether
 the I/O thread was inside ``read()`` at that moment. They assert causality, never a wall-clock duration:

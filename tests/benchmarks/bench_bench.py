@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Throughput, CPU and durability of the bench session's acquisition path (issue 7).
+"""Throughput, CPU and durability of the bench session's acquisition path.
 
     .venv/bin/python tests/benchmarks/bench_bench.py --out build/bench/bench.json     # make bench-bench
 

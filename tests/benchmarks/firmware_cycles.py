@@ -1,4 +1,4 @@
-"""Cycle measurements of the real firmware binary in the emulator (issue 6), all in emulated AVR cycles.
+"""Cycle measurements of the real firmware binary in the emulator, all in emulated AVR cycles.
 
 ``measure()`` returns the figures ``bench_firmware.py`` writes into ``build/bench/firmware.json``; run this
 file directly to print them and write them alone (``--out``). Definitions:
@@ -286,7 +286,7 @@ def measure_speed(elf: Path, pinmap: Path) -> dict[str, Any]:
 
 
 def measure(elf: Path | None = None, pinmap: Path | None = None) -> dict[str, Any]:
-    """Every cycle figure of issue 6 (the five named ones at top level, the rest in ``emulator_details``)."""
+    """Every cycle figure (the five named ones at top level, the rest in ``emulator_details``)."""
     elf = Path(elf or DEFAULT_ELF)
     pinmap = Path(pinmap or DEFAULT_PINMAP)
     for path, what in ((elf, "firmware ELF (make firmware)"), (pinmap, "firmware pin map")):

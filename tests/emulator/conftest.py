@@ -51,14 +51,14 @@ def firmware_elf(emulator_built: Path) -> Path:
     if buildable and not FIRMWARE_ELF.exists():
         subprocess.run(["make", "-s", "-C", str(REPO / "firmware_arduino"), "all"], check=False)
     if not FIRMWARE_ELF.exists():
-        pytest.skip(f"firmware not built: {FIRMWARE_ELF} missing (issue 5)")
+        pytest.skip(f"firmware not built: {FIRMWARE_ELF} missing")
     return FIRMWARE_ELF
 
 
 @pytest.fixture(scope="session")
 def firmware_pinmap(firmware_elf: Path) -> Path:
     if not FIRMWARE_PINMAP.exists():
-        pytest.skip(f"firmware pin map {FIRMWARE_PINMAP} missing (issue 5)")
+        pytest.skip(f"firmware pin map {FIRMWARE_PINMAP} missing")
     return FIRMWARE_PINMAP
 
 

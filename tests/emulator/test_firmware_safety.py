@@ -1,6 +1,6 @@
 """Safety and determinism of the real firmware binary in the emulator, with the physics in lockstep.
 
-Skipped (with the reason) until firmware_arduino/build/emass_fw.elf and its pin map exist (issue 5).
+Skipped (with the reason) until firmware_arduino/build/emass_fw.elf and its pin map exist.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from emass.sim_backend.emu.transport import EmuTransport
 
 F = 16_000_000
 BYTE_CYCLES = F * 11 / 117_647  # simavr's pace of one received byte at Arduino's 115200 setting
-LOOP_BUDGET_CYCLES = 4000  # issue 6: the main loop's worst case (250 us)
+LOOP_BUDGET_CYCLES = 4000  # the main loop's worst case (250 us)
 WATCHDOG_S = 0.5  # SPEC §3.4 default
 
 

@@ -1,4 +1,4 @@
-"""The lockstep Plant's per-call shortcuts change nothing (issue 4 follow-up: Plant.advance speed).
+"""The lockstep Plant's per-call shortcuts change nothing (Plant.advance speed).
 
 Plant.advance skips the gate-edge search when no magnet's gate coverage changed, keeps the kernel's
 arrays when unchanged and skips the thermal update of idle cold coils. These tests check the pieces those
