@@ -775,7 +775,8 @@ def _compile_decoder(cls: type[Message], *, override_from_payload: bool) -> None
 
     Decoding is the host's hot path (target >= 200000 frames/s, make bench-protocol); like
     :mod:`dataclasses`, we generate the code once per class instead of looping over fields for every
-    frame. Behaviour is that of the generic :meth:`Message._build` / :meth:`Message.from_payload`; field names come from our own classes.
+    frame. Behaviour is that of the generic :meth:`Message._build` / :meth:`Message.from_payload`; field
+    names come from our own classes.
     """
     ns: dict[str, Any] = {
         "_new": object.__new__,
