@@ -31,7 +31,6 @@ from emass.protocol.messages import (
     Capability,
     ControlLaw,
     DeviceState,
-    FaultCode,
     ResetCause,
     ScenarioState,
 )
@@ -168,10 +167,6 @@ class SimDevice:
 
     # ================================================================== time
 
-    def device_time_us(self, t_s: float | None = None) -> int:
-        t = self.t_s if t_s is None else t_s
-        return int(round((t - self._boot_s) * 1e6)) & 0xFFFF_FFFF
-
     def run_until(self, t_s: float, stop_on_tx: bool = False) -> float:
         """Run firmware, plant and link up to simulation time ``t_s`` (or the end of the pass that
         reaches it: the device may be up to one main-loop pass ahead), or with ``stop_on_tx`` only until
@@ -297,10 +292,6 @@ class SimDevice:
             counter = getattr(f.message, "counter", None)
             self.counters.tx_log.append((f.seq, int(f.type), counter))
 
-    def next_output_s(self) -> float | None:
-        """When the next device byte reaches the host (None if nothing is in flight)."""
-        return self.link.to_host.next_arrival_s()
-
     # ================================================================== introspection (tests, demo)
 
     def status(self) -> FirmwareStatus:
@@ -315,11 +306,6 @@ class SimDevice:
     @property
     def faults(self) -> int:
         return self.status().faults
-
-    @property
-    def last_fault(self) -> tuple[FaultCode | None, int]:
-        st = self.status()
-        return (FaultCode(st.last_fault_code) if st.last_fault_code else None), st.last_fault_detail
 
     @property
     def scenario_state(self) -> ScenarioState:

@@ -272,12 +272,5 @@ class Firmware:
     def param(self, param_id: int) -> float:
         return float(self._lib.emass_sitl_param(self._ptr, param_id))
 
-    def snapshot(self) -> bytes:
-        """The whole device state (restore with :meth:`restore` on this same object)."""
-        return C.string_at(self._ptr, int(self._lib.emass_sitl_size()))
-
-    def restore(self, snap: bytes) -> None:
-        C.memmove(self._ptr, snap, len(snap))
-
 
 __all__ = ["Firmware", "FirmwareStatus", "FirmwareBuildError", "lib", "library_path", "firmware_dir"]
