@@ -15,19 +15,18 @@ import sys
 from dataclasses import fields
 from enum import Enum
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 from emass.protocol.errors import EmassError
-from emass.protocol.frames import Decoder, DecoderStats, Frame, LinkTracker, encode_message
-from emass.protocol.messages import (
-    ALL_MESSAGES,
-    TO_DEVICE,
-    TO_HOST,
-    Hello,
-    HostHeartbeat,
-    Message,
-    MsgType,
-)
+
+if TYPE_CHECKING:
+    from emass.protocol.frames import DecoderStats, Frame, LinkTracker
+    from emass.protocol.messages import Message
+
+# The message and frame modules are imported by the commands, not here: `emass --help` builds every
+# part's parser and must not pay for the message tables (the same values as emass.protocol.messages).
+TO_HOST = "to_host"
+TO_DEVICE = "to_device"
 
 
 def _cli_error(message: str) -> Exception:
@@ -56,6 +55,8 @@ def describe(msg: Message | None) -> str:
 
 
 def frame_line(frame: Frame, direction: str, t_s: float | None = None) -> str:
+    from emass.protocol.messages import MsgType
+
     name = MsgType(frame.type).name if frame.type in MsgType._value2member_map_ else f"0x{frame.type:02x}"
     arrow = "<-" if direction == TO_HOST else "->"
     stamp = f"{t_s:12.6f} " if t_s is not None else ""
@@ -74,6 +75,8 @@ def frame_json(frame: Frame, direction: str, t_s: float | None = None) -> str:
 
 
 def _print_stats(out: TextIO, label: str, stats: DecoderStats, tracker: LinkTracker | None = None) -> None:
+    from emass.protocol.frames import DecoderStats
+
     d = stats.as_dict()
     errors = " ".join(f"{k}={d[k]}" for k in DecoderStats.ERROR_COUNTERS if d[k])
     line = f"# {label}: frames={d['frames']} resyncs={d['resyncs']} bytes={d['bytes_received']} "
@@ -94,6 +97,7 @@ def _looks_like_spy_log(data: bytes) -> bool:
 
 
 def cmd_decode(args: argparse.Namespace) -> int:
+    from emass.protocol.frames import Decoder, LinkTracker
     from emass.protocol.transport import read_spy_log
 
     path = Path(args.file)
@@ -137,6 +141,8 @@ def cmd_decode(args: argparse.Namespace) -> int:
 
 
 def cmd_listen(args: argparse.Namespace) -> int:
+    from emass.protocol.frames import Decoder, LinkTracker, encode_message
+    from emass.protocol.messages import Hello, HostHeartbeat
     from emass.protocol.transport import open_transport
 
     options: dict[str, Any] = {}
@@ -179,7 +185,11 @@ def cmd_listen(args: argparse.Namespace) -> int:
     return 0
 
 
-_BY_NAME: dict[tuple[str, str], type[Message]] = {(c.NAME, c.DIRECTION): c for c in ALL_MESSAGES}
+def _by_name() -> dict[tuple[str, str], type[Message]]:
+    """Every message class by its SPEC name and direction."""
+    from emass.protocol.messages import ALL_MESSAGES
+
+    return {(c.NAME, c.DIRECTION): c for c in ALL_MESSAGES}
 
 
 def _parse_value(text: str) -> Any:
@@ -194,15 +204,18 @@ def _parse_value(text: str) -> Any:
 
 
 def cmd_encode(args: argparse.Namespace) -> int:
+    from emass.protocol.frames import encode_message
+
+    by_name = _by_name()
     name = args.name.upper()
     direction = args.direction
     if direction is None:
-        candidates = [d for (n, d) in _BY_NAME if n == name]
+        candidates = [d for (n, d) in by_name if n == name]
         if not candidates:
-            known = ", ".join(sorted({n for n, _ in _BY_NAME}))
+            known = ", ".join(sorted({n for n, _ in by_name}))
             raise _cli_error(f"unknown message {args.name!r}; known: {known}")
         direction = TO_DEVICE if TO_DEVICE in candidates else candidates[0]
-    cls = _BY_NAME.get((name, direction))
+    cls = by_name.get((name, direction))
     if cls is None:
         raise _cli_error(f"message {name} is not sent {direction.replace('_', ' ')}")
     values: dict[str, Any] = {}

@@ -573,3 +573,4 @@ for _s in _PYSERIAL_SCHEMES:
 register_scheme("spy", open_spy)
 register_scheme("pty", open_pty)
 register_scheme("sim", "emass.sim_backend.transport_sim:open_sim")
+register_scheme("emu", "emass.sim_backend.emu.transport:open_emu_transport")  # = emass.sim_backend.emu.OPENER

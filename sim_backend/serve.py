@@ -22,12 +22,17 @@ import socket
 import sys
 import time
 import tty
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
 from emass.protocol.errors import ConfigError, TransportError
-from emass.sim_backend.device import DEFAULT_BAUD, DeviceOptions
-from emass.sim_backend.link import LinkImpairments
-from emass.sim_backend.transport_sim import SimEngine
+
+if TYPE_CHECKING:
+    from emass.sim_backend.transport_sim import SimEngine
+
+# The device (firmware library, physics) is imported when a device is started, not when the command line is
+# built: `emass --help` registers this command. The help's default is the device's DEFAULT_BAUD (a test
+# checks they agree).
+HELP_DEFAULT_BAUD = 115200
 
 
 def add_device_arguments(p: argparse.ArgumentParser) -> None:
@@ -38,9 +43,9 @@ def add_device_arguments(p: argparse.ArgumentParser) -> None:
                    help="SIM_LINK_LOSS: probability that a byte is lost, per direction (default 0)")
     p.add_argument("--flip", type=float, default=0.0, metavar="P",
                    help="SIM_LINK_FLIP: probability that a byte gets one bit flipped (default 0)")
-    p.add_argument("--baud", type=int, default=DEFAULT_BAUD, metavar="BAUD",
+    p.add_argument("--baud", type=int, default=None, metavar="BAUD",
                    help="SIM_LINK_BAUD: the UART rate of the link and the firmware, 8N1 (9600, 115200; "
-                        f"0 = unlimited; default {DEFAULT_BAUD})")
+                        f"0 = unlimited; default {HELP_DEFAULT_BAUD})")
     p.add_argument("--latency", type=float, default=0.0, metavar="S",
                    help="SIM_LINK_LATENCY_S: one-way delay of every byte (default 0)")
     p.add_argument("--disconnect", type=float, default=0.0, metavar="S",
@@ -59,7 +64,13 @@ def add_device_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def engine_from_args(args: argparse.Namespace) -> SimEngine:
-    imp = LinkImpairments(loss=args.loss, flip=args.flip, baud=args.baud, latency_s=args.latency,
+    """The simulated device and its link as the options of :func:`add_device_arguments` describe."""
+    from emass.sim_backend.device import DEFAULT_BAUD, DeviceOptions
+    from emass.sim_backend.link import LinkImpairments
+    from emass.sim_backend.transport_sim import SimEngine
+
+    baud = DEFAULT_BAUD if args.baud is None else args.baud
+    imp = LinkImpairments(loss=args.loss, flip=args.flip, baud=baud, latency_s=args.latency,
                           disconnect_s=args.disconnect, down_s=args.down, seed=args.seed)
     opts = DeviceOptions(imu=not args.no_imu, bidirectional=args.bidirectional and not args.unidirectional,
                          seed=args.seed,

@@ -8,17 +8,18 @@
 
 from __future__ import annotations
 
+OPENER = "emass.sim_backend.emu.transport:open_emu_transport"
+
 
 def register() -> bool:
-    """Add ``emu://`` to :mod:`emass.protocol.transport`'s scheme registry; False if that module is absent."""
+    """Add ``emu://`` to :mod:`emass.protocol.transport`'s scheme registry; False if that module is absent.
+
+    :mod:`emass.protocol.transport` registers the same opener by name itself, so importing this package
+    (e.g. for ``emass emu`` in ``emass --help``) loads neither the transport registry nor the emulator.
+    """
     try:
         from emass.protocol.transport import register_scheme
     except ImportError:
         return False
-    from .transport import open_emu_transport
-
-    register_scheme("emu", open_emu_transport)
+    register_scheme("emu", OPENER)
     return True
-
-
-register()

@@ -17,24 +17,27 @@ from typing import Any
 
 from emass.protocol.errors import ConfigError, EmassError
 
-from .board import EmulatedBoard
-from .cosim import CoSimConfig, CoSimulation
-from .pinmap import DEFAULT_PINMAP, PinMap
-from .transport import DEFAULT_ELF, make_plant
+# The emulator, the pin map and the physics are imported by `serve`, not here: `emass --help` registers this
+# command and must not load them.
 
 __all__ = ["register", "serve", "main"]
 
 
 def serve(args: argparse.Namespace) -> int:
     """Run until ``--duration`` seconds have passed or SIGINT/SIGTERM arrives."""
+    from .board import EmulatedBoard
+    from .cosim import CoSimConfig, CoSimulation
+    from .pinmap import DEFAULT_PINMAP, PinMap
+    from .transport import DEFAULT_ELF, make_plant
+
     if args.tcp is not None and not 0 <= args.tcp <= 65535:
         raise ConfigError(f"--tcp {args.tcp}: a TCP port is 0..65535")
     mode = "pty" if args.tcp is None else f"tcp:{args.tcp}"
     links = {0: "pipe", 1: "pipe"}
     links[args.uart] = mode
-    pinmap = PinMap.load(args.pinmap)
+    pinmap = PinMap.load(args.pinmap or DEFAULT_PINMAP)
     plant = None if args.no_physics else make_plant(args.config, args.seed)
-    board = EmulatedBoard(args.elf, uart0=links[0], uart1=links[1], imu=not args.no_imu)
+    board = EmulatedBoard(args.elf or DEFAULT_ELF, uart0=links[0], uart1=links[1], imu=not args.no_imu)
     stop = False
 
     def _stop(*_: Any) -> None:
@@ -60,8 +63,10 @@ def serve(args: argparse.Namespace) -> int:
 
 
 def _add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--elf", type=Path, default=DEFAULT_ELF, help=f"firmware ELF (default {DEFAULT_ELF})")
-    p.add_argument("--pinmap", type=Path, default=DEFAULT_PINMAP, help="the firmware's pin map JSON")
+    p.add_argument("--elf", type=Path, default=None,
+                   help="firmware ELF (default firmware_arduino/build/emass_fw.elf in the checkout)")
+    p.add_argument("--pinmap", type=Path, default=None,
+                   help="the firmware's pin map JSON (default firmware_arduino/docs/pinmap.json)")
     where = p.add_mutually_exclusive_group()
     where.add_argument("--pty", action="store_true", help="serve on a new pty (default); prints its path")
     where.add_argument("--tcp", type=int, metavar="PORT", help="serve on 127.0.0.1:PORT (0: any free port)")
