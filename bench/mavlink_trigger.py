@@ -1,13 +1,16 @@
 """MAVLink fault trigger: a motor failure on the vehicle's MAVLink network starts the matching scenario.
 
-Length: over 800 lines; the seams are the MAVLink link and signing, the failure bookkeeping and the
-parameter/telemetry side, not yet split.
+Split along its seams: the interface to the session (:mod:`emass.bench.mavlink_target`), the link,
+signing, long texts and MAVFTP (:mod:`emass.bench.mavlink_link`), the failure bookkeeping and recovery from
+latched driver faults (:mod:`emass.bench.mavlink_faults`), the watchers (:mod:`emass.bench.mavlink_watchers`).
+This module is the endpoint: its loop, the commands, the parameters and the telemetry.
 
 The bench joins the MAVLink network as a companion component (HEARTBEAT as MAV_TYPE_ONBOARD_CONTROLLER) and
 reacts to MAV_CMD_INJECT_FAILURE (420, as COMMAND_LONG or COMMAND_INT) with FAILURE_UNIT_SYSTEM_MOTOR:
 FAILURE_TYPE_OFF of autopilot motor N starts the scenario of the paper's motor ``motor_map[N]`` (Table 2),
-FAILURE_TYPE_OK returns the magnets to neutral. Optional watchers (:mod:`emass.bench.mavlink_watchers`) do
-the same for real faults seen in ESC telemetry.
+FAILURE_TYPE_OK returns the magnets to neutral, after clearing latched driver faults (WATCHDOG,
+OVER_TEMPERATURE, COIL_ON_TIME; see :mod:`emass.bench.mavlink_faults`). Optional watchers
+(:mod:`emass.bench.mavlink_watchers`) do the same for real faults seen in ESC telemetry and motor outputs.
 
 The endpoint knows nothing of the coil driver: it drives a :class:`FaultTarget` (the bench session, or a
 test double) through a narrow interface, and hands every MAVLink message it receives, sends or rejects to
@@ -26,15 +29,20 @@ Rules (facts checked in shared/notes/mavlink.md):
 * gating: the parameter ``SYS_FAILURE_EN`` (as PX4), readable and settable with PARAM_REQUEST_READ /
   PARAM_REQUEST_LIST / PARAM_SET; 0 -> DENIED. MAVSDK reads it before sending.
 * signing (MAVLink 2): with a key every message except HEARTBEAT and RADIO_STATUS must carry a valid
-  signature; rejected messages are logged (``direction="rejected"``) and never acted on.
+  signature; rejected messages are logged (``direction="rejected"``, as "unsigned", "wrong signature" or
+  "replay") and never acted on.
+* only our vehicle is trusted: watchers and ``follow_autopilot`` look at messages of our system id from
+  its autopilot component (:attr:`TriggerConfig.autopilot_component`) only.
+* the driver's health is in HEARTBEAT ``system_status`` (CRITICAL while it cannot act) and in STATUSTEXT;
+  texts over 50 characters go out as MAVLink 2 chunks (``id``, ``chunk_seq``).
+* MAVFTP requests are NAKed (there are no files), so that ground stations fall back to the parameter
+  protocol at once.
 """
 
 from __future__ import annotations
 
-import hashlib
 import math
 import os
-import re
 import select
 import struct
 import threading
@@ -42,42 +50,86 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
+from emass.bench.mavlink_faults import (
+    REMOTE_CLEARABLE_FAULTS,
+    DriverHealth,
+    FailureBook,
+    fault_names,
+    health_change,
+)
+from emass.bench.mavlink_link import (
+    STATUSTEXT_MAX,
+    TlogWriter,
+    check_mav_url,
+    ftp_refusal,
+    header_fields,
+    parse_signing_key,
+    signature_verdict,
+    signing_key_from_passphrase,
+    statustext_chunks,
+)
+from emass.bench.mavlink_requests import (
+    FAILURE_TYPE_NAMES,
+    FAILURE_TYPE_OFF,
+    FAILURE_TYPE_OK,
+    FAILURE_UNIT_SYSTEM_MOTOR,
+    MAV_CMD_INJECT_FAILURE,
+    MOTOR_MAP_PRESETS,
+    QUAD_X_MOTOR_MAP,
+    FailureRequest,
+    InvalidFailureRequest,
+    MotorMap,
+    parse_inject_failure,
+)
+from emass.bench.mavlink_target import (
+    MAV_RESULT_ACCEPTED,
+    MAV_RESULT_DENIED,
+    MAV_RESULT_FAILED,
+    MAV_RESULT_NAMES,
+    MAV_RESULT_TEMPORARILY_REJECTED,
+    MAV_RESULT_UNSUPPORTED,
+    MAV_SEVERITY_CRITICAL,
+    MAV_SEVERITY_INFO,
+    MAV_SEVERITY_WARNING,
+    PAPER_MOTOR_NAMES,
+    SCENARIO_NEUTRAL,
+    SCENARIO_RESULT_NAMES,
+    SCENARIO_STATE_NAMES,
+    STATE_RUNNING,
+    FaultTarget,
+    FaultTargetBusy,
+    FaultTargetError,
+    MavlinkRecord,
+    TargetSnapshot,
+    TriggerInfo,
+)
 from emass.bench.mavlink_watchers import WatcherConfig, WatcherSet, WatcherTrip, build_watchers
 from emass.protocol.errors import ConfigError, EmassError, TransportError
 
+__all__ = [  # re-exported: the names callers used before the split
+    "FAILURE_TYPE_NAMES", "FAILURE_TYPE_OFF", "FAILURE_TYPE_OK", "FAILURE_UNIT_SYSTEM_MOTOR",
+    "MAV_CMD_INJECT_FAILURE", "MOTOR_MAP_PRESETS", "QUAD_X_MOTOR_MAP", "FailureRequest",
+    "InvalidFailureRequest", "MotorMap", "parse_inject_failure",
+    "MAV_RESULT_ACCEPTED", "MAV_RESULT_DENIED", "MAV_RESULT_FAILED", "MAV_RESULT_NAMES",
+    "MAV_RESULT_TEMPORARILY_REJECTED", "MAV_RESULT_UNSUPPORTED", "FaultTarget", "FaultTargetBusy",
+    "FaultTargetError", "MavlinkRecord", "TargetSnapshot", "TriggerInfo", "STATUSTEXT_MAX", "check_mav_url",
+    "parse_signing_key", "signing_key_from_passphrase", "fault_names",
+]
+
 # MAVLink constants used here (values from common.xml; the dialect module defines the same names).
-MAV_CMD_INJECT_FAILURE = 420
-FAILURE_UNIT_SYSTEM_MOTOR = 101
-FAILURE_TYPE_OK = 0
-FAILURE_TYPE_OFF = 1
-FAILURE_TYPE_NAMES = {0: "OK", 1: "OFF", 2: "STUCK", 3: "GARBAGE", 4: "WRONG", 5: "SLOW", 6: "DELAYED",
-                      7: "INTERMITTENT"}
-MAV_RESULT_ACCEPTED = 0
-MAV_RESULT_TEMPORARILY_REJECTED = 1
-MAV_RESULT_DENIED = 2
-MAV_RESULT_UNSUPPORTED = 3
-MAV_RESULT_FAILED = 4
-MAV_RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED"}
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_AUTOPILOT_GENERIC = 0
 MAV_AUTOPILOT_INVALID = 8
-MAV_STATE_STANDBY = 3
-MAV_STATE_ACTIVE = 4
 MAV_COMP_ID_ONBOARD_COMPUTER = 191
 MAV_PARAM_TYPE_INT32 = 6
 MAV_PARAM_TYPE_REAL32 = 9
-MAV_SEVERITY_CRITICAL = 2
-MAV_SEVERITY_WARNING = 4
-MAV_SEVERITY_NOTICE = 5
-MAV_SEVERITY_INFO = 6
 MSG_ID_HEARTBEAT = 0
 MSG_ID_RADIO_STATUS = 109
 UNSIGNED_ALLOWED_MSG_IDS = frozenset({MSG_ID_HEARTBEAT, MSG_ID_RADIO_STATUS})
 
 PARAM_FAILURE_ENABLE = "SYS_FAILURE_EN"  # PX4's name: MAVSDK's failure plugin reads exactly this one
-STATUSTEXT_MAX = 50
 NAMED_VALUE_NAME_MAX = 10
 
 # NAMED_VALUE_FLOAT / _INT names (char[10]); checked against NAMED_VALUE_NAME_MAX at import below.
@@ -91,10 +143,6 @@ NV_RESULT = "EMASS_RES"  # NAMED_VALUE_INT: scenario result (SPEC §3.3)
 for _name in (NV_COG_X, NV_COG_Y, NV_ANGLE_1, NV_ANGLE_2, NV_SCENARIO, NV_STATE, NV_RESULT):
     assert len(_name) <= NAMED_VALUE_NAME_MAX, _name
 
-PAPER_MOTOR_NAMES = {1: "I", 2: "II", 3: "III", 4: "IV"}
-_ROMAN = {"I": 1, "II": 2, "III": 3, "IV": 4}
-SCENARIO_NEUTRAL = 5  # RUN_SCENARIO scenario id of "back to the park positions" (SPEC §3.3)
-
 
 # ---------------------------------------------------------------- errors
 
@@ -103,193 +151,7 @@ class MavlinkError(EmassError, RuntimeError):
     """The MAVLink endpoint cannot work (connection string, dialect, socket)."""
 
 
-class FaultTargetError(EmassError, RuntimeError):
-    """The fault target (the bench session) could not carry out a scenario request; -> MAV_RESULT_FAILED."""
-
-
-class FaultTargetBusy(FaultTargetError):
-    """The fault target cannot start now (not connected, a scenario running); -> TEMPORARILY_REJECTED."""
-
-
-# ---------------------------------------------------------------- motor numbering
-
-
-@dataclass(frozen=True, slots=True)
-class MotorMap:
-    """Autopilot motor number (1-based output order) -> paper motor I..IV (1..4) of Fig. 8 / Table 2.
-
-    Default (:data:`QUAD_X_MOTOR_MAP`, the same for PX4 and ArduPilot): both autopilots number a quad-X as
-    1 front-right, 2 rear-left, 3 front-left, 4 rear-right (PX4 airframe 4001 rotor geometry; ArduPilot
-    ``AP_MotorsMatrix`` quad X: MOT_1 at 45 deg, MOT_2 at -135, MOT_3 at -45, MOT_4 at 135). The paper's
-    motors I..IV sit at 0, 90, 180, 270 deg of the ring, measured from its y axis (0 deg) towards its x axis
-    (90 deg), i.e. clockwise seen from above with x to the right (ARCHITECTURE.md). Mounting the ring with its
-    0 deg over motor 1 gives 90 deg over motor 4, 180 deg over motor 2, 270 deg over motor 3:
-    1 -> I, 2 -> III, 3 -> IV, 4 -> II. What must hold for the scenarios to help is that opposite motors map
-    to opposite paper motors (Table 2 gathers the magnets around the motor opposite the failed one): quad-X
-    1/2 and 3/4 are diagonal pairs, and I/III, II/IV are opposite, so the default keeps it. A ring mounted
-    mirrored (0 deg over motor 1, 90 deg over motor 3) needs ``1=I,2=III,3=II,4=IV``; other mountings are
-    other rotations of the same cycle.
-    """
-
-    autopilot_to_paper: tuple[tuple[int, int], ...]
-
-    def __post_init__(self) -> None:
-        seen_paper: set[int] = set()
-        seen_autopilot: set[int] = set()
-        for autopilot, paper in self.autopilot_to_paper:
-            if not 1 <= autopilot <= 16:
-                raise ConfigError(f"motor map: autopilot motor {autopilot} outside 1..16")
-            if paper not in PAPER_MOTOR_NAMES:
-                raise ConfigError(f"motor map: paper motor {paper} outside I..IV (1..4)")
-            if autopilot in seen_autopilot or paper in seen_paper:
-                raise ConfigError(f"motor map {self.describe()}: each motor may appear once on each side")
-            seen_autopilot.add(autopilot)
-            seen_paper.add(paper)
-
-    def paper_motor(self, autopilot_motor: int) -> int | None:
-        """The paper motor (1..4) for an autopilot motor, or None if it has no E-MASS scenario."""
-        for autopilot, paper in self.autopilot_to_paper:
-            if autopilot == autopilot_motor:
-                return paper
-        return None
-
-    def autopilot_motor(self, paper_motor: int) -> int | None:
-        for autopilot, paper in self.autopilot_to_paper:
-            if paper == paper_motor:
-                return autopilot
-        return None
-
-    def describe(self) -> str:
-        return ",".join(f"{a}={PAPER_MOTOR_NAMES.get(p, p)}" for a, p in self.autopilot_to_paper)
-
-    @classmethod
-    def parse(cls, text: str) -> MotorMap:
-        """A preset name (see MOTOR_MAP_PRESETS) or pairs like ``1=I,2=III,3=IV,4=II``."""
-        preset = MOTOR_MAP_PRESETS.get(text.strip().lower())
-        if preset is not None:
-            return preset
-        pairs: list[tuple[int, int]] = []
-        for item in text.split(","):
-            m = re.fullmatch(r"\s*(\d+)\s*=\s*(I{1,3}|IV|[1-4])\s*", item, flags=re.IGNORECASE)
-            if not m:
-                raise ConfigError(f"motor map item {item.strip()!r}: expected AUTOPILOT_MOTOR=PAPER_MOTOR "
-                                  f"like 1=I (paper motors I..IV or 1..4), or a preset: "
-                                  f"{', '.join(sorted(MOTOR_MAP_PRESETS))}")
-            paper_text = m.group(2).upper()
-            pairs.append((int(m.group(1)), _ROMAN.get(paper_text) or int(paper_text)))
-        return cls(tuple(pairs))
-
-
-QUAD_X_MOTOR_MAP = MotorMap(((1, 1), (2, 3), (3, 4), (4, 2)))
-MOTOR_MAP_PRESETS: dict[str, MotorMap] = {
-    "quad-x": QUAD_X_MOTOR_MAP,
-    "px4-quad-x": QUAD_X_MOTOR_MAP,
-    "ardupilot-quad-x": QUAD_X_MOTOR_MAP,
-    "identity": MotorMap(((1, 1), (2, 2), (3, 3), (4, 4))),
-}
-
-
-# ---------------------------------------------------------------- the interface to the session
-
-
-@dataclass(frozen=True, slots=True)
-class TriggerInfo:
-    """Why a scenario request was made: passed to the target for its run log and for latency measurement."""
-
-    source: str  # "COMMAND_LONG", "COMMAND_INT" or "watcher:<name>"
-    sender_system: int
-    sender_component: int
-    autopilot_motor: int | None
-    rx_monotonic_ns: int  # time.monotonic_ns() when the datagram was seen readable on the socket
-    detail: str = ""
-
-
-@dataclass(frozen=True, slots=True)
-class TargetSnapshot:
-    """What the target reports of the mechanism (SPEC §3.3 scenario ids, states and results)."""
-
-    connected: bool = True
-    scenario: int = 0  # last/current RUN_SCENARIO id: 1..4 motor I..IV, 5 neutral, 0 none yet
-    state: int = 0  # 0 IDLE 1 RUNNING 2 SETTLED 3 ABORTED 4 FAILED
-    result: int = 0  # 0 none 1 OK 2 TIMEOUT 3 ABORTED 4 FAULT 5 MAGNET_LOST
-    angle1_deg: float = float("nan")
-    angle2_deg: float = float("nan")
-    cog_x_m: float = float("nan")
-    cog_y_m: float = float("nan")
-
-
-SCENARIO_STATE_NAMES = {0: "IDLE", 1: "RUNNING", 2: "SETTLED", 3: "ABORTED", 4: "FAILED"}
-SCENARIO_RESULT_NAMES = {0: "none", 1: "OK", 2: "TIMEOUT", 3: "ABORTED", 4: "FAULT", 5: "MAGNET_LOST"}
-STATE_RUNNING = 1
-STATE_SETTLED = 2
-
-
-@dataclass(frozen=True, slots=True)
-class MavlinkRecord:
-    """One MAVLink message for the run log."""
-
-    direction: str  # "rx", "tx" or "rejected"
-    monotonic_ns: int
-    wall_ns: int
-    raw: bytes  # the complete MAVLink frame as on the wire
-    msg_type: str  # e.g. "COMMAND_LONG", "BAD_DATA"
-    src_system: int
-    src_component: int
-    note: str = ""  # e.g. "duplicate", "unsigned", "wrong signature", the ACK result
-
-
-class FaultTarget(Protocol):
-    """What the MAVLink endpoint needs of the bench session.
-
-    ``start_scenario`` / ``return_to_neutral`` return once RUN_SCENARIO was accepted by the coil driver (or
-    raise :class:`FaultTargetBusy` / :class:`FaultTargetError`); they are called from the endpoint's thread.
-    ``add_transition_listener`` callbacks may be called from any thread.
-    """
-
-    def start_scenario(self, paper_motor: int, trigger: TriggerInfo) -> None: ...
-
-    def return_to_neutral(self, trigger: TriggerInfo) -> None: ...
-
-    def snapshot(self) -> TargetSnapshot: ...
-
-    def add_transition_listener(self, callback: Callable[[TargetSnapshot], None]) -> None: ...
-
-    def log_mavlink(self, record: MavlinkRecord) -> None: ...
-
-
 # ---------------------------------------------------------------- configuration
-
-
-def signing_key_from_passphrase(passphrase: str) -> bytes:
-    """MAVProxy's convention (``signing key PASSPHRASE``): the 32-byte key is sha256(passphrase)."""
-    if not passphrase:
-        raise ConfigError("the signing passphrase is empty")
-    return hashlib.sha256(passphrase.encode("utf-8")).digest()
-
-
-def parse_signing_key(text: str) -> bytes:
-    """A 64-hex-digit key as such; anything else is a passphrase (sha256, as MAVProxy)."""
-    if re.fullmatch(r"[0-9a-fA-F]{64}", text.strip()):
-        return bytes.fromhex(text.strip())
-    return signing_key_from_passphrase(text)
-
-
-_MAV_URL_FORMS = ("udpin:HOST:PORT", "udpout:HOST:PORT", "udp:HOST:PORT", "udpbcast:HOST:PORT",
-                  "tcp:HOST:PORT", "tcpin:HOST:PORT", "a serial device (/dev/ttyACM0 or /dev/ttyACM0,57600)")
-
-
-def check_mav_url(url: str) -> None:
-    """Reject connection strings pymavlink would misread, naming the accepted forms."""
-    if not url:
-        raise ConfigError("no MAVLink connection string (e.g. udpin:127.0.0.1:14550)")
-    m = re.fullmatch(r"(udpin|udpout|udp|udpbcast|tcp|tcpin):([^:]+):(\d+)", url)
-    if m:
-        if not 0 < int(m.group(3)) < 65536:
-            raise ConfigError(f"MAVLink connection {url!r}: port {m.group(3)} outside 1..65535")
-        return
-    if url.startswith(("/", "COM")) and re.fullmatch(r"[^,]+(,\d+)?", url):
-        return
-    raise ConfigError(f"MAVLink connection {url!r} not understood; use {', '.join(_MAV_URL_FORMS)}")
 
 
 @dataclass(slots=True)
@@ -314,9 +176,16 @@ class TriggerConfig:
     # system's autopilot ACCEPTS one (then its motor is off), without sending an ACK itself. The autopilot
     # has applied its own gate (PX4: its SYS_FAILURE_EN), so ours is not consulted for these.
     follow_autopilot: bool = False
+    # our vehicle's autopilot: the one component of our system whose HEARTBEAT (armed state), telemetry
+    # and COMMAND_ACKs the watchers and follow_autopilot trust; everything from other systems is ignored
+    autopilot_component: int = 1
+    # latched driver faults that INJECT_FAILURE OK may clear (mavlink_faults.REMOTE_CLEARABLE_FAULTS)
+    remote_clearable_faults: frozenset[str] = REMOTE_CLEARABLE_FAULTS
 
     def __post_init__(self) -> None:
         check_mav_url(self.mav_url)
+        if not 1 <= self.autopilot_component <= 255:
+            raise ConfigError(f"autopilot component id {self.autopilot_component} outside 1..255")
         if not 1 <= self.system_id <= 255:
             raise ConfigError(f"MAVLink system id {self.system_id} outside 1..255")
         if not 1 <= self.component_id <= 255:
@@ -327,67 +196,6 @@ class TriggerConfig:
             raise ConfigError("heartbeat_rate_hz must be > 0")
         if self.telemetry_rate_hz < 0 or self.duplicate_window_s < 0:
             raise ConfigError("telemetry_rate_hz and duplicate_window_s must be >= 0")
-
-
-# ---------------------------------------------------------------- failure requests
-
-
-@dataclass(frozen=True, slots=True)
-class FailureRequest:
-    """A decoded MAV_CMD_INJECT_FAILURE."""
-
-    unit: int
-    failure_type: int
-    motors: frozenset[int]  # autopilot motor numbers (1-based); empty with all_motors=True for instance 0
-    all_motors: bool
-
-    def describe(self) -> str:
-        which = "all motors" if self.all_motors else "motor " + ",".join(str(m) for m in sorted(self.motors))
-        return f"{FAILURE_TYPE_NAMES.get(self.failure_type, self.failure_type)} {which}"
-
-
-class InvalidFailureRequest(EmassError, ValueError):
-    """MAV_CMD_INJECT_FAILURE parameters that cannot be honoured; ``result`` is the MAV_RESULT to send."""
-
-    def __init__(self, message: str, result: int) -> None:
-        super().__init__(message)
-        self.result = result
-
-
-def _as_int(value: float, what: str) -> int:
-    if not math.isfinite(value) or value != round(value) or value < 0:
-        raise InvalidFailureRequest(f"{what} must be a non-negative integer, got {value!r}",
-                                    MAV_RESULT_DENIED)
-    return int(value)
-
-
-def parse_inject_failure(param1: float, param2: float, param3: float, param4: float,
-                         max_motor: int = 16) -> FailureRequest:
-    """Decode params 1-4 of MAV_CMD_INJECT_FAILURE (unit, type, instance; param4 bitmask if param3 NaN)."""
-    unit = _as_int(param1, "param1 (failure unit)")
-    failure_type = _as_int(param2, "param2 (failure type)")
-    if unit != FAILURE_UNIT_SYSTEM_MOTOR:
-        raise InvalidFailureRequest(f"failure unit {unit} is not FAILURE_UNIT_SYSTEM_MOTOR (101)",
-                                    MAV_RESULT_UNSUPPORTED)
-    if failure_type not in (FAILURE_TYPE_OK, FAILURE_TYPE_OFF):
-        raise InvalidFailureRequest(f"failure type {FAILURE_TYPE_NAMES.get(failure_type, failure_type)} of a "
-                                    "motor has no E-MASS reaction (only OFF and OK)", MAV_RESULT_UNSUPPORTED)
-    if math.isnan(param3):
-        mask = _as_int(param4, "param4 (instance bitmask)")
-        if mask == 0:
-            raise InvalidFailureRequest("instance bitmask (param4) is 0: no motor selected",
-                                        MAV_RESULT_DENIED)
-        if mask >= 1 << max_motor:
-            raise InvalidFailureRequest(f"instance bitmask 0x{mask:x} names motors above {max_motor}",
-                                        MAV_RESULT_DENIED)
-        motors = frozenset(bit + 1 for bit in range(max_motor) if mask >> bit & 1)
-        return FailureRequest(unit, failure_type, motors, all_motors=False)
-    instance = _as_int(param3, "param3 (instance)")
-    if instance == 0:
-        return FailureRequest(unit, failure_type, frozenset(), all_motors=True)
-    if instance > max_motor:
-        raise InvalidFailureRequest(f"instance {instance} above motor {max_motor}", MAV_RESULT_DENIED)
-    return FailureRequest(unit, failure_type, frozenset({instance}), all_motors=False)
 
 
 Params4 = tuple[float, float, float, float]  # params 1-4 of a command
@@ -414,17 +222,13 @@ class TriggerStats:
     scenarios_started: int = 0
     neutral_requests: int = 0
     watcher_trips: int = 0
+    watcher_ignored: int = 0  # messages from other vehicles or components the watchers did not look at
+    faults_cleared: int = 0  # CLEAR_FAULTS sent for INJECT_FAILURE OK
+    preempted: int = 0  # neutral returns pre-empted by a new failure
+    ftp_refused: int = 0  # MAVFTP requests NAKed
+    rejected_replay: int = 0  # correctly signed frames refused as replays (part of rejected_signature)
     log_errors: int = 0  # MavlinkRecords the target failed to log
     link_errors: int = 0  # failed reads of the MAVLink connection (retried)
-
-
-def _header_fields(raw: bytes) -> tuple[int, int, int, bool]:
-    """(msgid, sysid, compid, signed) from a raw MAVLink 1/2 frame (best effort, for rejected frames)."""
-    if len(raw) >= 10 and raw[0] == 0xFD:
-        return raw[7] | raw[8] << 8 | raw[9] << 16, raw[5], raw[6], bool(raw[2] & 0x01)
-    if len(raw) >= 6 and raw[0] == 0xFE:
-        return raw[5], raw[3], raw[4], False
-    return -1, 0, 0, False
 
 
 class MavlinkTrigger:
@@ -460,14 +264,19 @@ class MavlinkTrigger:
         self._params: dict[str, tuple[float, int]] = {
             PARAM_FAILURE_ENABLE: (1.0 if config.failure_enabled else 0.0, MAV_PARAM_TYPE_INT32),
         }
-        self._watchers: WatcherSet = build_watchers(config.watchers)
+        self._watchers: WatcherSet = build_watchers(config.watchers, config.system_id,
+                                                    config.autopilot_component)
         # follow_autopilot: INJECT_FAILURE addressed to our autopilot, by sender, until the autopilot ACKs it
         self._autopilot_pending: dict[tuple[int, int], tuple[str, Params4, int]] = {}
         # duplicate detection: per sender, the key of its last trigger, when, with what result, and the
         # generation (count of executed triggers) at that time
         self._last_trigger: dict[tuple[int, int], tuple[bytes, float, int, int]] = {}
-        self._generation = 0
-        self._active_paper_motor: int | None = None
+        self.book = FailureBook(target, config.motor_map, self.stats, self._send_statustext,
+                                config.remote_clearable_faults)
+        self._last_health: DriverHealth | None = None
+        self._statustext_id = 0
+        # a tlog of every frame (``.tlog`` beside the run log); set by the CLI before start()
+        self.tlog: TlogWriter | None = None
         self._transitions: deque[TargetSnapshot] = deque()
         self._calls: deque[tuple[Callable[[], None], threading.Event]] = deque()
         self._wake_r, self._wake_w = os.pipe()
@@ -480,14 +289,17 @@ class MavlinkTrigger:
         self._next_heartbeat = 0.0
         self._next_telemetry = 0.0
         self._last_snapshot: TargetSnapshot | None = None
-        # executed requests: (trigger, "start I".."start IV" | "neutral", time.monotonic_ns() when the
-        # target was called); the latency benchmark splits trigger -> RUN_SCENARIO at that instant
-        self.trigger_log: deque[tuple[TriggerInfo, str, int]] = deque(maxlen=100_000)
         # (source, MAV_RESULT, explanation) of every executed (non-duplicate) trigger: the CLI prints them
         self.on_decision: Callable[[str, int, str], None] | None = None
         self._listening = False
         self.last_error: str | None = None
         self.fatal: BaseException | None = None  # set if the endpoint thread died of an unexpected error
+
+    @property
+    def trigger_log(self) -> deque[tuple[TriggerInfo, str, int]]:
+        """Executed requests: (trigger, "start I".."start IV" | "neutral" | "clear", monotonic_ns when the
+        target was called); the latency benchmark splits trigger -> RUN_SCENARIO at that instant."""
+        return self.book.trigger_log
 
     # ------------------------------------------------------------ lifecycle
 
@@ -606,6 +418,7 @@ class MavlinkTrigger:
         self._run_calls()
         while self._transitions:
             self._send_transition(self._transitions.popleft())
+        self._check_health()
         wait = max(0.0, min(timeout, self._next_heartbeat - now,
                             (self._next_telemetry - now) if self.config.telemetry_rate_hz > 0 else timeout))
         fds = [self._wake_r]
@@ -650,6 +463,11 @@ class MavlinkTrigger:
         record = MavlinkRecord(direction=direction, monotonic_ns=mono_ns or time.monotonic_ns(),
                                wall_ns=time.time_ns(), raw=bytes(raw), msg_type=msg_type,
                                src_system=src_system, src_component=src_component, note=note)
+        if self.tlog is not None and raw and direction != "rejected":
+            try:
+                self.tlog.write(record.raw, record.wall_ns)
+            except OSError:
+                self.stats.log_errors += 1
         try:
             self.target.log_mavlink(record)
         except Exception:  # noqa: BLE001 - a logging failure must not stop the trigger; counted instead
@@ -661,11 +479,14 @@ class MavlinkTrigger:
             raw = bytes(msg.data)
             reason = str(getattr(msg, "reason", ""))
             if "signature" in reason.lower():
-                msg_id, sysid, compid, signed = _header_fields(raw)
-                name = self._msg_name(msg_id)
-                note = ("wrong signature" if signed else "unsigned") + f" {name} rejected"
+                head = header_fields(raw)
+                name = self._msg_name(head.msg_id)
+                verdict = signature_verdict(raw, self.config.signing_key)
+                note = f"{verdict} {name} rejected"
                 self.stats.rejected_signature += 1
-                self._log("rejected", raw, name, sysid, compid, note, rx_ns)
+                if verdict == "replay":
+                    self.stats.rejected_replay += 1
+                self._log("rejected", raw, name, head.src_system, head.src_component, note, rx_ns)
             else:
                 self._log("rejected", raw, "BAD_DATA", 0, 0, reason, rx_ns)
             return
@@ -686,8 +507,21 @@ class MavlinkTrigger:
                     self._send_param(name, index)
         elif kind == "PARAM_SET":
             self._handle_param_set(msg)
+        elif kind == "FILE_TRANSFER_PROTOCOL":
+            self._handle_ftp(msg)
         for trip in self._watchers.feed(msg, time.monotonic()):
             self._handle_watcher_trip(trip, src, rx_ns)
+
+    def _handle_ftp(self, msg: Any) -> None:
+        if not self._addressed_to_us(msg.target_system, msg.target_component):
+            return
+        reply = ftp_refusal(bytes(msg.payload))
+        if reply is None:
+            return
+        payload, what = reply
+        self.stats.ftp_refused += 1
+        self._send(self._mav.file_transfer_protocol_encode(0, msg.get_srcSystem(), msg.get_srcComponent(),
+                                                           list(payload)), note=what)
 
     def _msg_name(self, msg_id: int) -> str:
         cls = self._dialect.mavlink_map.get(msg_id)
@@ -702,7 +536,8 @@ class MavlinkTrigger:
     def _handle_command(self, msg: Any, kind: str, rx_ns: int) -> None:
         if not self._addressed_to_us(msg.target_system, msg.target_component):
             if (self.config.follow_autopilot and msg.command == MAV_CMD_INJECT_FAILURE
-                    and (msg.target_system, msg.target_component) == (self.config.system_id, 1)):
+                    and (msg.target_system, msg.target_component) == (self.config.system_id,
+                                                                      self.config.autopilot_component)):
                 # addressed to our vehicle's autopilot: remember it, act when the autopilot accepts it
                 self._autopilot_pending[(msg.get_srcSystem(), msg.get_srcComponent())] = (
                     kind, (msg.param1, msg.param2, msg.param3, msg.param4), rx_ns)
@@ -731,7 +566,8 @@ class MavlinkTrigger:
         """``follow_autopilot``: our autopilot ACCEPTED an INJECT_FAILURE (its motor is now off): react to it
         like to a request addressed to us, without acking (the autopilot did). Each ACKed copy goes through
         the same duplicate filter, keyed by the original sender."""
-        if (ack.get_srcSystem(), ack.get_srcComponent()) != (self.config.system_id, 1):
+        if (ack.get_srcSystem(), ack.get_srcComponent()) != (self.config.system_id,
+                                                              self.config.autopilot_component):
             return
         if ack.command != MAV_CMD_INJECT_FAILURE or ack.result != MAV_RESULT_ACCEPTED:
             return
@@ -766,12 +602,12 @@ class MavlinkTrigger:
         now = time.monotonic()
         last = self._last_trigger.get(sender)
         if (last is not None and last[0] == key and now - last[1] <= self.config.duplicate_window_s
-                and last[3] == self._generation and last[2] == MAV_RESULT_ACCEPTED):
+                and last[3] == self.book.generation and last[2] == MAV_RESULT_ACCEPTED):
             self.stats.duplicates += 1
             self._last_trigger[sender] = (key, now, last[2], last[3])  # the window slides with the storm
             return last[2], "", True
         result, text = self._execute_failure(params, trigger, bypass_gate=bypass_gate)
-        self._last_trigger[sender] = (key, now, result, self._generation)
+        self._last_trigger[sender] = (key, now, result, self.book.generation)
         return result, text, False
 
     def _execute_failure(self, params: tuple[float, float, float, float],
@@ -795,52 +631,14 @@ class MavlinkTrigger:
         if paper is None:
             return (MAV_RESULT_DENIED,
                     f"motor {autopilot_motor} has no scenario ({self.config.motor_map.describe()})")
-        name = PAPER_MOTOR_NAMES[paper]
-        snap = self._snapshot()
-        if snap.scenario == paper and snap.state in (STATE_RUNNING, STATE_SETTLED):
-            return MAV_RESULT_ACCEPTED, f"motor {name} scenario already {SCENARIO_STATE_NAMES[snap.state]}"
-        if snap.state == STATE_RUNNING or (self._active_paper_motor not in (None, paper)):
-            busy = PAPER_MOTOR_NAMES.get(self._active_paper_motor or 0) or f"scenario {snap.scenario}"
-            return MAV_RESULT_TEMPORARILY_REJECTED, f"motor {busy} failure active; clear it first (OK)"
-        trigger = TriggerInfo(trigger.source, trigger.sender_system, trigger.sender_component,
-                              autopilot_motor, trigger.rx_monotonic_ns, trigger.detail)
-        called_ns = time.monotonic_ns()
-        try:
-            self.target.start_scenario(paper, trigger)
-        except FaultTargetBusy as exc:
-            return MAV_RESULT_TEMPORARILY_REJECTED, f"motor {name}: {exc}"
-        except EmassError as exc:
-            return MAV_RESULT_FAILED, f"motor {name}: {exc}"
-        self._generation += 1
-        self._active_paper_motor = paper
-        self.stats.scenarios_started += 1
-        self.trigger_log.append((trigger, f"start {name}", called_ns))
-        self._send_statustext(MAV_SEVERITY_NOTICE, f"EMASS: motor {autopilot_motor} failed, scenario {name}")
-        return MAV_RESULT_ACCEPTED, f"scenario {name} started"
+        return self.book.motor_failed(autopilot_motor, paper, trigger, time.monotonic_ns)
 
     def _clear_failure(self, request: FailureRequest, trigger: TriggerInfo) -> tuple[int, str]:
-        snap = self._snapshot()
-        active = self._active_paper_motor
-        concerned = request.all_motors or (
-            active is not None and self.config.motor_map.autopilot_motor(active) in request.motors)
-        if not concerned:
-            return MAV_RESULT_ACCEPTED, f"{request.describe()}: no such failure active, nothing to do"
-        if active is None and snap.scenario in (0, SCENARIO_NEUTRAL):
-            return MAV_RESULT_ACCEPTED, "already neutral"
-        called_ns = time.monotonic_ns()
-        try:
-            self.target.return_to_neutral(trigger)
-        except FaultTargetBusy as exc:
-            return MAV_RESULT_TEMPORARILY_REJECTED, f"return to neutral: {exc}"
-        except EmassError as exc:
-            return MAV_RESULT_FAILED, f"return to neutral: {exc}"
-        self._generation += 1
-        self._active_paper_motor = None
-        self._watchers.reset()
-        self.stats.neutral_requests += 1
-        self.trigger_log.append((trigger, "neutral", called_ns))
-        self._send_statustext(MAV_SEVERITY_NOTICE, "EMASS: failure cleared, magnets to neutral")
-        return MAV_RESULT_ACCEPTED, "returning to neutral"
+        result, text = self.book.failure_over(request.motors, request.all_motors, request.describe(), trigger,
+                                              time.monotonic_ns)
+        if result == MAV_RESULT_ACCEPTED and self.book.active_paper_motor is None:
+            self._watchers.reset()
+        return result, text
 
     def _handle_watcher_trip(self, trip: WatcherTrip, src: tuple[int, int], rx_ns: int) -> None:
         self.stats.watcher_trips += 1
@@ -848,6 +646,8 @@ class MavlinkTrigger:
                               autopilot_motor=trip.motor, rx_monotonic_ns=rx_ns, detail=trip.reason)
         self._send_statustext(MAV_SEVERITY_CRITICAL, f"EMASS: {trip.watcher} motor {trip.motor}")
         result, text = self._motor_failed(trip.motor, trigger)
+        if result != MAV_RESULT_ACCEPTED:
+            self._watchers.refused(trip, time.monotonic())  # fires again if the failure persists
         self._log("tx", b"", "WATCHER_TRIP", self.config.system_id, self.config.component_id,
                   f"{trip.watcher}: motor {trip.motor} ({trip.reason}) -> {MAV_RESULT_NAMES[result]}: {text}")
         self._decided(f"watcher {trip.watcher} ({trip.reason})", result, text)
@@ -928,7 +728,7 @@ class MavlinkTrigger:
 
     def _send_heartbeat(self) -> None:
         snap = self._snapshot()
-        status = MAV_STATE_ACTIVE if snap.state == STATE_RUNNING else MAV_STATE_STANDBY
+        status = DriverHealth.of(snap).mav_state(running=snap.state == STATE_RUNNING)
         self._send(self._mav.heartbeat_encode(MAV_TYPE_ONBOARD_CONTROLLER, self.config.heartbeat_autopilot,
                                               0, 0, status))
 
@@ -946,14 +746,27 @@ class MavlinkTrigger:
             self._send(self._mav.named_value_int_encode(t, name.encode("ascii"), int(ivalue)))
 
     def _send_statustext(self, severity: int, text: str) -> None:
-        data = text.encode("utf-8")[:STATUSTEXT_MAX]
-        self._send(self._mav.statustext_encode(severity, data))
+        """One STATUSTEXT, or MAVLink 2 chunks (a common ``id``, ``chunk_seq`` 0, 1, ...) if it is long."""
+        chunks = statustext_chunks(text)
+        if len(chunks) == 1:
+            self._send(self._mav.statustext_encode(severity, chunks[0]))
+            return
+        self._statustext_id = self._statustext_id % 0xFFFF + 1  # id 0 means "not chunked"
+        for seq, chunk in enumerate(chunks):
+            self._send(self._mav.statustext_encode(severity, chunk, self._statustext_id, seq))
 
     def _snapshot(self) -> TargetSnapshot:
-        try:
-            return self.target.snapshot()
-        except EmassError:
-            return TargetSnapshot(connected=False)
+        return self.book.snapshot()
+
+    def _check_health(self) -> None:
+        """Tell the ground station at once when the driver's health changes (fault latched, cleared...)."""
+        health = DriverHealth.of(self._snapshot())
+        change = health_change(self._last_health, health)
+        self._last_health = health
+        if change is not None:
+            self._send_statustext(*change)
+            self._send_heartbeat()
+            self._next_heartbeat = time.monotonic() + 1.0 / self.config.heartbeat_rate_hz
 
     def _on_transition(self, snap: TargetSnapshot) -> None:
         self._transitions.append(snap)
@@ -965,6 +778,8 @@ class MavlinkTrigger:
         if prev is not None and (prev.scenario, prev.state, prev.result) == (snap.scenario, snap.state,
                                                                              snap.result):
             return
+        if snap.scenario == 0:
+            return  # no scenario has run yet (the session's first status): nothing to report
         if snap.scenario == SCENARIO_NEUTRAL:
             name = "neutral"
         elif snap.scenario in PAPER_MOTOR_NAMES:

@@ -6,6 +6,11 @@ trigger endpoint maps that motor to the paper's I..IV and starts the scenario ex
 MAV_CMD_INJECT_FAILURE. All watchers are off by default (a false trip moves 80 g of magnets in flight);
 :func:`build_watchers` turns on the ones named in the configuration.
 
+Only our vehicle is trusted: :class:`WatcherSet` feeds the watchers only messages of the vehicle's system id
+from its autopilot component, takes the armed state from that autopilot's HEARTBEAT only, and no watcher
+trips while the vehicle is disarmed. A trip the trigger could not act on (refused) re-arms after
+:attr:`WatcherConfig.rearm_s`, so that a failure that persists is reported again.
+
 * ``esc-info``: ESC_INFO (290) ``failure_flags[i]`` has a bit of :attr:`WatcherConfig.esc_failure_mask` set.
 * ``esc-status``: ESC_STATUS (291) rpm collapse while armed (see :class:`RpmCollapseWatcher`).
 * ``esc-telemetry``: ArduPilot's ESC_TELEMETRY_1_TO_4 (11030) rpm collapse while armed.
@@ -36,6 +41,9 @@ MAV_MODE_FLAG_SAFETY_ARMED = 128
 MAV_TYPE_GCS = 6
 
 # ArduCopter's thrust-loss check sends, at MAV_SEVERITY_EMERGENCY, "Potential Thrust Loss (%d)" with motor + 1
+# the message types a watcher or the armed state looks at (others are not even checked for their source)
+WATCHED_TYPES = frozenset({"HEARTBEAT", "ESC_INFO", "ESC_STATUS", "ESC_TELEMETRY_1_TO_4", "STATUSTEXT",
+                           "SERVO_OUTPUT_RAW", "ACTUATOR_OUTPUT_STATUS"})
 _THRUST_LOSS_RE = re.compile(r"Potential Thrust Loss \((\d+)\)")
 
 
@@ -63,6 +71,8 @@ class WatcherConfig:
     # ... for this long (a single glitchy sample never trips).
     rpm_hold_s: float = 0.2
     motor_count: int = 4
+    # a refused trip fires again after this long if its condition still holds
+    rearm_s: float = 1.0
 
     def __post_init__(self) -> None:
         unknown = set(self.enabled) - set(WATCHER_NAMES)
@@ -73,6 +83,8 @@ class WatcherConfig:
             raise ConfigError(f"rpm_collapse_fraction must be in (0, 1), got {self.rpm_collapse_fraction}")
         if self.rpm_min_spinning <= 0 or self.rpm_hold_s < 0:
             raise ConfigError("rpm_min_spinning must be > 0 and rpm_hold_s >= 0")
+        if self.rearm_s < 0:
+            raise ConfigError(f"rearm_s must be >= 0, got {self.rearm_s}")
         if not 2 <= self.motor_count <= 16:
             raise ConfigError(f"motor_count must be 2..16, got {self.motor_count}")
 
@@ -103,6 +115,10 @@ class Watcher(Protocol):
         """Forget latched trips (after the failure has been cleared)."""
         ...
 
+    def rearm(self, motor: int) -> None:
+        """Forget the latched trip of one motor (its trip was refused): it fires again if it still holds."""
+        ...
+
 
 class EscInfoWatcher:
     """ESC_INFO failure_flags: a set bit of the mask on ESC i trips motor i + 1 (latched until reset)."""
@@ -115,7 +131,7 @@ class EscInfoWatcher:
         self._tripped: set[int] = set()
 
     def feed(self, msg: Any, now_s: float, armed: bool) -> WatcherTrip | None:
-        if msg.get_type() != "ESC_INFO":
+        if msg.get_type() != "ESC_INFO" or not armed:
             return None
         for i, flags in enumerate(msg.failure_flags):
             motor = msg.index + i + 1
@@ -128,6 +144,9 @@ class EscInfoWatcher:
 
     def reset(self) -> None:
         self._tripped.clear()
+
+    def rearm(self, motor: int) -> None:
+        self._tripped.discard(motor)
 
 
 class RpmCollapseWatcher:
@@ -173,11 +192,14 @@ class RpmCollapseWatcher:
 
     def reset(self) -> None:
         self._tripped.clear()
+
+    def rearm(self, motor: int) -> None:
+        self._tripped.discard(motor)
         self._low_since.clear()
 
 
 class ThrustLossWatcher:
-    """ArduPilot's STATUSTEXT "Potential Thrust Loss (N)" trips motor N (any severity, any sender)."""
+    """ArduPilot's STATUSTEXT "Potential Thrust Loss (N)" trips motor N (any severity; our autopilot's)."""
 
     name = "thrust-loss"
 
@@ -186,7 +208,7 @@ class ThrustLossWatcher:
         self._tripped: set[int] = set()
 
     def feed(self, msg: Any, now_s: float, armed: bool) -> WatcherTrip | None:
-        if msg.get_type() != "STATUSTEXT":
+        if msg.get_type() != "STATUSTEXT" or not armed:
             return None
         text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("utf-8", "replace")
         match = _THRUST_LOSS_RE.search(text)
@@ -201,18 +223,48 @@ class ThrustLossWatcher:
     def reset(self) -> None:
         self._tripped.clear()
 
+    def rearm(self, motor: int) -> None:
+        self._tripped.discard(motor)
+
 
 @dataclass(slots=True)
 class WatcherSet:
-    """The enabled watchers and the vehicle's armed state (from the autopilot's HEARTBEAT)."""
+    """The enabled watchers, fed only our vehicle's autopilot, and its armed state (from its HEARTBEAT).
+
+    ``vehicle_system`` None trusts every system (the watchers' own tests); the trigger passes its system id.
+    """
 
     watchers: list[Watcher] = field(default_factory=list)
     armed: bool = False
+    vehicle_system: int | None = None
+    autopilot_component: int = 1
+    rearm_s: float = 1.0
+    ignored: int = 0  # messages of other systems/components not looked at (telemetry types only)
+    _rearm_due: dict[tuple[str, int], float] = field(default_factory=dict)
+
+    def trusted(self, msg: Any) -> bool:
+        """From our vehicle's autopilot."""
+        if self.vehicle_system is None:  # any system; the armed state still only from an autopilot
+            return msg.get_type() != "HEARTBEAT" or msg.get_srcComponent() == self.autopilot_component
+        return (msg.get_srcSystem() == self.vehicle_system
+                and msg.get_srcComponent() == self.autopilot_component)
 
     def feed(self, msg: Any, now_s: float) -> list[WatcherTrip]:
         kind = msg.get_type()
-        if kind == "HEARTBEAT" and msg.get_srcComponent() == 1 and msg.type != MAV_TYPE_GCS:
-            self.armed = bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+        if kind not in WATCHED_TYPES:
+            return []
+        if not self.trusted(msg):
+            self.ignored += 1
+            return []
+        if kind == "HEARTBEAT":
+            if msg.type != MAV_TYPE_GCS:
+                self.armed = bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+        for key, due in list(self._rearm_due.items()):
+            if now_s >= due:
+                del self._rearm_due[key]
+                for watcher in self.watchers:
+                    if watcher.name == key[0]:
+                        watcher.rearm(key[1])
         trips = []
         for watcher in self.watchers:
             trip = watcher.feed(msg, now_s, self.armed)
@@ -220,13 +272,19 @@ class WatcherSet:
                 trips.append(trip)
         return trips
 
+    def refused(self, trip: WatcherTrip, now_s: float) -> None:
+        """The trigger could not act on ``trip``: let it fire again after ``rearm_s``."""
+        self._rearm_due[(trip.watcher, trip.motor)] = now_s + self.rearm_s
+
     def reset(self) -> None:
+        self._rearm_due.clear()
         for watcher in self.watchers:
             watcher.reset()
 
 
-def build_watchers(config: WatcherConfig) -> WatcherSet:
-    """The watchers ``config.enabled`` names, in a fixed order."""
+def build_watchers(config: WatcherConfig, vehicle_system: int | None = None,
+                   autopilot_component: int = 1) -> WatcherSet:
+    """The watchers ``config.enabled`` names, in a fixed order, trusting ``vehicle_system`` only."""
     watchers: list[Watcher] = []
     if "esc-info" in config.enabled:
         watchers.append(EscInfoWatcher(config))
@@ -236,4 +294,5 @@ def build_watchers(config: WatcherConfig) -> WatcherSet:
         watchers.append(RpmCollapseWatcher("esc-telemetry", "ESC_TELEMETRY_1_TO_4", config))
     if "thrust-loss" in config.enabled:
         watchers.append(ThrustLossWatcher(config))
-    return WatcherSet(watchers=watchers)
+    return WatcherSet(watchers=watchers, vehicle_system=vehicle_system,
+                      autopilot_component=autopilot_component, rearm_s=config.rearm_s)

@@ -10,6 +10,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any
 
 from emass.bench.mavlink_dialect import DIALECT_NAME, load_dialect
@@ -40,6 +41,7 @@ class RecordingTarget:
     def __init__(self) -> None:
         self.started: list[tuple[int, TriggerInfo]] = []
         self.neutral: list[TriggerInfo] = []
+        self.cleared: list[TriggerInfo] = []
         self.records: list[MavlinkRecord] = []
         self.busy_reason: str | None = None
         self._listeners: list[Callable[[TargetSnapshot], None]] = []
@@ -57,6 +59,10 @@ class RecordingTarget:
         self.neutral.append(trigger)
         self._set(TargetSnapshot(scenario=5, state=1, angle1_deg=self._snap.angle1_deg,
                                  angle2_deg=self._snap.angle2_deg))
+
+    def clear_faults(self, trigger: TriggerInfo) -> None:
+        self.cleared.append(trigger)
+        self._set(replace(self._snap, faults=0, device_state=0))
 
     def finish(self, state: int = 2, result: int = 1) -> None:
         s = self._snap
