@@ -230,3 +230,42 @@ def mavsdk_inject(port: int, motor: int, failure_type: str = "OFF",
         raise AssertionError(f"MAVSDK peer failed (rc {proc.returncode}):\n{proc.stdout}\n"
                              f"{proc.stderr[-2000:]}")
     return json.loads(lines[-1])
+
+
+def statustexts(peer: Peer, pred: Callable[[str], bool] = lambda t: True,
+                timeout_s: float = 5.0) -> list[tuple[int, str]]:
+    """(severity, text) of the STATUSTEXTs the peer received that satisfy ``pred``, MAVLink 2 chunks joined
+    by their ``id``; waits up to ``timeout_s`` for the first one (AssertionError if none)."""
+    end = time.monotonic() + timeout_s
+    while True:
+        found = _joined_texts(peer.received)
+        hits = [(sev, text) for sev, text in found if pred(text)]
+        if hits:
+            return hits
+        if time.monotonic() >= end:
+            raise AssertionError(f"no STATUSTEXT matching within {timeout_s} s; got {[t for _, t in found]}")
+        peer.pump(0.05)
+
+
+def _joined_texts(messages: list[Any]) -> list[tuple[int, str]]:
+    out: list[tuple[int, str]] = []
+    chunks: dict[int, list[tuple[int, str]]] = {}
+    severity: dict[int, int] = {}
+    order: list[int] = []
+    for m in messages:
+        if m.get_type() != "STATUSTEXT":
+            continue
+        text = m.text if isinstance(m.text, str) else bytes(m.text).decode("utf-8", "replace")
+        text = text.rstrip("\x00")
+        msg_id = getattr(m, "id", 0)
+        if not msg_id:
+            out.append((m.severity, text))
+            continue
+        if msg_id not in chunks:
+            chunks[msg_id] = []
+            severity[msg_id] = m.severity
+            order.append(msg_id)
+        chunks[msg_id].append((m.chunk_seq, text))
+    for msg_id in order:
+        out.append((severity[msg_id], "".join(t for _, t in sorted(chunks[msg_id]))))
+    return out
