@@ -107,3 +107,50 @@ def test_watcher_config_errors() -> None:
         WatcherConfig.parse("all", rpm_collapse_fraction=1.5)
     assert WatcherConfig.parse("all").enabled == {"esc-info", "esc-status", "esc-telemetry", "thrust-loss"}
     assert WatcherConfig.parse("").enabled == frozenset()
+
+
+def test_watchers_trust_only_our_vehicles_autopilot(endpoint_factory, peer_factory, target) -> None:
+    """System 7's armed HEARTBEAT and collapsing ESC_STATUS, or another component of our system, start
+    nothing; our autopilot's do."""
+    endpoint, port = endpoint_factory(watchers=WatcherConfig.parse("all", rpm_hold_s=0.05))
+    stranger = peer_factory(port, system=7, component=1)
+    heartbeat(stranger, armed=True)
+    for _ in range(10):
+        stranger.mav.esc_status_send(0, 0, [5200, 0, 5100, 5000], [16.0] * 4, [3.0] * 4)
+        time.sleep(0.02)
+    stranger.mav.esc_info_send(0, 0, 1, 4, 1, 0b1111, [32, 0, 0, 0], [0] * 4, [2500] * 4)
+    stranger.mav.statustext_send(0, b"Potential Thrust Loss (3)")
+    companion = peer_factory(port, system=1, component=50)  # our system, not its autopilot
+    heartbeat(companion, armed=True)
+    companion.mav.statustext_send(0, b"Potential Thrust Loss (3)")
+    ours = autopilot(peer_factory, port)
+    heartbeat(ours, armed=False)  # our vehicle is disarmed: its ESC faults do not trip either
+    ours.mav.esc_info_send(0, 0, 1, 4, 1, 0b1111, [32, 0, 0, 0], [0] * 4, [2500] * 4)
+    ours.pump(0.3)
+    assert target.started == [] and endpoint.stats.watcher_trips == 0
+    assert endpoint._watchers.ignored >= 14 and not endpoint._watchers.armed
+    heartbeat(ours, armed=True)
+    ours.mav.esc_info_send(0, 0, 2, 4, 1, 0b1111, [32, 0, 0, 0], [0] * 4, [2500] * 4)
+    wait_started(target)
+    assert [m for m, _ in target.started] == [1]  # motor 1 -> paper I
+    assert target.started[0][1].sender_system == 1
+
+
+def test_a_refused_trip_rearms_and_fires_when_it_can(endpoint_factory, peer_factory, target) -> None:
+    """The coil driver is busy when ESC 3 fails: the trip is refused, fires again after rearm_s, and starts
+    the scenario once the driver is free."""
+    endpoint, port = endpoint_factory(watchers=WatcherConfig.parse("esc-info", rearm_s=0.6))
+    fc = autopilot(peer_factory, port)
+    heartbeat(fc, armed=True)
+    target.busy_reason = "the link to sim:// is down"
+    fc.mav.esc_info_send(0, 0, 1, 4, 1, 0b1111, [0, 0, 32, 0], [0] * 4, [2500] * 4)
+    fc.pump(0.1)
+    assert target.started == [] and endpoint.stats.watcher_trips == 1
+    target.busy_reason = None
+    fc.mav.esc_info_send(0, 0, 2, 4, 1, 0b1111, [0, 0, 32, 0], [0] * 4, [2500] * 4)  # within rearm_s
+    fc.pump(0.05)
+    assert target.started == []
+    time.sleep(0.5)
+    fc.mav.esc_info_send(0, 0, 3, 4, 1, 0b1111, [0, 0, 32, 0], [0] * 4, [2500] * 4)  # ESC_INFO at 1 Hz
+    wait_started(target)
+    assert [m for m, _ in target.started] == [4] and endpoint.stats.watcher_trips == 2
