@@ -197,6 +197,10 @@ def _session_config(args: argparse.Namespace, interlocks: Any | None = None) -> 
 
 
 def _open_session(args: argparse.Namespace, interlocks: Any | None = None, plan: str | None = None) -> Any:
+    if args.port and (args.view or not args.no_rrd):
+        from emass.bench.view import prestart_writer
+
+        prestart_writer()  # the view's writer imports rerun while the session and the device start
     from emass.bench.session import Session
 
     cfg = _session_config(args, interlocks)

@@ -4,22 +4,31 @@ scenario state. Every session saves an ``.rrd`` next to its log; ``--view`` also
 The view never slows acquisition: the session hands updates to :meth:`LiveView.submit_message`, which
 rate-limits per stream and puts them in a bounded queue without blocking; when the queue is full the
 update is dropped and counted (``dropped``). Log records are written before the view is ever involved.
-The view thread renders in batches every :data:`BATCH_PERIOD_S` (time series as rerun columns).
+
+The rerun SDK itself runs in a writer process (:mod:`emass.bench.view_writer`), not in the session's: its
+import and first use cost about half a second of CPU, which there runs on another core while the session
+handshakes and runs, and never competes with acquisition for the interpreter. The view thread here digests
+the queue every :data:`BATCH_PERIOD_S` into a :class:`RenderBatch` of plain numbers (time series as columns,
+the latest mechanism picture and coil currents) and pipes it to the writer. :func:`prestart_writer` starts
+the writer before the session exists (the command line does it first), so that its import overlaps the
+device's start. :meth:`LiveView.close` waits for the writer to exit: the ``.rrd`` is complete when it
+returns (and so when ``emass run`` returns).
 """
 
 from __future__ import annotations
 
-import math
 import os
+import pickle
 import queue
+import subprocess
+import sys
 import threading
-import time
 from collections import deque
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
-import numpy as np
-from emass.bench.mechanism import RADIUS_M, cog_m, magnet_xy_m
+from emass.bench.mechanism import cog_m
 
 QUEUE_SIZE = 4096
 # Per-stream maximal view rates (Hz): a human cannot follow more, and it bounds the view thread's CPU
@@ -28,17 +37,108 @@ MAX_RATE_HZ = {"TiltSample": 100.0, "MagnetState": 50.0, "CoilState": 20.0, "Dev
 # a BarChart ~0.3 ms, a labelled Points2D ~0.1 ms on this machine), the mechanism picture once per batch
 BATCH_PERIOD_S = 0.2
 TRAIL_POINTS = 500
-_STATE_COLORS = [(230, 60, 60), (60, 60, 230), (20, 180, 20)]
-_STATE_LABELS = ["magnet 1", "magnet 2", "CoG ×20"]
+WRITER_MODULE = "emass.bench.view_writer"
+WRITER_EXIT_TIMEOUT_S = 60.0  # the writer renders what is queued and flushes the .rrd before it exits
 
 
-def _quiet_rerun_env() -> None:
+@dataclass(slots=True)
+class ViewConfig:
+    """What the writer process records: the .rrd file, a spawned viewer, the recording's identity."""
+
+    rrd_path: str | None
+    spawn: bool = False
+    recording_id: str | None = None
+    app_id: str = "emass_bench"
+
+
+@dataclass(slots=True)
+class RenderBatch:
+    """One batch of view updates as plain numbers, in the order the writer logs them: texts, series, then
+    the latest mechanism picture and coil currents."""
+
+    texts: list[tuple[float, str, str, str | None]] = field(default_factory=list)  # t, path, text, level
+    series: dict[str, tuple[list[float], list[float]]] = field(default_factory=dict)  # path: (times, values)
+    # t, angle 1 and 2 (deg), CoG x and y (m), the CoG trail ×20 (m)
+    mechanism: tuple[float, float, float, float, float, list[tuple[float, float]]] | None = None
+    coils: tuple[float, list[float]] | None = None  # t, the 32 coil currents (A)
+
+
+def _writer_env() -> dict[str, str]:
+    env = dict(os.environ)
     # no analytics pings from a lab machine or CI unless the user opted in explicitly
-    os.environ.setdefault("RERUN_ANALYTICS", "0")
+    env.setdefault("RERUN_ANALYTICS", "0")
+    return env
+
+
+class _Writer:
+    """The writer process and the pipe to it; every failure is counted, never raised to the session."""
+
+    def __init__(self) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", WRITER_MODULE],
+            stdin=subprocess.PIPE,
+            env=_writer_env(),
+            close_fds=True,
+        )
+        self.broken = False
+
+    def send(self, obj: Any) -> bool:
+        """Pickle ``obj`` down the pipe; False (and broken from then on) if the writer is gone."""
+        if self.broken:
+            return False
+        stdin: IO[bytes] | None = self.proc.stdin
+        try:
+            assert stdin is not None
+            stdin.write(pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL))
+            stdin.flush()
+            return True
+        except (OSError, ValueError):
+            self.broken = True
+            return False
+
+    def finish(self, timeout_s: float = WRITER_EXIT_TIMEOUT_S) -> int | None:
+        """End of input; wait for the writer to flush and exit. Its exit status, None if it was killed."""
+        try:
+            if self.proc.stdin is not None:
+                self.proc.stdin.close()
+        except OSError:
+            self.broken = True
+        try:
+            return self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+            return None
+
+
+_prestarted: _Writer | None = None
+_prestart_lock = threading.Lock()
+
+
+def prestart_writer() -> None:
+    """Start a writer process now, for the next :class:`LiveView` to use: its import of rerun then overlaps
+    whatever comes before the view (opening the link, the device's start). Unused, it exits with this
+    process and writes nothing."""
+    global _prestarted
+    with _prestart_lock:
+        if _prestarted is None or _prestarted.proc.poll() is not None:
+            try:
+                _prestarted = _Writer()
+            except OSError:
+                _prestarted = None
+
+
+def _take_writer() -> _Writer:
+    global _prestarted
+    with _prestart_lock:
+        writer, _prestarted = _prestarted, None
+    if writer is not None and writer.proc.poll() is None:
+        return writer
+    return _Writer()
 
 
 class LiveView:
-    """A rerun recording fed from a bounded queue by one background thread."""
+    """A rerun recording fed from a bounded queue by one background thread through a writer process."""
 
     def __init__(
         self,
@@ -48,30 +148,22 @@ class LiveView:
         recording_id: str | None = None,
         app_id: str = "emass_bench",
     ) -> None:
-        _quiet_rerun_env()
-        import rerun as rr
-
-        self._rr = rr
         self.rrd_path = Path(rrd_path) if rrd_path else None
-        self.rec = rr.RecordingStream(app_id, recording_id=recording_id)
-        sinks: list[Any] = []
-        if spawn:
-            self.rec.spawn(connect=False)
-            sinks.append(rr.GrpcSink())
         if self.rrd_path is not None:
             self.rrd_path.parent.mkdir(parents=True, exist_ok=True)
-            sinks.append(rr.FileSink(str(self.rrd_path)))
-        if sinks:
-            self.rec.set_sinks(*sinks)
+        self._writer = _take_writer()
+        path = str(self.rrd_path) if self.rrd_path else None
+        self._writer.send(ViewConfig(path, spawn, recording_id, app_id))
         self._q: queue.Queue[tuple[str, float, Any]] = queue.Queue(QUEUE_SIZE)
         self.dropped = 0
         self.submitted = 0
         self.rendered = 0
+        self.writer_status: int | None = None  # the writer's exit status after close (0: .rrd complete)
         self._next_allowed: dict[str, float] = {}
         self._trail: deque[tuple[float, float]] = deque(maxlen=TRAIL_POINTS)
         self._closed = False
+        self._closing = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="emass-view", daemon=True)
-        self._static_done = False
         self._thread.start()
 
     # -- producer side (the session's I/O thread): must never block
@@ -94,7 +186,7 @@ class LiveView:
         except queue.Full:
             self.dropped += 1
 
-    # -- consumer side: wakes every BATCH_PERIOD_S, drains the queue, sends series as columns
+    # -- consumer side: wakes every BATCH_PERIOD_S (at once on close), drains the queue, pipes a batch
     def _loop(self) -> None:
         while True:
             items: list[tuple[str, float, Any]] = []
@@ -105,28 +197,30 @@ class LiveView:
             except queue.Empty:
                 pass
             closing = any(k == "__close__" for k, _, _ in items)
+            items = [it for it in items if it[0] != "__close__"]
             if items:
                 try:
-                    self._render_batch([it for it in items if it[0] != "__close__"])
+                    batch = self._digest(items)
                 except Exception:  # noqa: BLE001 - a view problem must never reach acquisition
                     self.dropped += len(items)
+                else:
+                    if not self._writer.send(batch):
+                        self.dropped += len(items)
             if closing:
                 return
-            time.sleep(BATCH_PERIOD_S)  # let updates accumulate: one column per series and batch
+            self._closing.wait(BATCH_PERIOD_S)  # let updates accumulate: one column per series and batch
 
-    def _render_batch(self, items: list[tuple[str, float, Any]]) -> None:
-        rr = self._rr
-        rec = self.rec
-        if not self._static_done:
-            self._static()
-        series: dict[str, tuple[list[float], list[float]]] = {}
+    def _digest(self, items: list[tuple[str, float, Any]]) -> RenderBatch:
+        """The batch's updates as plain numbers (what used to be rendered here, without rerun)."""
+        b = RenderBatch()
 
         def add(path: str, t: float, v: float) -> None:
-            ts, vs = series.setdefault(path, ([], []))
+            ts, vs = b.series.setdefault(path, ([], []))
             ts.append(t)
             vs.append(v)
 
-        last: dict[str, tuple[float, Any]] = {}
+        last_magnets: tuple[float, float, float, float, float] | None = None
+        last_coils: tuple[float, Any] | None = None
         for kind, t_s, m in items:
             self.rendered += 1
             if kind == "TiltSample":
@@ -140,52 +234,26 @@ class LiveView:
                 add("cog/x_mm", t_s, x * 1000)
                 add("cog/y_mm", t_s, y * 1000)
                 self._trail.append((x * 20, y * 20))
-                last[kind] = (t_s, (a1, a2, x, y))
+                last_magnets = (t_s, a1, a2, x, y)
             elif kind == "GateEvent":
                 add(f"gates/{int(m.gate)}", t_s, 1.0 if m.blocked else 0.0)
             elif kind == "CoilState":
-                last[kind] = (t_s, m)
+                last_coils = (t_s, m)
             elif kind == "ScenarioStatus":
                 add("scenario/progress_pct", t_s, float(m.progress_pct))
-                rec.set_time("t", duration=t_s)
                 state = getattr(m.state, "name", str(m.state))
                 result = getattr(m.result, "name", str(m.result))
-                rec.log("scenario/state", rr.TextLog(f"scenario {int(m.scenario)} {state} {result}"))
+                b.texts.append((t_s, "scenario/state", f"scenario {int(m.scenario)} {state} {result}", None))
             elif kind == "Fault":
-                rec.set_time("t", duration=t_s)
-                rec.log(
-                    "events",
-                    rr.TextLog(
-                        f"FAULT {getattr(m.code, 'name', m.code)} detail {int(m.detail)}",
-                        level=rr.TextLogLevel.ERROR,
-                    ),
-                )
+                text = f"FAULT {getattr(m.code, 'name', m.code)} detail {int(m.detail)}"
+                b.texts.append((t_s, "events", text, "ERROR"))
             elif kind in ("event", "run", "run_end"):
-                rec.set_time("t", duration=t_s)
-                rec.log("events", rr.TextLog(f"{kind}: {m}", level=rr.TextLogLevel.INFO))
-        for path, (ts, vs) in series.items():
-            # numpy arrays: rerun converts them three times faster than lists
-            rec.send_columns(
-                path,
-                indexes=[rr.TimeColumn("t", duration=np.asarray(ts))],
-                columns=rr.Scalars.columns(scalars=np.asarray(vs)),
-            )
-        if "MagnetState" in last:
+                b.texts.append((t_s, "events", f"{kind}: {m}", "INFO"))
+        if last_magnets is not None:
             # the picture of the mechanism: its latest state per batch (the plots have every sample)
-            t_s, (a1, a2, x, y) = last["MagnetState"]
-            rec.set_time("t", duration=t_s)
-            rec.log(
-                "mechanism/state",
-                rr.Points2D(
-                    [magnet_xy_m(a1), magnet_xy_m(a2), (x * 20, y * 20)],
-                    radii=[0.008, 0.008, 0.006],
-                    colors=_STATE_COLORS,
-                    labels=_STATE_LABELS,
-                ),
-            )
-            rec.log("mechanism/cog_trail", rr.LineStrips2D([list(self._trail)], colors=[(20, 180, 20)]))
-        if "CoilState" in last:
-            t_s, m = last["CoilState"]
+            b.mechanism = (*last_magnets, list(self._trail))
+        if last_coils is not None:
+            t_s, m = last_coils
             currents = [0.0] * 32
             vals = list(m.current_ma)
             j = 0
@@ -193,41 +261,11 @@ class LiveView:
                 if int(m.energised) >> i & 1 and j < len(vals):
                     currents[i] = vals[j] / 1000.0
                     j += 1
-            rec.set_time("t", duration=t_s)
-            rec.log("coils/current_a", rr.BarChart(currents))
-
-    def _static(self) -> None:
-        rr = self._rr
-        circle = [
-            (RADIUS_M * math.sin(math.radians(a)), RADIUS_M * math.cos(math.radians(a)))
-            for a in range(0, 361, 3)
-        ]
-        self.rec.log("mechanism/tube", rr.LineStrips2D([circle], colors=[(120, 120, 120)]), static=True)
-        coils = [magnet_xy_m(i * 11.25) for i in range(32)]
-        self.rec.log(
-            "mechanism/coils",
-            rr.Points2D(coils, radii=0.004, colors=[(90, 90, 160)], labels=[str(i) for i in range(32)]),
-            static=True,
-        )
-        motors = [magnet_xy_m(a, RADIUS_M * 1.25) for a in (0, 90, 180, 270)]
-        self.rec.log(
-            "mechanism/motors",
-            rr.Points2D(motors, radii=0.01, colors=[(200, 200, 200)], labels=["I", "II", "III", "IV"]),
-            static=True,
-        )
-        for path, name, color in (
-            ("tilt/roll_deg", "roll", (220, 80, 80)),
-            ("tilt/pitch_deg", "pitch", (80, 160, 220)),
-            ("cog/x_mm", "x_c", (20, 180, 20)),
-            ("cog/y_mm", "y_c", (20, 120, 60)),
-            ("magnets/angle1_deg", "magnet 1", (230, 60, 60)),
-            ("magnets/angle2_deg", "magnet 2", (60, 60, 230)),
-        ):
-            self.rec.log(path, rr.SeriesLines(names=[name], colors=[color]), static=True)
-        self._static_done = True
+            b.coils = (t_s, currents)
+        return b
 
     def close(self) -> None:
-        """Render what is queued, then flush and close the recording (the .rrd is complete after this)."""
+        """Send what is queued, wait for the writer to flush and exit: the .rrd is complete after this."""
         if self._closed:
             return
         self._closed = True
@@ -235,8 +273,12 @@ class LiveView:
             self._q.put(("__close__", 0.0, None), timeout=5.0)
         except queue.Full:
             pass
+        self._closing.set()
         self._thread.join(timeout=10.0)
-        try:
-            self.rec.flush()
-        finally:
-            self.rec.disconnect()
+        self.writer_status = self._writer.finish()
+        if self.writer_status != 0:
+            print(
+                f"emass: warning: the live view's writer failed (exit status {self.writer_status}); "
+                f"{self.rrd_path or 'the recording'} may be incomplete",
+                file=sys.stderr,
+            )
