@@ -10,8 +10,8 @@ from emass.protocol.errors import EmassError
 from emass.sim_backend.physics.config import SCENARIOS, gate_deg, load_config
 from emass.sim_backend.physics.forces import coil_heat_capacity_j_per_k
 from emass.sim_backend.physics.plant import Plant, PlantInputError, cog_xy_m, radius_increase_m
-from emass.sim_backend.physics.sensors import gates_blocked
 from kernel_laws import scenario_law
+from sensor_oracle import gates_blocked
 
 CFG = load_config()
 HALF_ARC = 0.5 * math.degrees(0.030 / 0.2)  # 4.297 deg

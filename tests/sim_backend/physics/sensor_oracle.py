@@ -1,4 +1,5 @@
-"""Sensors of the mechanism: the 32 optical gates and the hanging prototype's tilt seen by an IMU.
+"""Independent oracle (numpy, whole arrays) of the plant's sensor models in ``physics/plant.c``: the 32
+optical gates and the hanging prototype's tilt seen by an IMU. Tests only.
 
 Gates (ARCHITECTURE.md): 0-based gate g sits between coils g and g+1 at g * 11.25 + 5.625 deg and is blocked
 while a magnet body (30 mm = 8.594 deg of arc) covers the beam. Edges are found on the integrator's sub-steps
@@ -17,22 +18,9 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
 
 import numpy as np
-
-from .config import MechanismConfig, gate_deg
-
-
-@dataclass(frozen=True, slots=True)
-class GateEdge:
-    """A change of one gate's state as the sensor reports it."""
-
-    gate: int          # 0-based gate index
-    blocked: bool      # True: the beam became blocked
-    t_s: float         # reported time (true crossing + latency + jitter)
-    true_t_s: float    # when the magnet body actually reached / left the beam
-    magnet: int        # 0-based magnet that caused it
+from emass.sim_backend.physics.config import MechanismConfig, gate_deg
 
 
 @functools.lru_cache(maxsize=8)
