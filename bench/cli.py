@@ -24,6 +24,7 @@ SUBCOMMAND_MODULES: list[str] = [
     "emass.bench.flash",
     "emass.sim_backend.emu.cli",
     "emass.analysis.cli",
+    "emass.sweep.cli",
 ]
 
 

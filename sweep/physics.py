@@ -1,0 +1,209 @@
+"""Backend "physics": many points in one call of the C kernel (the laws on true positions).
+
+A task's points are grouped by what needs a model of their own (geometry, force tables, coil resistivity
+and electrical model, initial positions: a :class:`Model` each, cached per worker process); within a group
+every other parameter only changes the kernel's per-run struct, so the whole group is one
+``em_simulate_batch`` call. With ``[physics] electrical = true`` each run is recorded at every step instead
+(no batch, no fast-forward: about 5x slower) and the coil currents give the peak current, the Joule energy
+and each coil's temperature (first-order model of the config's ``[thermal]`` section, resistance at ambient).
+"""
+
+from __future__ import annotations
+
+import copy
+import ctypes as C
+import dataclasses
+import math
+import time
+from collections import OrderedDict
+from typing import Any
+
+import numpy as np
+from emass.protocol.errors import ConfigError
+from emass.sim_backend.physics import kernel as K
+from emass.sim_backend.physics.config import SCENARIOS, MechanismConfig
+from emass.sim_backend.physics.dynamics import ImprovedParams, LawSpec, Model, RunResult
+from emass.sim_backend.physics.forces import coil_heat_capacity_j_per_k
+
+from .results import empty_row, mechanism_mass_kg
+from .spec import Point, SweepSpec
+
+MODEL_KEYS_PREFIX = ("geometry.", "forces.")
+MODEL_KEYS = ("drive.copper_resistivity_ohm_m", "drive.electrical", "mechanics.initial_deg")
+_MODELS: OrderedDict[tuple, Model] = OrderedDict()
+_MODEL_CACHE = 16
+
+
+def _is_model_key(name: str) -> bool:
+    return name.startswith(MODEL_KEYS_PREFIX) or name in MODEL_KEYS
+
+
+def model_for(base: MechanismConfig, changes: tuple[tuple[str, Any], ...]) -> Model:
+    """The (cached) model of ``base`` with the model-level ``changes`` (validated, cross-checks included)."""
+    key = (id(base), changes)
+    m = _MODELS.get(key)
+    if m is None:
+        m = Model(base.replace(**dict(changes)) if changes else base)
+        _MODELS[key] = m
+        while len(_MODELS) > _MODEL_CACHE:
+            _MODELS.popitem(last=False)
+    else:
+        _MODELS.move_to_end(key)
+    return m
+
+
+def _fast_config(cfg: MechanismConfig, params: dict[str, Any]) -> MechanismConfig:
+    """``cfg`` with per-run keys changed, without re-validating (the spec checked every value's range)."""
+    by_section: dict[str, dict[str, Any]] = {}
+    for name, v in params.items():
+        section, _, key = name.partition(".")
+        if section in ("law", "link") or _is_model_key(name):
+            continue
+        by_section.setdefault(section, {})[key] = v
+    if not by_section:
+        return cfg
+    return dataclasses.replace(cfg, **{s: dataclasses.replace(getattr(cfg, s), **kv)
+                                       for s, kv in by_section.items()})
+
+
+def law_for(kind: str, scenario: int, params: dict[str, Any]) -> LawSpec:
+    sc = SCENARIOS[scenario]
+    tuning = {k[4:]: v for k, v in params.items() if k.startswith("law.")}
+    dwell = tuning.pop("dwell_s", 1.0)
+    return LawSpec(kind, sc.coils, sc.targets_deg, dwell_s=dwell, improved=ImprovedParams(**tuning))
+
+
+_BASES: dict[str, MechanismConfig] = {}
+
+
+def _base_config(spec: SweepSpec) -> MechanismConfig:
+    key = spec.digest()
+    if key not in _BASES:
+        _BASES.clear()
+        _BASES[key] = spec.config()
+    return _BASES[key]
+
+
+def run_points(spec: SweepSpec, pts: list[Point]) -> list[dict[str, Any]]:
+    """Rows (see :mod:`.results`) of the given points, in the order given."""
+    base = _base_config(spec)
+    groups: dict[tuple, list[int]] = {}
+    for k, p in enumerate(pts):
+        mkey = tuple(sorted((n, v) for n, v in p.params.items() if _is_model_key(n)))
+        groups.setdefault((mkey, p.law, p.scenario), []).append(k)
+    rows: list[dict[str, Any] | None] = [None] * len(pts)
+    for (mkey, law_kind, scenario), idx in groups.items():
+        t0 = time.perf_counter()
+        try:
+            model = model_for(base, mkey)
+        except (ConfigError, ValueError) as exc:
+            for k in idx:
+                rows[k] = _error_row(spec, pts[k], base, f"invalid: {exc}")
+            continue
+        runs: list[tuple[int, K.Run, MechanismConfig]] = []
+        for k in idx:
+            p = pts[k]
+            try:
+                cfg = _fast_config(model.cfg, p.params)
+                view = copy.copy(model)
+                view.cfg = cfg
+                run = view.run_struct(law_for(law_kind, scenario, p.params), spec.duration_s)
+            except (ConfigError, ValueError, TypeError) as exc:
+                rows[k] = _error_row(spec, p, model.cfg, f"invalid: {exc}")
+                continue
+            runs.append((k, run, cfg))
+        if spec.electrical:
+            results = [_recorded(model, run, cfg) for _, run, cfg in runs]
+        else:
+            results = [(r, None) for r in _batch(model, [run for _, run, _ in runs])]
+        wall = (time.perf_counter() - t0) / max(1, len(idx))
+        for (k, _run, cfg), (res, elec) in zip(runs, results, strict=True):
+            rows[k] = _row(spec, pts[k], cfg, res, elec, wall)
+    return [r for r in rows if r is not None]
+
+
+def _batch(model: Model, runs: list[K.Run]) -> list[RunResult]:
+    n = len(runs)
+    if n == 0:
+        return []
+    arr = (K.Run * n)()
+    states = (K.State * n)()
+    st0 = model.initial_state()
+    size_r, size_s = C.sizeof(K.Run), C.sizeof(K.State)
+    for k, run in enumerate(runs):
+        C.memmove(C.addressof(arr) + k * size_r, C.addressof(run), size_r)
+        C.memmove(C.addressof(states) + k * size_s, C.addressof(st0), size_s)
+    model.lib.em_simulate_batch(C.byref(model.handle.struct), arr, states, n)
+    return [model.result(arr[k], states[k]) for k in range(n)]
+
+
+def _recorded(model: Model, run: K.Run, cfg: MechanismConfig) -> tuple[RunResult, dict[str, float]]:
+    """One run recorded at every step: the motion result and the electrical figures."""
+    run.record_every = 1
+    n = int(run.n_steps)
+    width = K.REC_FIXED + cfg.geometry.n_coils
+    rec = np.zeros((n, width))
+    st = model.initial_state()
+    rows = model.lib.em_simulate(C.byref(model.handle.struct), C.byref(run), C.byref(st),
+                                 rec.ctypes.data_as(C.POINTER(C.c_double)), n)
+    cur = rec[:rows, K.REC_FIXED:]
+    return model.result(run, st), electrical_figures(cur, run.dt, model.coil_r_ohm, cfg)
+
+
+def electrical_figures(currents: np.ndarray, dt: float, r_ohm: float,
+                       cfg: MechanismConfig) -> dict[str, float]:
+    """Peak |current|, Joule energy and peak coil temperature of a run's currents (rows = steps)."""
+    from scipy.signal import lfilter
+
+    if currents.size:
+        currents = currents[:, np.flatnonzero(np.any(currents != 0.0, axis=0))]  # the coils ever energised
+    p = currents * currents * r_ohm  # W per coil, each step
+    th = cfg.thermal
+    cap = coil_heat_capacity_j_per_k(cfg.geometry)
+    tau = th.thermal_resistance_k_per_w * cap
+    a = math.exp(-dt / tau)
+    # exact first-order response to a power held over each step: dT_k = a dT_{k-1} + Rth (1 - a) P_k
+    rise = lfilter([th.thermal_resistance_k_per_w * (1 - a)], [1.0, -a], p, axis=0) if len(p) else p
+    return {
+        "peak_current_a": float(np.abs(currents).max()) if currents.size else 0.0,
+        "energy_j": float(p.sum() * dt),
+        "peak_coil_temp_c": float(th.ambient_c + (rise.max() if rise.size else 0.0)),
+    }
+
+
+def _error_row(spec: SweepSpec, p: Point, cfg: MechanismConfig, error: str) -> dict[str, Any]:
+    row = empty_row(spec, p)
+    row.update(status="invalid", error=error[:500], mechanism_mass_kg=mechanism_mass_kg(cfg))
+    return row
+
+
+def _row(spec: SweepSpec, p: Point, cfg: MechanismConfig, res: RunResult, elec: dict[str, float] | None,
+         wall_s: float) -> dict[str, Any]:
+    row = empty_row(spec, p)
+    settle = res.settle_s()
+    r = cfg.geometry.radius_m
+    a, b = (math.radians(x) for x in res.final_deg)
+    m1 = cfg.masses.magnet_mass_kg
+    tot = cfg.total_mass_kg
+    target = SCENARIOS[p.scenario].targets_deg
+    err = [abs((res.final_deg[j] - target[j] + 180.0) % 360.0 - 180.0) for j in range(2)]
+    faults = []
+    if elec is not None and elec["peak_coil_temp_c"] > cfg.thermal.max_coil_temperature_c:
+        faults.append("OVER_TEMPERATURE")
+    row.update(
+        status="settled" if settle is not None else "not_settled",
+        settle_time_s=settle,
+        final_deg_1=res.final_deg[0], final_deg_2=res.final_deg[1],
+        final_error_deg=max(err),
+        cog_x_m=m1 * r * (math.sin(a) + math.sin(b)) / tot,
+        cog_y_m=m1 * r * (math.cos(a) + math.cos(b)) / tot,
+        overshoot_deg=math.degrees(max(res.max_overshoot_m) / r),
+        contacts=res.contacts,
+        faults=",".join(faults),
+        mechanism_mass_kg=mechanism_mass_kg(cfg),
+        wall_s=wall_s,
+    )
+    row["cog_shift_m"] = math.hypot(row["cog_x_m"], row["cog_y_m"])
+    if elec is not None:
+        row.update(elec)
+    return row

@@ -1,0 +1,204 @@
+"""Running a sweep on Dask: a ``LocalCluster`` of worker processes, or an existing scheduler.
+
+The client computes the points (ids, parameters, seeds), leaves out those already in the output directory,
+cuts the rest into tasks of ``points_per_task`` and submits one Dask task each. A task computes its points
+and writes its own Parquet file (atomically, named by its point ids: :mod:`.results`), and returns a small
+summary; rows never travel through the scheduler. If a worker dies, the scheduler runs its tasks again
+elsewhere; a task that ran twice wrote the same file twice, so every point is in the dataset exactly once.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+from .results import done_ids, open_store, write_part
+from .spec import Point, SweepSpec, points
+
+
+@dataclass
+class TaskSummary:
+    """What a task reports back (its rows are in its file)."""
+
+    first_id: int
+    n_points: int
+    statuses: dict[str, int]
+    wall_s: float
+    compute_s: float
+    worker: str
+    path: str
+
+
+@dataclass
+class SweepOutcome:
+    """The result of :func:`run_sweep`."""
+
+    out_dir: str
+    n_points: int
+    already_done: int
+    computed: int
+    tasks: int
+    wall_s: float
+    statuses: dict[str, int] = field(default_factory=dict)
+    dashboard: str | None = None
+    scheduler: str | None = None
+    workers: int = 0
+    points_per_s: float | None = None
+    task_compute_s_mean: float | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        from dataclasses import asdict
+
+        return asdict(self)
+
+
+def compute_points(spec: SweepSpec, pts: list[Point]) -> list[dict[str, Any]]:
+    """The rows of some points on the spec's backend (in this process)."""
+    if spec.backend == "physics":
+        from .physics import run_points
+
+        return run_points(spec, pts)
+    from .device import run_points as run_device_points
+
+    return run_device_points(spec, pts)
+
+
+def run_task(spec_dict: dict[str, Any], pts: list[Point], out_dir: str) -> TaskSummary:
+    """One Dask task: compute the points, write their file, return a summary."""
+    t0 = time.perf_counter()
+    spec = SweepSpec.from_dict(spec_dict)
+    rows = compute_points(spec, pts)
+    t1 = time.perf_counter()
+    path = write_part(Path(out_dir), spec, [p.point_id for p in pts], rows)
+    statuses: dict[str, int] = {}
+    for r in rows:
+        statuses[r["status"]] = statuses.get(r["status"], 0) + 1
+    try:
+        from distributed import get_worker
+
+        worker = get_worker().address
+    except (ImportError, ValueError):
+        worker = f"pid {os.getpid()}"
+    return TaskSummary(pts[0].point_id, len(pts), statuses, time.perf_counter() - t0, t1 - t0, worker,
+                       str(path))
+
+
+def plan_tasks(spec: SweepSpec, out_dir: Path, points_per_task: int | None = None) -> tuple[list[list[Point]],
+                                                                                           int]:
+    """The tasks still to run (lists of points) and how many points are already done."""
+    done = done_ids(out_dir)
+    todo = [p for p in points(spec) if p.point_id not in done]
+    size = points_per_task or spec.points_per_task
+    return [todo[k:k + size] for k in range(0, len(todo), size)], len(done)
+
+
+class Progress:
+    """A one-line text progress bar on stderr (redrawn at most 10 times a second)."""
+
+    def __init__(self, total: int, out: TextIO | None = None, enabled: bool = True) -> None:
+        self.total, self.done, self.out, self.enabled = total, 0, out or sys.stderr, enabled
+        self.t0 = time.perf_counter()
+        self.last = 0.0
+        self.drawn = -1
+
+    def update(self, n: int, final: bool = False) -> None:
+        self.done += n
+        now = time.perf_counter()
+        if not self.enabled or (not final and now - self.last < 0.1 and self.done < self.total):
+            return
+        if final and self.drawn == self.done:
+            print(file=self.out, flush=True)
+            return
+        self.last, self.drawn = now, self.done
+        frac = self.done / self.total if self.total else 1.0
+        bar = "#" * int(30 * frac)
+        rate = self.done / max(now - self.t0, 1e-9)
+        end = "\n" if final else ""
+        if final:
+            self.drawn = -1
+        print(f"\r[{bar:<30}] {self.done}/{self.total} points {rate:,.0f}/s", end=end, file=self.out,
+              flush=True)
+
+
+def make_client(workers: int | None = None, scheduler: str | None = None, dashboard: bool = True) -> Any:
+    """A Dask client: of an existing scheduler, else of a new ``LocalCluster`` of worker processes."""
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    from distributed import Client, LocalCluster
+
+    if scheduler:
+        return Client(scheduler, timeout="20s")
+    try:
+        import bokeh  # noqa: F401
+
+        addr: str | None = "127.0.0.1:0" if dashboard else None
+    except ImportError:
+        addr = None
+    n = workers or max(1, (os.cpu_count() or 1))
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=addr,
+                           host="127.0.0.1")
+    return Client(cluster)
+
+
+def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int | None = None,
+              scheduler: str | None = None,
+              client: Any = None, progress: bool = True, points_per_task: int | None = None,
+              log: TextIO | None = None) -> SweepOutcome:
+    """Run (or resume) a sweep into ``out_dir``; returns counts and rates."""
+    from distributed import as_completed
+
+    log = log or sys.stderr
+    out = Path(out_dir).resolve()
+    open_store(out, spec)
+    tasks, done = plan_tasks(spec, out, points_per_task)
+    own = client is None
+    t0 = time.perf_counter()
+    if not tasks:
+        print(f"sweep: all {spec.n_points} points already in {out}", file=log)
+        return SweepOutcome(str(out), spec.n_points, done, 0, 0, time.perf_counter() - t0)
+    if own:
+        client = make_client(workers, scheduler)
+    try:
+        dash = client.dashboard_link if _has_dashboard(client) else None
+        n_workers = len(client.scheduler_info(n_workers=-1).get("workers", {}))
+        print(f"sweep: {spec.n_points} points, {done} already in {out}, {sum(map(len, tasks))} to compute in "
+              f"{len(tasks)} tasks on {n_workers} workers ({client.scheduler.address})", file=log)
+        if dash:
+            print(f"sweep: Dask dashboard at {dash}", file=log)
+        spec_dict = spec.as_dict()
+        digest = spec.digest()
+        futures = [client.submit(run_task, spec_dict, t, str(out), key=f"sweep-{digest}-{t[0].point_id}-"
+                                 f"{t[-1].point_id}-{len(t)}", pure=False, retries=2)
+                   for t in tasks]
+        bar = Progress(sum(map(len, tasks)), log, progress)
+        statuses: dict[str, int] = {}
+        computes: list[float] = []
+        for fut in as_completed(futures):
+            s: TaskSummary = fut.result()
+            computes.append(s.compute_s)
+            for k, v in s.statuses.items():
+                statuses[k] = statuses.get(k, 0) + v
+            bar.update(s.n_points)
+        bar.update(0, final=True)
+    finally:
+        if own:
+            cluster = getattr(client, "cluster", None)
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    wall = time.perf_counter() - t0
+    computed = sum(map(len, tasks))
+    return SweepOutcome(str(out), spec.n_points, done, computed, len(tasks), wall, statuses, dash,
+                        None if own and not scheduler else scheduler, n_workers,
+                        computed / wall if computed else None,
+                        sum(computes) / len(computes) if computes else None)
+
+
+def _has_dashboard(client: Any) -> bool:
+    try:
+        return bool(client.scheduler_info().get("services", {}).get("dashboard"))
+    except Exception:  # noqa: BLE001 - the dashboard is optional
+        return False
