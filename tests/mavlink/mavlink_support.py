@@ -160,11 +160,12 @@ class MavproxyPeer:
     brings its start-up to about half a second.
     """
 
-    def __init__(self, port: int, workdir: str) -> None:
+    def __init__(self, port: int, workdir: str, modules: str = "cmdlong,signing",
+                 extra: tuple[str, ...] = ()) -> None:
         exe = os.path.join(VENV_BIN, "mavproxy.py")
         self.proc = subprocess.Popen(
             [sys.executable, exe, f"--master=udpout:127.0.0.1:{port}", "--no-state", "--mav20",
-             "--default-modules=cmdlong,signing", "--source-system=255", "--source-component=230"],
+             f"--default-modules={modules}", "--source-system=255", "--source-component=230", *extra],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=workdir,
             bufsize=1)
         self.lines: list[str] = []

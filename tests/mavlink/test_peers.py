@@ -138,3 +138,32 @@ def test_mavproxy_signing(mavproxy_rig) -> None:
     assert target.started[-1][0] == 4
     assert endpoint.stats.rejected_signature >= 2
     _settle_and_clear(peer, target, 3)
+
+
+def test_mavproxy_gets_the_parameters_at_once_and_sets_the_gate(tmp_path) -> None:
+    """MAVProxy asks for parameters over MAVFTP first: NAKed, it falls back to PARAM_REQUEST_LIST at once
+    (ignored, it waited ~14 s: tests/mavlink/peers/mavproxy_param_time.py), and `param set` then works."""
+    target = RecordingTarget()
+    port = free_udp_port()
+    endpoint = MavlinkTrigger(TriggerConfig(mav_url=f"udpin:127.0.0.1:{port}"), target).start()
+    # a lab's MAVProxy targets the vehicle (system 1); the bridge is its component 191
+    peer = MavproxyPeer(port, str(tmp_path), modules="param,ftp,cmdlong",
+                        extra=("--target-system=1", "--target-component=191"))
+    try:
+        t0 = time.monotonic()
+        peer.wait_line("Received 1 parameters", timeout_s=8)
+        assert time.monotonic() - t0 < 8
+        assert endpoint.stats.ftp_refused >= 1
+        peer.cmd("param set SYS_FAILURE_EN 1")
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and not endpoint.failure_enabled:
+            time.sleep(0.02)
+        assert endpoint.failure_enabled
+        assert not any("Unable to find parameter" in ln for ln in peer.lines)
+        mark = peer.mark()
+        peer.cmd("long INJECT_FAILURE 101 1 4")
+        peer.wait_line("INJECT_FAILURE: ACCEPTED", mark)
+        assert [m for m, _ in target.started] == [2]
+    finally:
+        peer.close()
+        endpoint.stop()

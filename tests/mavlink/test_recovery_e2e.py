@@ -154,3 +154,40 @@ def test_over_temperature_is_reported_and_cleared_over_mavlink(tmp_path: Path) -
     assert sent == [1, 5], sent
     assert any(e.get("event") == "fault" and e.get("code") == "OVER_TEMPERATURE" for e in events)
     assert MsgType.CLEAR_FAULTS in device_commands(summary["log"])
+
+
+def test_a_failure_during_the_neutral_return_preempts_it(tmp_path: Path) -> None:
+    """OFF 1 -> scenario I settles; OK -> neutral return; OFF 2 while it runs -> ACCEPTED, the neutral run
+    is stopped on the device and scenario III runs. No spurious "scenario 0" text before the first run."""
+    port = free_udp_port()
+    app = EmassMavlink(["--mav", f"udpin:127.0.0.1:{port}", "--port", "sim://?ideal_sensing=1",
+                        "--enable-injection", "--param", "WATCHDOG_TIMEOUT_S=3"], tmp_path / "runs")
+    peer = None
+    failure: AssertionError | None = None
+    try:
+        app.wait_event("ready")
+        peer = Peer(f"udpout:127.0.0.1:{port}")
+        assert command(peer, 1, 1).result == ACCEPTED
+        statustexts(peer, lambda t: "motor I SETTLED" in t, timeout_s=15)
+        assert command(peer, 0, 1).result == ACCEPTED
+        statustexts(peer, lambda t: "neutral RUNNING" in t)
+        reply = command(peer, 1, 2)
+        assert reply.result == ACCEPTED
+        assert statustexts(peer, lambda t: "scenario III (neutral return pre-empted)" in t)
+        statustexts(peer, lambda t: "motor III RUNNING" in t)
+        texts = [t for _, t in statustexts(peer)]
+        assert not any("scenario 0" in t for t in texts), texts
+    except AssertionError as exc:
+        failure = exc
+    finally:
+        if peer is not None:
+            peer.close()
+        summary = app.stop()
+    if failure is not None:
+        raise AssertionError(f"{failure}\nrun log: {diagnosis(summary.get('log'))}")
+    sent, _, _, events = scenarios_on_the_link(summary["log"])
+    assert sent == [1, 5, 3], sent
+    cmds = device_commands(summary["log"])
+    runs = [i for i, c in enumerate(cmds) if c == MsgType.RUN_SCENARIO]
+    assert MsgType.STOP_SCENARIO in cmds[runs[1]:runs[2]]  # the neutral run stopped before scenario III
+    assert any(e.get("event") == "mavlink_preempt" for e in events)
