@@ -16,7 +16,9 @@ Figures (all printed and written to --out as JSON):
   lockstep_sim_s_per_wall_s  a full sim:// session through the protocol (the firmware core against the
                     Plant, link at 115200 baud): HELLO, ARM, then each Table 2 scenario and the return to
                     neutral with the default law, heartbeats throughout; simulated s per wall s, the device
-                    opened beforehand (session_open_s: opening it, force tables cached)  (target >= 50)
+                    opened beforehand (session_open_s: opening it, force tables cached); best of 5
+                    sessions (the machine is shared: a session can lose its core), the median and the
+                    rate per CPU second of the process (lockstep_sim_s_per_cpu_s) beside it (target >= 50)
   plant_lockstep_sim_s_per_wall_s  Plant alone driven at 1 kHz through its lockstep API with the kernel's
                     improved law
   plant_advance_us_100us, plant_advance_us_1ms
@@ -64,8 +66,9 @@ def plant_advance_us(step_s: float, sim_s: float = 0.5) -> float:
     return spent / calls * 1e6
 
 
-def sim_session() -> tuple[float, float, float]:
-    """(simulated s, wall s, open s) of a full sim:// session through the protocol (module docstring)."""
+def sim_session() -> tuple[float, float, float, float]:
+    """(simulated s, wall s, open s, CPU s) of a full sim:// session through the protocol (module
+    docstring)."""
     import emass.sim_backend.transport_sim  # noqa: F401  (registers sim://)
     from emass.protocol.messages import Arm, Hello, RunScenario, ScenarioResult, ScenarioState, ScenarioStatus
     from emass.protocol.transport import open_transport
@@ -75,6 +78,7 @@ def sim_session() -> tuple[float, float, float]:
     tr = open_transport("sim://?clock=virtual&seed=1")
     open_s = time.perf_counter() - t
     wall0 = time.perf_counter()
+    cpu0 = time.process_time()
     link = HostLink(tr, reply_timeout_s=0.3, retries=15)
     t0 = link.now()
     link.command(Hello())
@@ -87,8 +91,9 @@ def sim_session() -> tuple[float, float, float]:
         assert end is not None and end.result == ScenarioResult.OK, (sc, end)
     sim_s = link.now() - t0
     wall = time.perf_counter() - wall0
+    cpu = time.process_time() - cpu0
     tr.close()
-    return sim_s, wall, open_s
+    return sim_s, wall, open_s, cpu
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -160,7 +165,9 @@ def main(argv: list[str] | None = None) -> int:
         plant.set_coil_currents(plaw.currents(plant.time_s, plant.angles_deg, plant.velocities_deg_s))
         plant.advance(0.001)
     lockstep_wall = time.perf_counter() - t
-    session_sim_s, session_wall_s, session_open_s = sim_session()
+    sessions = [sim_session() for _ in range(5)]
+    session_sim_s, session_wall_s, session_open_s, session_cpu_s = min(sessions, key=lambda x: x[1])
+    assert len({x[0] for x in sessions}) == 1, "the virtual clock makes every session the same"
     advance_100us = plant_advance_us(1e-4)
     advance_1ms = plant_advance_us(1e-3)
 
@@ -182,6 +189,8 @@ def main(argv: list[str] | None = None) -> int:
         "scipy_ratio": (scipy_wall / scenario_wall) if scipy_wall else None,
         "warmup_s": warmup,
         "lockstep_sim_s_per_wall_s": session_sim_s / session_wall_s,
+        "lockstep_sim_s_per_wall_s_median": session_sim_s / statistics.median(x[1] for x in sessions),
+        "lockstep_sim_s_per_cpu_s": session_sim_s / session_cpu_s,
         "session_sim_s": session_sim_s,
         "session_wall_s": session_wall_s,
         "session_open_s": session_open_s,
