@@ -27,11 +27,23 @@ def _data_dir(args: argparse.Namespace) -> Path:
     return Path(args.data_dir) if args.data_dir else default_data_dir()
 
 
-def resolve_runs(items: list[str], data_dir: Path) -> tuple[list[Any], list[str]]:
-    """RUN arguments -> RunLog objects (log order within a file), and what was skipped and why."""
+def resolve_runs(
+    items: list[str], data_dir: Path, salvage: bool = False
+) -> tuple[list[Any], list[str]]:
+    """RUN arguments -> RunLog objects (log order within a file), and what was skipped and why.
+
+    A log damaged in the middle stops the command (one line naming the file, the offset and the record)
+    unless ``salvage``: then the damaged stretches are skipped, with a warning on stderr."""
     from emass.bench.catalogue import Catalogue
+    from emass.bench.log import check_readable
 
     from .runlog import load_runs
+
+    def checked(path: str | Path) -> str | Path:
+        warning = check_readable(path, salvage=salvage)
+        if warning:
+            print(f"emass: warning: {warning}", file=sys.stderr)
+        return path
 
     runs: list[Any] = []
     skipped: list[str] = []
@@ -42,14 +54,16 @@ def resolve_runs(items: list[str], data_dir: Path) -> tuple[list[Any], list[str]
             if p.exists():
                 if p.is_dir():
                     raise _cli_error(f"{item} is a directory; give a .emlog file or a run id")
-                runs.extend(load_runs(p, skipped=skipped))
+                runs.extend(load_runs(checked(p), skipped=skipped, salvage=salvage))
                 continue
             if p.suffix == ".emlog" or "/" in item:
                 raise _cli_error(f"log file {item} does not exist")
             if cat is None:
                 cat = Catalogue(data_dir, readonly=True)
             row = cat.get_run(item)
-            runs.extend(load_runs(row.log_path, [row.run_id]))
+            if not Path(row.log_path).exists():
+                raise RunDataError(f"run {item}: its log {row.log_path} does not exist")
+            runs.extend(load_runs(checked(row.log_path), [row.run_id], salvage=salvage))
     finally:
         if cat is not None:
             cat.close()
@@ -75,7 +89,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     if args.match_window <= 0:
         raise _cli_error(f"--match-window must be > 0 ms, got {args.match_window}")
     cfg, label = _load_config(args.config)
-    runs, skipped = resolve_runs(args.runs, _data_dir(args))
+    runs, skipped = resolve_runs(args.runs, _data_dir(args), args.salvage)
     resim = Resimulator(cfg)
     comps = [compare_run(r, resim.simulate(r, anchored=not args.open_loop), args.match_window / 1e3)
              for r in runs]
@@ -154,8 +168,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     names = parse_param_names(args.params)
     cfg, label = _load_config(args.config)
     data_dir = _data_dir(args)
-    runs, skipped = resolve_runs(args.runs, data_dir)
-    validation = resolve_runs(_split(args.validate), data_dir)[0] if args.validate else []
+    runs, skipped = resolve_runs(args.runs, data_dir, args.salvage)
+    validation = resolve_runs(_split(args.validate), data_dir, args.salvage)[0] if args.validate else []
     val_ids = {r.run_id for r in validation}
     runs = [r for r in runs if r.run_id not in val_ids]
     if args.holdout:
@@ -259,6 +273,8 @@ def cmd_summary(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``analyze``, ``fit`` and ``summary`` to the ``emass`` command line."""
     data_help = "where the run catalogue lives (default $EMASS_DATA_DIR, else ~/.local/share/emass)"
+    salvage_help = ("read a log damaged in the middle by skipping the damaged stretches (warned on stderr); "
+                    "without it such a log is an error")
     cfg_help = (
         "physics config TOML of the model (default: the packaged default.toml; e.g. a file written by "
         "`emass fit`)"
@@ -288,6 +304,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="a predicted gate edge pairs with a measured one within this many ms (default 20)",
     )
     p.add_argument("--json", action="store_true", help="print metrics as one JSON document")
+    p.add_argument("--salvage", action="store_true", help=salvage_help)
     p.set_defaults(func=cmd_analyze)
 
     p = subparsers.add_parser(
@@ -337,6 +354,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="skip the leave-one-run-out refits (faster; CIs from the Jacobian only)",
     )
     p.add_argument("--json", action="store_true", help="print the fit report as one JSON document")
+    p.add_argument("--salvage", action="store_true", help=salvage_help)
     p.set_defaults(func=cmd_fit)
 
     p = subparsers.add_parser(

@@ -303,12 +303,13 @@ def _scan_records(path: Path) -> list[tuple[int, int, int, int, bytes]] | None:
     return out
 
 
-def _records(path: Path) -> list[tuple[int, int, int, int, bytes]]:
+def _records(path: Path, salvage: bool = False) -> list[tuple[int, int, int, int, bytes]]:
     fast = _scan_records(path)
     if fast is not None:
         return fast
     return [(int(r.kind), int(r.flags), r.host_mono_ns,
-             NO_DEVICE_TIME if r.device_us is None else r.device_us, r.data) for r in LogReader(path)]
+             NO_DEVICE_TIME if r.device_us is None else r.device_us, r.data)
+            for r in LogReader(path, resync=salvage)]
 
 
 def _decode_rx(data: bytes) -> Any | None:
@@ -331,15 +332,16 @@ def _currents_row(energised: int, current_ma: tuple[int, ...]) -> list[float]:
     return row
 
 
-def read_log_tables(path: str | Path) -> dict[str, pd.DataFrame]:
-    """The tables the analysis uses (``_TABLES``) with read_tables' columns, in one pass (see the module)."""
+def read_log_tables(path: str | Path, salvage: bool = False) -> dict[str, pd.DataFrame]:
+    """The tables the analysis uses (``_TABLES``) with read_tables' columns, in one pass (see the module).
+    Damage in the middle of the log raises LogDamaged; ``salvage`` skips damaged stretches."""
     p = Path(path)
     rows: dict[str, list[tuple[Any, ...]]] = {k: [] for k in _TABLE_COLUMNS}
     coil_currents: list[list[float]] = []
     record_currents: list[list[float]] = []
     events: list[dict[str, Any]] = []
     current: str | None = None
-    for kind, flags, mono, dev, data in _records(p):
+    for kind, flags, mono, dev, data in _records(p, salvage):
         host_s = mono / 1e9
         if kind == _EVENT:
             ev = json.loads(data.decode("utf-8"))
@@ -447,7 +449,8 @@ def _counter_gaps(counters: np.ndarray) -> int:
 
 
 def load_runs(
-    path: str | Path, run_ids: list[str] | None = None, skipped: list[str] | None = None
+    path: str | Path, run_ids: list[str] | None = None, skipped: list[str] | None = None,
+    salvage: bool = False,
 ) -> list[RunLog]:
     """Every run of the log at ``path`` (or those whose id starts with one of ``run_ids``), in log order.
 
@@ -456,7 +459,7 @@ def load_runs(
     p = Path(path)
     if not p.exists():
         raise RunDataError(f"log file {p} does not exist")
-    t = read_log_tables(p)
+    t = read_log_tables(p, salvage)
     ev = t["events"]
     if ev.empty:
         raise RunDataError(f"{p}: no session events (not an E-MASS run log, or an empty one)")

@@ -508,9 +508,13 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------------------------- runs
 def _catalogue(args: argparse.Namespace) -> Any:
-    from emass.bench.catalogue import Catalogue, default_data_dir
+    """The catalogue, read-only; runs a killed session left ``running`` are first marked from their logs."""
+    from emass.bench.catalogue import Catalogue, default_data_dir, reconcile
 
-    return Catalogue(Path(args.data_dir) if args.data_dir else default_data_dir(), readonly=True)
+    data_dir = Path(args.data_dir) if args.data_dir else default_data_dir()
+    for r in reconcile(data_dir):
+        print(f"emass: run {r.run_id[:8]} marked {r.status}: {r.reason}", file=sys.stderr)
+    return Catalogue(data_dir, readonly=True)
 
 
 @_handler
@@ -606,13 +610,48 @@ def cmd_log_recover(args: argparse.Namespace) -> int:
 
     path, _ = _log_path(args, args.file)
     rep = recover(path, backup=not args.no_backup)
+    runs = _reconcile_log(args, path)
     _emit(
         args,
-        rep.as_dict(),
+        {**rep.as_dict(), "runs_reconciled": [{"run_id": r.run_id, "status": r.status} for r in runs]},
         f"{path}: kept {rep.kept_records} records ({rep.salvaged_records} after damage), removed "
-        f"{rep.removed_bytes} bytes" + (f"; original kept as {rep.backup_path}" if rep.backup_path else ""),
+        f"{rep.removed_bytes} bytes"
+        + (f"; original kept as {rep.backup_path}" if rep.backup_path else "")
+        + "".join(f"\ncatalogue: run {r.run_id[:8]} {'added, ' if r.added else ''}{r.status}" for r in runs),
     )
     return 0
+
+
+def _reconcile_log(args: argparse.Namespace, path: Path) -> list[Any]:
+    """After a recovery: the catalogue gets what the log says of its runs (if the catalogue is there)."""
+    from emass.bench.catalogue import Catalogue, default_data_dir
+
+    data_dir = Path(args.data_dir) if args.data_dir else default_data_dir()
+    if not (data_dir / Catalogue.FILENAME).exists():
+        return []
+    cat = Catalogue(data_dir)
+    try:
+        return cat.reconcile_log(path.resolve())
+    finally:
+        cat.close()
+
+
+def _check_readable(path: Path, salvage: bool) -> None:
+    """Damage in the middle of a log stops a reading command (LogDamaged) unless ``--salvage``."""
+    from emass.bench.log import check_readable
+
+    warning = check_readable(path, salvage=salvage)
+    if warning:
+        print(f"emass: warning: {warning}", file=sys.stderr)
+
+
+def _add_salvage(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--salvage",
+        action="store_true",
+        help="read a log damaged in the middle by skipping the damaged stretches (warned on stderr); "
+        "without it such a log is an error",
+    )
 
 
 @_handler
@@ -621,8 +660,9 @@ def cmd_log_export(args: argparse.Namespace) -> int:
     from emass.bench.tables import export_tables
 
     path, run_id = _log_path(args, args.file)
+    _check_readable(path, args.salvage)
     out = Path(args.out) if args.out else path.with_suffix("")
-    files = export_tables(path, out, args.format, run_id=args.run or run_id)
+    files = export_tables(path, out, args.format, run_id=args.run or run_id, salvage=args.salvage)
     _emit(args, {"files": [str(f) for f in files]}, "\n".join(str(f) for f in files) or "no data to export")
     return 0
 
@@ -633,13 +673,21 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from emass.bench.player import replay
 
     path, run_id = _log_path(args, args.id)
+    _check_readable(path, args.salvage)
     view = None
     if args.view or args.rrd:
         from emass.bench.view import LiveView
 
         view = LiveView(args.rrd, spawn=args.view)
     try:
-        stats = replay(path, run_id=run_id, speed=0.0 if args.fast else args.speed, to_url=args.to, view=view)
+        stats = replay(
+            path,
+            run_id=run_id,
+            speed=0.0 if args.fast else args.speed,
+            to_url=args.to,
+            view=view,
+            salvage=args.salvage,
+        )
     finally:
         if view is not None:
             view.close()
@@ -768,7 +816,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = rsub.add_parser("list", help="list runs, newest first")
     p.add_argument("--limit", type=int, default=50, help="at most this many (default 50)")
     p.add_argument(
-        "--status", choices=["running", "success", "abort", "fail"], help="only runs with this status"
+        "--status",
+        choices=["running", "success", "abort", "fail", "interrupted"],
+        help="only runs with this status (interrupted: its session was killed or crashed)",
     )
     _add_data_dir(p)
     _add_json(p)
@@ -802,6 +852,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--format", choices=["csv", "parquet"], default="csv", help="output format (default csv)")
     p.add_argument("--out", metavar="DIR", help="output directory (default: next to the log, without suffix)")
     p.add_argument("--run", metavar="RUN_ID", help="only this run of the log")
+    _add_salvage(p)
     _add_data_dir(p)
     _add_json(p)
     p.set_defaults(func=cmd_log_export)
@@ -821,6 +872,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--to", metavar="URL", help="write the recorded device bytes to this port")
     p.add_argument("--view", action="store_true", help="open the rerun viewer")
     p.add_argument("--rrd", metavar="FILE", help="save the replay as a rerun recording")
+    _add_salvage(p)
     _add_data_dir(p)
     _add_json(p)
     p.set_defaults(func=cmd_replay)

@@ -23,6 +23,8 @@ __all__ = [
     "VersionMismatch",
     "CommandRejected",
     "LogFormatError",
+    "LogWriteError",
+    "LogDamaged",
     "CatalogueError",
     "PlanError",
     "SessionError",
@@ -34,6 +36,20 @@ __all__ = [
 
 class LogFormatError(EmassError, ValueError):
     """A log file is not an E-MASS log, is of a newer format, or is damaged where it must not be."""
+
+
+class LogWriteError(EmassError, RuntimeError):
+    """The run log could not be written (disk full, I/O error); the failed write left nothing partial."""
+
+
+class LogDamaged(LogFormatError):
+    """A log is damaged in the middle: a reader that is not told to accept damage stops with this."""
+
+    def __init__(self, message: str, *, offset: int, record: int, resume_offset: int | None) -> None:
+        super().__init__(message)
+        self.offset = offset
+        self.record = record
+        self.resume_offset = resume_offset
 
 
 class CatalogueError(EmassError, ValueError):

@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import contextlib
 import enum
+import errno
+import fcntl
 import json
 import mmap
 import os
@@ -27,12 +29,12 @@ import struct
 import threading
 import time
 import zlib
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
 
-from emass.bench.errors import LogFormatError
+from emass.bench.errors import LogDamaged, LogFormatError, LogWriteError
 
 MAGIC = b"EMASSLOG"
 FORMAT_VERSION = 1
@@ -150,23 +152,43 @@ class LogWriter:
         *,
         fsync_interval_s: float = DEFAULT_FSYNC_INTERVAL_S,
         track_latency: bool = True,
+        reserve_bytes: int = 0,
+        on_trouble: Callable[[str], None] | None = None,
     ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         # O_APPEND: every write lands at the end even if the file was recovered/extended meanwhile
         self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-        if os.fstat(self._fd).st_size == 0:
-            os.write(self._fd, encode_header())
-            os.fdatasync(self._fd)
-        else:
-            # appending to an existing log: it must be ours and end on a record boundary
-            report = verify(self.path)
-            if not report.ok:
-                os.close(self._fd)
-                raise LogFormatError(
-                    f"{self.path}: cannot append to a damaged log ({report.problem}); "
-                    f"run `emass log recover {self.path}` first"
-                )
+        try:
+            # held while the log is written: a reader in another process knows a writer is alive (the kernel
+            # drops it when the process dies, kill -9 included), see :func:`writer_alive`
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(self._fd)
+            raise LogFormatError(f"{self.path}: another process is writing this log") from None
+        try:
+            if os.fstat(self._fd).st_size == 0:
+                os.write(self._fd, encode_header())
+                os.fdatasync(self._fd)
+            else:
+                # appending to an existing log: it must be ours and end on a record boundary
+                report = verify(self.path)
+                if not report.ok:
+                    raise LogFormatError(
+                        f"{self.path}: cannot append to a damaged log ({report.problem}); "
+                        f"run `emass log recover {self.path}` first"
+                    )
+            self._size = os.fstat(self._fd).st_size
+            self.reserve_path: Path | None = None
+            if reserve_bytes > 0:
+                self.reserve_path = reserve_path_of(self.path)
+                _make_reserve(self.reserve_path, reserve_bytes)
+        except BaseException:
+            os.close(self._fd)
+            raise
+        self.on_trouble = on_trouble
+        self.write_errors = 0
+        self._sync_error: str | None = None
         self._lock = threading.Lock()
         self._sync_lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
@@ -201,21 +223,69 @@ class LogWriter:
             self.write_raw(b"".join(parts), len(parts), arrival_s)
 
     def write_raw(self, blob: bytes, n_records: int, arrival_s: float | None = None) -> None:
-        with self._lock:
-            if self._closed:
-                raise LogFormatError(f"{self.path}: log is closed")
-            view = memoryview(blob)
+        """Append whole records; all or nothing: a failed write is cut off again (the log stays valid).
+
+        When the disk is full, the reserve file (if any) is released and the write tried once more, and
+        ``on_trouble`` is told: what is being recorded is not lost, and the owner can stop in order (coils
+        off, stop records) in the space the reserve freed. Raises :class:`LogWriteError` otherwise.
+        """
+        trouble = None
+        try:
+            with self._lock:
+                if self._closed:
+                    raise LogFormatError(f"{self.path}: log is closed")
+                if self._sync_error is not None:
+                    trouble, self._sync_error = self._sync_error, None
+                try:
+                    self._append(blob)
+                except OSError as exc:
+                    if exc.errno != errno.ENOSPC or not self._release_reserve():
+                        self.write_errors += 1
+                        trouble = f"cannot write the run log {self.path}: {exc.strerror or exc}"
+                        raise LogWriteError(trouble) from exc
+                    trouble = (
+                        f"the disk holding the run log {self.path} is full ({exc.strerror}); "
+                        f"its reserve of free space was released to end the session in order"
+                    )
+                    self._append(blob)  # raises (after cutting it off) if even the reserve is too small
+                self.stats.batches += 1
+                self.stats.records += n_records
+                self.stats.bytes += len(blob)
+                if self.track_latency and arrival_s is not None:
+                    self._pending_arrivals.append(arrival_s)
+                if not self._dirty:
+                    self._dirty = True
+                    self._cond.notify()
+        except OSError as exc:  # the retry after releasing the reserve failed too
+            self.write_errors += 1
+            raise LogWriteError(f"cannot write the run log {self.path}: {exc.strerror or exc}") from exc
+        finally:
+            if trouble is not None and self.on_trouble is not None:
+                self.on_trouble(trouble)  # outside the lock: the owner may write records from it
+
+    def _append(self, blob: bytes) -> None:
+        """Write ``blob`` at the end; on an error cut the file back to where it was (under the lock)."""
+        view = memoryview(blob)
+        try:
             while view:  # a regular file write is complete in practice; loop for correctness anyway
                 n = os.write(self._fd, view)
                 view = view[n:]
-            self.stats.batches += 1
-            self.stats.records += n_records
-            self.stats.bytes += len(blob)
-            if self.track_latency and arrival_s is not None:
-                self._pending_arrivals.append(arrival_s)
-            if not self._dirty:
-                self._dirty = True
-                self._cond.notify()
+        except OSError:
+            with contextlib.suppress(OSError):
+                os.ftruncate(self._fd, self._size)  # a partial record would look like damage
+            raise
+        self._size += len(blob)
+
+    def _release_reserve(self) -> bool:
+        """Delete the reserve file; True if there was one (space was freed)."""
+        path, self.reserve_path = self.reserve_path, None
+        if path is None:
+            return False
+        try:
+            path.unlink()
+        except OSError:
+            return False
+        return True
 
     def event(
         self, event_name: str, host_mono_ns: int, device_us: int | None = None, /, **fields: Any
@@ -251,7 +321,12 @@ class LogWriter:
                 fd = self._fd
             # outside the write lock: an fdatasync on a busy disk can take long, and the session's I/O
             # thread (heartbeats!) must never wait for it; close() cannot close fd meanwhile (_sync_lock)
-            os.fdatasync(fd)
+            try:
+                os.fdatasync(fd)
+            except OSError as exc:  # reported by the next write (and close): data may not be durable
+                with self._lock:
+                    self._sync_error = f"cannot make the run log {self.path} durable: {exc.strerror or exc}"
+                return
             now = time.perf_counter()
             with self._lock:
                 self.stats.syncs += 1
@@ -272,12 +347,55 @@ class LogWriter:
         with self._sync_lock, self._lock:
             os.close(self._fd)
             self._fd = -1
+        self._release_reserve()
+        if self._sync_error is not None:
+            err, self._sync_error = self._sync_error, None
+            raise LogWriteError(err)
 
     def __enter__(self) -> LogWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def reserve_path_of(log_path: str | Path) -> Path:
+    """Where a writer keeps its reserve of free space for ``log_path``."""
+    p = Path(log_path)
+    return p.with_name(p.name + ".reserve")
+
+
+def _make_reserve(path: Path, size: int) -> None:
+    """A file of ``size`` allocated bytes: released when the disk fills, so that the end is recorded."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    try:
+        try:
+            os.posix_fallocate(fd, 0, size)
+        except OSError as exc:
+            if exc.errno not in (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):
+                raise
+            os.write(fd, bytes(size))  # a file system without fallocate: real blocks of zeros
+    except BaseException:
+        os.close(fd)
+        with contextlib.suppress(OSError):
+            path.unlink()
+        raise
+    os.close(fd)
+
+
+def writer_alive(log_path: str | Path) -> bool:
+    """Whether some process is writing ``log_path`` now (it holds the writer's lock)."""
+    try:
+        fd = os.open(log_path, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except OSError:
+        return True
+    finally:
+        os.close(fd)  # also drops the shared lock taken just now
+    return False
 
 
 def _json_default(obj: Any) -> Any:
@@ -402,8 +520,11 @@ def _find_next_record(buf: bytes, start: int) -> int | None:
 class LogReader:
     """Reads a log file: ``for rec in LogReader(path)`` yields the valid records in order.
 
-    A damaged stretch ends iteration (``strict=True`` raises instead); ``resync=True`` skips damage and
-    continues at the next valid record. The file may be growing (a run still writing).
+    Damage in the middle (valid records follow it) raises :class:`LogDamaged`, naming the offset and the
+    record: a reader never silently processes only the part before it. ``resync=True`` (what ``--salvage``
+    asks for) skips damaged stretches instead, continuing at the next valid record, and lists them in
+    ``skipped``. A torn tail (a record cut off at the end: a kill, or a run still writing) ends iteration;
+    ``strict=True`` raises on any damage. The file may be growing (a run still writing).
     """
 
     def __init__(self, path: str | Path, *, strict: bool = False, resync: bool = False) -> None:
@@ -416,6 +537,8 @@ class LogReader:
             self.format_version = read_header(f, str(self.path))
             self._start = f.tell()
         self.problems: list[tuple[int, str]] = []
+        self.skipped: list[tuple[int, int, str]] = []  # (offset, bytes skipped, why) with resync
+        self.torn_tail: int | None = None  # offset of a torn last record, if iteration ended at one
 
     def __iter__(self) -> Iterator[Record]:
         with _mapped(self.path) as buf:
@@ -423,6 +546,7 @@ class LogReader:
 
     def _iter(self, buf: Any) -> Iterator[Record]:
         pos = self._start
+        good = 0
         while True:
             damaged = False
             for off, rec, why in _scan(buf, pos):
@@ -433,13 +557,46 @@ class LogReader:
                     damaged = True
                     pos = off
                     break
+                good += 1
                 yield rec
-            if not damaged or not self.resync:
+            if not damaged:
                 return
             nxt = _find_next_record(buf, pos)
+            why = self.problems[-1][1]
             if nxt is None:
+                self.torn_tail = pos
+                if self.resync:
+                    self.skipped.append((pos, len(buf) - pos, why))
+                elif not why.startswith("truncated"):  # a complete last record that does not check
+                    raise LogDamaged(
+                        f"{self.path}: damaged at offset {pos} (record {good + 1}, the last one): {why}; "
+                        f"read the records before it with --salvage, or repair the log with "
+                        f"`emass log recover {self.path}`",
+                        offset=pos,
+                        record=good + 1,
+                        resume_offset=None,
+                    )
                 return
+            if not self.resync:
+                raise LogDamaged(
+                    f"{self.path}: damaged at offset {pos} (record {good + 1}): {why}; valid records resume "
+                    f"at offset {nxt} ({nxt - pos} bytes later): read past it with --salvage, or repair the "
+                    f"log with `emass log recover {self.path}`",
+                    offset=pos,
+                    record=good + 1,
+                    resume_offset=nxt,
+                )
+            self.skipped.append((pos, nxt - pos, why))
             pos = nxt
+
+    def damage_summary(self) -> str | None:
+        """What a salvaging read skipped, in one line (None if nothing)."""
+        if not self.skipped:
+            return None
+        total = sum(n for _o, n, _w in self.skipped)
+        where = ", ".join(f"offset {o} ({w})" for o, _n, w in self.skipped[:3])
+        more = f" and {len(self.skipped) - 3} more" if len(self.skipped) > 3 else ""
+        return f"{self.path}: skipped {total} damaged bytes in {len(self.skipped)} stretch(es): {where}{more}"
 
     def records(self, kinds: Iterable[int] | None = None) -> Iterator[Record]:
         wanted = None if kinds is None else set(int(k) for k in kinds)
@@ -475,6 +632,42 @@ def verify(path: str | Path) -> VerifyReport:
         return VerifyReport(str(p), version, records, good, len(buf), kinds)
 
 
+def check_readable(path: str | Path, *, salvage: bool = False) -> str | None:
+    """Before a command reads a whole log: damage in the middle stops it with :class:`LogDamaged` (one line
+    naming the file, the offset and the record) unless ``salvage``; returns a warning to show, if any.
+
+    A torn tail (the last record cut off by a kill, or a run still writing) only warns: every record
+    before it is whole.
+    """
+    rep = verify(path)
+    if rep.ok:
+        return None
+    record = rep.records + 1
+    if rep.torn_tail and (rep.problem or "").startswith("truncated"):
+        return (
+            f"{path}: the last record (record {record}, offset {rep.bad_offset}) is cut off: {rep.problem}; "
+            f"the {rep.records} records before it are read"
+        )
+    resume = (
+        f"valid records resume at offset {rep.resumable_offset}"
+        if rep.resumable_offset is not None
+        else "no valid record follows"
+    )
+    if salvage:
+        return (
+            f"{path}: damaged at offset {rep.bad_offset} (record {record}): {rep.problem}; {resume}; "
+            f"--salvage: the damaged stretches are skipped"
+        )
+    raise LogDamaged(
+        f"{path}: damaged at offset {rep.bad_offset} (record {record}, after {rep.records} good records): "
+        f"{rep.problem}; {resume}. Read around the damage with --salvage, or repair the log with "
+        f"`emass log recover {path}`",
+        offset=rep.bad_offset or 0,
+        record=record,
+        resume_offset=rep.resumable_offset,
+    )
+
+
 @dataclass(slots=True)
 class RecoverReport:
     path: str
@@ -492,8 +685,18 @@ def recover(path: str | Path, *, backup: bool = True) -> RecoverReport:
     """Repair a log in place: cut a torn tail, and drop damaged stretches in the middle keeping what follows.
 
     With ``backup`` the original file is kept as ``PATH.damaged`` (nothing is ever lost by recovering).
+    All or nothing: if a file cannot be written (a full disk) nothing is changed and nothing partial is
+    left; a torn tail without a backup is cut in place, which needs no free space. A reserve file left by
+    a killed writer is deleted first (it is free space kept for that writer only).
     """
     p = Path(path)
+    if writer_alive(p):
+        raise LogFormatError(f"{p}: a session is still writing this log; recover it once that session ended")
+    tmp = p.with_name(p.name + ".recovering")
+    backup_tmp = p.with_name(p.name + ".damaged.part")
+    for leftover in (tmp, backup_tmp, reserve_path_of(p)):  # of a recovery or a writer that was killed
+        with contextlib.suppress(FileNotFoundError):
+            leftover.unlink()
     report = verify(p)
     if report.ok:
         return RecoverReport(str(p), report.records, report.file_bytes, 0, 0, None)
@@ -503,7 +706,7 @@ def recover(path: str | Path, *, backup: bool = True) -> RecoverReport:
         start = f.tell()
     out = bytearray(buf[:start])
     kept = salvaged = 0
-    pos = start
+    pos: int | None = start
     damaged_once = False
     while pos is not None and pos < len(buf):
         bad_at = None
@@ -520,14 +723,38 @@ def recover(path: str | Path, *, backup: bool = True) -> RecoverReport:
             break
         damaged_once = True
         pos = _find_next_record(buf, bad_at)
-    backup_path = None
-    if backup:
-        backup_path = str(p) + ".damaged"
-        Path(backup_path).write_bytes(buf)
-    tmp = p.with_name(p.name + ".recovering")
-    with open(tmp, "wb") as f:
-        f.write(out)
+    backup_path = str(p) + ".damaged" if backup else None
+    written: list[Path] = []
+    try:
+        if backup_path is not None:
+            written.append(backup_tmp)
+            _write_durably(backup_tmp, buf)
+        if report.torn_tail:
+            # only a torn tail: what stays is a prefix of the file, cut in place (atomic, needs no space)
+            with open(p, "r+b") as f:
+                f.truncate(len(out))
+                os.fsync(f.fileno())
+        else:
+            written.append(tmp)
+            _write_durably(tmp, bytes(out))
+            os.replace(tmp, p)  # atomic: a kill during recovery leaves either the old or the repaired file
+        if backup_path is not None:
+            os.replace(backup_tmp, backup_path)
+    except OSError as exc:
+        for w in written:
+            with contextlib.suppress(OSError):
+                w.unlink()
+        need = (len(buf) if backup else 0) + (0 if report.torn_tail else len(out))
+        hint = "" if not backup else "; or pass --no-backup (a torn tail is then cut in place, needing none)"
+        raise LogWriteError(
+            f"cannot recover {p}: {exc.strerror or exc}; nothing was changed (it needs {need} bytes of free "
+            f"space{hint})"
+        ) from exc
+    return RecoverReport(str(p), kept, len(out), len(buf) - len(out), salvaged, backup_path)
+
+
+def _write_durably(path: Path, data: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(data)
         f.flush()
         os.fsync(f.fileno())
-    os.replace(tmp, p)  # atomic: a kill during recovery leaves either the old or the repaired file
-    return RecoverReport(str(p), kept, len(out), len(buf) - len(out), salvaged, backup_path)

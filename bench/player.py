@@ -30,6 +30,7 @@ class LogPlayer:
         speed: float = 1.0,
         kinds: tuple[int, ...] = (RecordKind.RX_FRAME, RecordKind.RX_BAD),
         sleep: Callable[[float], None] = time.sleep,
+        salvage: bool = False,
     ) -> None:
         if speed < 0:
             raise ConfigError(f"replay speed must be >= 0 (0 = as fast as possible), got {speed}")
@@ -38,11 +39,12 @@ class LogPlayer:
         self.speed = speed
         self.kinds = set(int(k) for k in kinds)
         self._sleep = sleep
+        self.salvage = salvage  # skip damaged stretches instead of stopping at them (LogDamaged)
 
     def records(self) -> Iterator[Record]:
         """The selected records, without pacing."""
         current: str | None = None
-        for rec in LogReader(self.path):
+        for rec in LogReader(self.path, resync=self.salvage):
             if rec.kind == RecordKind.EVENT:
                 ev = rec.event()
                 if ev.get("event") == "run_start":
@@ -98,6 +100,7 @@ def replay(
     to_url: str | None = None,
     view: Any | None = None,
     on_message: Callable[[float, Any], None] | None = None,
+    salvage: bool = False,
 ) -> ReplayStats:
     """Replay the device→host traffic of a log (see the module docstring); returns what was replayed."""
     transport = None
@@ -108,7 +111,7 @@ def replay(
     stats = ReplayStats(messages={})
     assert stats.messages is not None
     try:
-        for rec in LogPlayer(path, run_id=run_id, speed=speed):
+        for rec in LogPlayer(path, run_id=run_id, speed=speed, salvage=salvage):
             stats.records += 1
             if transport is not None:
                 transport.write(rec.data)

@@ -52,8 +52,10 @@ import collections
 import datetime as _dt
 import enum
 import functools
+import os
 import queue
 import signal
+import socket
 import threading
 import time
 import uuid
@@ -70,8 +72,10 @@ from emass.bench.errors import (
     ConfigError,
     DeviceFault,
     DeviceTimeout,
+    EmassError,
     InterlockTripped,
     LinkLost,
+    LogWriteError,
     ScenarioBusy,
     SessionError,
     TransportError,
@@ -132,6 +136,10 @@ HANDSHAKE_ATTEMPTS = 3
 REPLY_DATA_TIMEOUT_S = 0.5  # data that follows an ACK (HELLO_REPLY, PARAM_VALUE) is due within this
 CATALOGUE_WAIT_S = 30.0  # a new run's catalogue row (SQLite may wait this long for another writer)
 FAULT_FRAME_WAIT_S = 0.5  # a status FAILED by a fault waits this long for the FAULT frame that names it
+# free space the log writer keeps in a file next to the log: released when the disk fills, it holds the
+# records of an orderly end (coils-off commands and their replies, the run's stop, the catalogue's update)
+LOG_RESERVE_BYTES = 64 * 1024
+_SAFETY_COMMANDS = (Estop, Disarm, StopScenario)  # sent even after the session failed
 _TERMINAL = {ScenarioState.SETTLED, ScenarioState.ABORTED, ScenarioState.FAILED}
 # a scenario that ended like this leaves the device ARMED (SPEC §3.2: RUNNING = "armed, scenario active")
 _ENDED_ARMED = {ScenarioState.SETTLED, ScenarioState.ABORTED}
@@ -182,6 +190,7 @@ class SessionConfig:
     log_path: str | Path | None = None  # default: DATA_DIR/logs/<date>-<session>.emlog
     stats_period_s: float = 1.0  # link_stats events in the log
     clear_link_faults_on_reconnect: bool = True  # a WATCHDOG fault caused by the link gap only (logged)
+    log_reserve_bytes: int = LOG_RESERVE_BYTES  # 0: no reserve (a full disk then loses the session's end)
 
     def __post_init__(self) -> None:
         if not self.port or not isinstance(self.port, str):
@@ -396,6 +405,11 @@ class Session:
         self._last_rx_before_loss_s = 0.0
         self._results: dict[str, RunResult] = {}
         self._log_open = False
+        # a fault that ends the session while the link still works (the run log cannot be written): coils
+        # are off already; every wait but those of the coils-off commands raises it
+        self._failure: EmassError | None = None
+        self._failure_reported = False
+        self._failure_handled = False
         self._cat_jobs: queue.Queue[Callable[[], None] | None] = queue.Queue()
         self._cat_thread = threading.Thread(
             target=self._catalogue_worker, name="emass-catalogue", daemon=True
@@ -428,7 +442,9 @@ class Session:
             else self.data_dir / "logs" / f"{stamp}-{self.session_id[:8]}.emlog"
         )
         try:
-            self.log = LogWriter(self.log_path)
+            self.log = LogWriter(
+                self.log_path, reserve_bytes=cfg.log_reserve_bytes, on_trouble=self._on_log_trouble
+            )
             self._log_open = True
             if self.catalogue is None:
                 self.catalogue = Catalogue(self.data_dir)
@@ -461,6 +477,7 @@ class Session:
         )
         for name in sorted(cfg.interlocks.disabled):
             self._event("interlock_disabled", interlock=name, by="configuration")
+        self._reconcile_catalogue()
         self._thread = threading.Thread(target=self._io_main, name="emass-session-io", daemon=True)
         self._thread.start()
         try:
@@ -475,7 +492,11 @@ class Session:
         return self
 
     def close(self) -> None:
-        """ESTOP then DISARM (if the link is up), end an active run, stop the I/O thread, close files."""
+        """ESTOP then DISARM (if the link is up), end an active run, stop the I/O thread, close files.
+
+        Every step runs whatever failed before it (a full disk, a broken link): the port, the threads and
+        the files are always released. A session failure nobody was told of yet is raised at the end.
+        """
         if self._closed:
             return
         self._closed = True
@@ -483,42 +504,86 @@ class Session:
             if self._thread is not None and self._thread.is_alive() and self.link_state == LinkState.UP:
                 self._safe_stop("session end")
                 if self._run is not None:
-                    self._finish_run("abort", "session closed while the run was active")
+                    if self._failure is not None:
+                        self._finish_run("fail", str(self._failure))
+                    else:
+                        self._finish_run("abort", "session closed while the run was active")
+        except Exception as exc:  # noqa: BLE001 - the rest of the close must run; the log says what failed
+            self._event("close_error", error=f"{type(exc).__name__}: {exc}")
         finally:
-            self._stop.set()
-            self._wake.set()
-            if self._thread is not None and self._thread is not threading.current_thread():
-                self._thread.join(timeout=5.0)
-            self.link_state = LinkState.CLOSED
-            if self.log is not None and self._rx_partial:  # an unfinished frame at close is kept too
-                now = self.clock.monotonic()
-                self.log.write(RecordKind.RX_BAD, int(now * 1e9), time.time_ns(), None, self._rx_partial)
-                self._rx_partial = b""
-            if self.log is not None:
-                self._event(
+            self._release()
+        if self._failure is not None and not self._failure_reported:
+            self._failure_reported = True
+            raise self._failure
+
+    def _release(self) -> None:
+        """The second half of close(): each step runs even if one before it failed."""
+        self._stop.set()
+        self._wake.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=5.0)
+        self.link_state = LinkState.CLOSED
+        if self.log is not None and self._rx_partial:  # an unfinished frame at close is kept too
+            now = self.clock.monotonic()
+            partial, self._rx_partial = self._rx_partial, b""
+            self._log_call(self.log.write, RecordKind.RX_BAD, int(now * 1e9), time.time_ns(), None, partial)
+        steps: list[tuple[str, Callable[[], None]]] = [
+            (
+                "session_stop",
+                lambda: self._event(
                     "session_stop",
                     link=self.link_summary(),
                     clock_map=self._mapping_dict(),
                     counters=dict(self.counters),
-                )
-            self._restore_signal_handlers()
-            if self.transport is not None:
-                try:
-                    with self._tx_lock:  # not under a caller's frame write that got past the checks
-                        self.transport.close()
-                except Exception:  # noqa: BLE001 - closing a broken link must not hide the real error
-                    pass
-            self._cat_jobs.put(None)  # pending catalogue writes first: they may still log an error
-            if self._cat_thread.is_alive():
-                self._cat_thread.join(timeout=30.0)
-            if self._view is not None:
-                self._view.close()
-            if self.log is not None:
-                self._log_open = False
-                self.log.close()
-            if self.catalogue is not None and self._own_catalogue:
-                self.catalogue.close()
-            _live_sessions.discard(self)
+                ),
+            ),
+            ("signal handlers", self._restore_signal_handlers),
+            ("transport", self._close_transport),
+            ("catalogue writes", self._drain_catalogue),  # pending writes first: they may log an error
+            ("live view", lambda: self._view.close() if self._view is not None else None),
+            ("log", self._close_log),
+            (
+                "catalogue",
+                lambda: self.catalogue.close() if self.catalogue and self._own_catalogue else None,
+            ),
+        ]
+        for what, step in steps:
+            try:
+                step()
+            except Exception as exc:  # noqa: BLE001 - release the rest; a failed log close is reported
+                if isinstance(exc, LogWriteError) and self._failure is None:
+                    self._failure = exc
+                self.counters[f"close_error_{what}"] += 1
+        _live_sessions.discard(self)
+
+    def _close_transport(self) -> None:
+        if self.transport is not None:
+            try:
+                with self._tx_lock:  # not under a caller's frame write that got past the checks
+                    self.transport.close()
+            except Exception:  # noqa: BLE001 - closing a broken link must not hide the real error
+                pass
+
+    def _drain_catalogue(self) -> None:
+        self._cat_jobs.put(None)
+        if self._cat_thread.is_alive():
+            self._cat_thread.join(timeout=30.0)
+
+    def _close_log(self) -> None:
+        if self.log is not None:
+            self._log_open = False
+            self.log.close()
+
+    def _reconcile_catalogue(self) -> None:
+        """Runs that an earlier session left ``running`` (it was killed) get what their log says."""
+        assert self.catalogue is not None
+        try:
+            fixed = self.catalogue.reconcile_stale()
+        except Exception as exc:  # noqa: BLE001 - the catalogue stays as it was; this session can still run
+            self._event("catalogue_error", error=f"reconciling stale runs: {type(exc).__name__}: {exc}")
+            return
+        for r in fixed:
+            self._event("run_reconciled", run_id=r.run_id, status=r.status, reason=r.reason, added=r.added)
 
     def _safe_stop(self, why: str) -> None:
         """Coils off: ESTOP then DISARM, each retried; errors are logged, not raised."""
@@ -594,6 +659,10 @@ class Session:
                 "session.command() called from the session's I/O thread (a callback); "
                 "hand the work to another thread"
             )
+        safety = isinstance(msg, _SAFETY_COMMANDS)
+        if self._failure is not None and not safety:
+            self._failure_reported = True
+            raise self._failure
         if self.link_state != LinkState.UP and not self._thread_alive():
             raise LinkLost(f"the link to {self.config.port} is closed")
         if self.link_state != LinkState.UP:
@@ -615,7 +684,7 @@ class Session:
             else self.config.ack_timeout_s * (self.config.retries + 1) + 1.0
         )
         try:
-            self._wait(p.done.is_set, budget, f"the reply to {msg.NAME}", check_link=False)
+            self._wait(p.done.is_set, budget, f"the reply to {msg.NAME}", check_link=False, safety=safety)
         except DeviceTimeout:
             p.error = p.error or DeviceTimeout(
                 f"no reply to {msg.NAME} (seq {p.seq}) from {self.config.port}"
@@ -856,7 +925,8 @@ class Session:
         kind = RecordKind.EXT_RX if direction == "rx" else RecordKind.EXT_TX
         t = self.clock.monotonic() if host_mono_s is None else host_mono_s
         if self.log is not None and self._log_open:
-            self.log.write(
+            self._log_call(
+                self.log.write,
                 kind,
                 int(t * 1e9),
                 time.time_ns(),
@@ -958,7 +1028,13 @@ class Session:
             "backend": dev.board if dev else None,
             "port": self.config.port,
             "device": asdict(dev) if dev else None,
-            "host": {"emass": __version__, "protocol": PROTOCOL_VERSION},
+            # hostname and pid: how the next command tells that this session is gone, if it never ends the run
+            "host": {
+                "emass": __version__,
+                "protocol": PROTOCOL_VERSION,
+                "hostname": socket.gethostname(),
+                "pid": os.getpid(),
+            },
             "params": dict(self.params),
             "config": _config_dict(self.config),
             "plan": self.plan,
@@ -1051,7 +1127,10 @@ class Session:
             f"{timeout_s:g} s (another process holding it?)"
         )
         still_running = run.cmd is not None and run.result is None
-        # the run ends first, so that the device's ABORTED status (the stop's echo) is not taken for its end
+        if still_running:  # coils off before anything is logged (the disk may be full)
+            self._coils_off_now("the run catalogue could not record the run")
+        # the run ends before the ACKed stop, so that the device's ABORTED status (the stop's echo) is not
+        # taken for its end
         self._finish_run("fail", f"the run catalogue could not record the run: {err}")
         if still_running:
             try:
@@ -1178,7 +1257,10 @@ class Session:
         *,
         check_link: bool = True,
         timeout_ok: bool = False,
+        safety: bool = False,
     ) -> None:
+        """Wait on the session clock until ``pred()``; ``safety``: a coils-off command's reply, awaited even
+        after a session failure."""
         deadline = self.clock.monotonic() + timeout_s
         real_deadline = time.monotonic() + max(60.0, timeout_s * 10)  # a frozen clock must not hang us
 
@@ -1194,6 +1276,9 @@ class Session:
                 while not pred():
                     if self._fatal is not None:
                         raise self._fatal
+                    if self._failure is not None and not safety:
+                        self._failure_reported = True
+                        raise self._failure
                     if check_link and self.link_state == LinkState.DOWN and not self.config.reconnect:
                         raise LinkLost(f"the link to {self.config.port} was lost")
                     if (
@@ -1256,8 +1341,8 @@ class Session:
                 self._step()
         except BaseException as exc:  # noqa: BLE001 - any failure: coils off, tell the waiters
             self._fatal = exc if isinstance(exc, Exception) else SessionError(f"session stopped: {exc!r}")
+            self._emergency_coils_off("I/O thread error")  # first: before any logging that may fail
             self._event("session_error", error=f"{type(exc).__name__}: {exc}")
-            self._emergency_coils_off("I/O thread error")
             self._fail_pending(self._fatal)
             if self._run is not None:
                 self._finish_run("fail", f"session error: {exc}")
@@ -1267,16 +1352,85 @@ class Session:
 
     def _emergency_coils_off(self, why: str) -> None:
         """From the I/O thread, without waiting for replies: write ESTOP and DISARM directly."""
-        if self.transport is None or self.link_state != LinkState.UP:
+        if self.link_state != LinkState.UP:
             return
-        for msg in (Estop(), Disarm()):
-            try:
-                with self._tx_lock:
-                    self._write_frame(encode_message(msg, self._next_seq()), 0)
-                self._take_tx_failure()
-            except Exception:  # noqa: BLE001 - the link is failing; nothing more can be sent
-                return
-        self._event("coils_off", why=why, acknowledged=False)
+        self._coils_off_now(why)
+
+    def _coils_off_now(self, why: str) -> int:
+        """ESTOP then DISARM straight onto the wire, no reply awaited, logged only after they were written:
+        a fault path (the log itself may be failing) commands the coils off before anything else."""
+        if self.transport is None:
+            return 0
+        sent: list[tuple[float, bytes]] = []
+        with self._tx_lock:
+            for msg in (Estop(), Disarm()):
+                wire = encode_message(msg, self._next_seq())
+                try:
+                    self.transport.write(wire)
+                except Exception:  # noqa: BLE001 - the link is failing; nothing more can be sent
+                    break
+                sent.append((self.clock.monotonic(), wire))
+            if len(sent) == 2:
+                self.device_state = DeviceState.IDLE  # what ESTOP then DISARM leave (heartbeats confirm it)
+        for t, wire in sent:
+            self.counters["tx"] += 1
+            if self.log is not None and self._log_open:
+                self._log_call(
+                    self.log.write,
+                    RecordKind.TX_FRAME,
+                    int(t * 1e9),
+                    time.time_ns(),
+                    self._device_us_estimate(t),
+                    wire,
+                    RecordFlag.DEVICE_TIME_ESTIMATED,
+                )
+        self._event("coils_off", why=why, acknowledged=False, sent=len(sent))
+        return len(sent)
+
+    def _on_log_trouble(self, reason: str) -> None:
+        """The log writer's report of a full disk or a write error (on the thread that wrote): coils off at
+        once, then the session fails; the I/O thread ends the run (``_handle_failure``)."""
+        self.counters["log_trouble"] += 1
+        if self._failure is not None:
+            return
+        self._failure = LogWriteError(
+            f"{reason}; the coils were commanded off and the session stopped; free space, then check the "
+            f"log with `emass log verify {self.log_path}`"
+        )
+        self._coils_off_now("the run log cannot be written")
+        self._event("log_write_failed", reason=reason)
+        self._wake.set()
+
+    def _handle_failure(self) -> None:
+        """On the I/O thread, once: fail the commands other than coils-off ones, end the run as failed."""
+        self._failure_handled = True
+        assert self._failure is not None
+        with self._tx_lock, self._cond:
+            pend = [
+                p
+                for p in list(self._inflight.values()) + list(self._outbox)
+                if not isinstance(p.msg, _SAFETY_COMMANDS)
+            ]
+            for p in pend:
+                self._inflight.pop((p.seq, int(p.msg.TYPE)), None)
+                if p in self._outbox:
+                    self._outbox.remove(p)
+        for p in pend:
+            p.error = self._failure
+            p.done.set()
+        if self._run is not None:
+            self._finish_run("fail", str(self._failure))
+        with self._cond:
+            self._cond.notify_all()
+
+    def _log_call(self, fn: Callable[..., None], *args: Any) -> bool:
+        """Write to the log; False if it failed (the writer has told ``_on_log_trouble`` already)."""
+        try:
+            fn(*args)
+        except LogWriteError:
+            self.counters["log_records_lost"] += 1
+            return False
+        return True
 
     def _next_seq(self) -> int:
         with self._cond:
@@ -1294,6 +1448,8 @@ class Session:
         return not any(_safe_pred(w) for w in waits)
 
     def _step(self) -> None:
+        if self._failure is not None and not self._failure_handled:
+            self._handle_failure()
         if self.link_state == LinkState.DOWN:
             self._try_reconnect()
             return
@@ -1395,15 +1551,18 @@ class Session:
     def _write_frame(self, wire: bytes, flags: int) -> None:
         now = self.clock.monotonic()
         assert self.log is not None
-        # logged before it is written: a frame the device may have seen is always in the log
-        self.log.write(
+        # logged before it is written: a frame the device may have seen is always in the log (unless the
+        # log cannot be written: the frame still goes out, the coils-off commands above all)
+        if not self._log_call(
+            self.log.write,
             RecordKind.TX_FRAME,
             int(now * 1e9),
             time.time_ns(),
             self._device_us_estimate(now),
             wire,
             flags | RecordFlag.DEVICE_TIME_ESTIMATED,
-        )
+        ):
+            self.counters["tx_unlogged"] += 1
         self.counters["tx"] += 1
         try:
             self.transport.write(wire)
@@ -1459,8 +1618,8 @@ class Session:
                 records.append((RecordKind.RX_BAD, mono_ns, wall, None, seg, 0))
         if lead:
             records.append((RecordKind.RX_BAD, mono_ns, wall, None, lead, 0))
-        if records:
-            self.log.write_batch(records, arrival)
+        if records and not self._log_call(self.log.write_batch, records, arrival):
+            self.counters["rx_unlogged"] += len(records)
         if messages:
             self._last_rx_s = now
         for msg, seq in messages:
@@ -1584,10 +1743,14 @@ class Session:
             return  # already tripped and safe: do not flood the log with the same trip
         self._trip = trip
         self.counters[f"trip_{trip.name}"] += 1
-        self._event("interlock_trip", interlock=trip.name, reason=trip.reason)
-        # coils off at once (no waiting on this thread): ESTOP first, then DISARM, both retried
+        # coils off at once (no waiting on this thread): ESTOP first, then DISARM, both retried; written
+        # before the trip is logged
         for msg in (Disarm(), Estop()):  # each goes to the front: ESTOP is sent first, then DISARM
             self._safety_pending.append(self._submit(msg, priority=True))
+        if threading.current_thread() is self._thread:
+            with self._tx_lock:
+                self._service_locked(self.clock.monotonic())
+        self._event("interlock_trip", interlock=trip.name, reason=trip.reason)
         for cb in self._event_cbs:
             _safe_cb(cb, "interlock_trip", {"name": trip.name, "reason": trip.reason})
         if self._run is not None:
@@ -1713,8 +1876,8 @@ class Session:
         self._next_reconnect_s = now
         assert self.log is not None
         if self._rx_partial:
-            self.log.write(RecordKind.RX_BAD, int(now * 1e9), time.time_ns(), None, self._rx_partial)
-            self._rx_partial = b""
+            partial, self._rx_partial = self._rx_partial, b""
+            self._log_call(self.log.write, RecordKind.RX_BAD, int(now * 1e9), time.time_ns(), None, partial)
         self._event("link_lost", reason=reason, last_rx_host_mono_s=self._last_rx_s)
         for cb in self._event_cbs:
             _safe_cb(cb, "link_lost", {"reason": reason})
@@ -1819,7 +1982,10 @@ class Session:
         if self.log is None or not self._log_open:
             return
         now = self.clock.monotonic()
-        self.log.event(event_name, int(now * 1e9), self._device_us_estimate(now), **fields)
+        try:
+            self.log.event(event_name, int(now * 1e9), self._device_us_estimate(now), **fields)
+        except LogWriteError:  # the writer has told _on_log_trouble already
+            self.counters["log_records_lost"] += 1
         if announce:
             self._announce_event(event_name, now, fields)
 

@@ -79,16 +79,21 @@ def decode_record(rec: Record) -> Any | None:
 
 
 def read_tables(
-    path: str | Path, *, run_id: str | None = None, tables: tuple[str, ...] | None = None
+    path: str | Path,
+    *,
+    run_id: str | None = None,
+    tables: tuple[str, ...] | None = None,
+    salvage: bool = False,
 ) -> dict[str, pd.DataFrame]:
-    """Decode a log into DataFrames (see the module docstring); ``run_id`` keeps one run (a prefix works)."""
+    """Decode a log into DataFrames (see the module docstring); ``run_id`` keeps one run (a prefix works).
+    Damage in the middle of the log raises :class:`LogDamaged`; ``salvage`` skips damaged stretches."""
     wanted = set(tables or TABLES)
     unknown = wanted - set(TABLES)
     if unknown:
         raise ConfigError(f"unknown table(s) {', '.join(sorted(unknown))}; known: {', '.join(TABLES)}")
     rows: dict[str, list[dict[str, Any]]] = defaultdict(list)
     current: str | None = None
-    for rec in LogReader(path):
+    for rec in LogReader(path, resync=salvage):
         base = {
             "host_s": rec.host_mono_ns / 1e9,
             "wall_ns": rec.wall_ns,
@@ -240,7 +245,12 @@ def read_tables(
 
 
 def export_tables(
-    path: str | Path, out_dir: str | Path, fmt: str = "csv", *, run_id: str | None = None
+    path: str | Path,
+    out_dir: str | Path,
+    fmt: str = "csv",
+    *,
+    run_id: str | None = None,
+    salvage: bool = False,
 ) -> list[Path]:
     """Write every non-empty table as ``OUT_DIR/<table>.<csv|parquet>``; returns the files written."""
     if fmt not in ("csv", "parquet"):
@@ -248,7 +258,7 @@ def export_tables(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
-    for name, df in read_tables(path, run_id=run_id).items():
+    for name, df in read_tables(path, run_id=run_id, salvage=salvage).items():
         if df.empty:
             continue
         f = out / f"{name}.{fmt}"

@@ -1,0 +1,331 @@
+"""Faults and bad input: a full disk, kill -9, damaged logs. Coils off first, nothing lost, no traceback.
+
+The full disk is a real one (a small tmpfs mounted for the test; skipped where mounting is not allowed),
+the device a real peer (the scripted TCP device, or ``sim://``), the catalogue a real SQLite file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+from emass.bench.catalogue import Catalogue
+from emass.bench.cli import main
+from emass.bench.errors import LogWriteError
+from emass.bench.log import LogReader, RecordKind, reserve_path_of, verify
+from emass.bench.session import Session, SessionConfig
+from emass.protocol.frames import Decoder
+from emass.protocol.messages import TO_DEVICE, MsgType
+
+sys.path.insert(0, str(Path(__file__).parent))
+from fake_device import FakeConfig, FakeDevice  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[2]
+PLAN = REPO / "tests" / "data" / "plans" / "four_scenarios.toml"
+SIM = "sim://?clock=virtual&seed=1"
+
+
+def _cfg(port: str, data_dir: Path) -> SessionConfig:
+    return SessionConfig(port=port, data_dir=data_dir, save_rrd=False, install_signal_handlers=False)
+
+
+# ------------------------------------------------------------------------------------------------ helpers
+@pytest.fixture
+def small_disk(tmp_path: Path) -> Iterator[Callable[[int], Path]]:
+    """``small_disk(kib)``: a fresh tmpfs of that size (a real ENOSPC source), unmounted afterwards."""
+    mounts: list[Path] = []
+
+    def make(kib: int) -> Path:
+        d = tmp_path / f"disk{len(mounts)}"
+        d.mkdir()
+        r = subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", f"size={kib}k", "tmpfs", str(d)], capture_output=True, text=True
+        )
+        if r.returncode != 0:
+            pytest.skip(f"cannot mount a small tmpfs here (needs root): {r.stderr.strip()}")
+        mounts.append(d)
+        return d
+
+    yield make
+    for d in mounts:
+        subprocess.run(["umount", "-l", str(d)], capture_output=True)
+
+
+def _fill(disk: Path, leave: int = 0) -> Path:
+    """Take all free space of ``disk`` but ``leave`` bytes (a filler file, deleted to free it)."""
+    st = os.statvfs(disk)
+    free = st.f_bavail * st.f_frsize
+    filler = disk / "filler"
+    fd = os.open(filler, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
+    try:
+        os.posix_fallocate(fd, 0, max(1, free - leave))
+        if leave == 0:  # tmpfs rounds to pages: the last bytes too
+            try:
+                while True:
+                    os.write(fd, b"\xff" * 512)
+            except OSError:
+                pass
+    finally:
+        os.close(fd)
+    return filler
+
+
+def _emass(*argv: str, data_dir: Path, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "EMASS_DATA_DIR": str(data_dir)}
+    return subprocess.run(
+        [sys.executable, "-m", "emass", *argv], env=env, capture_output=True, text=True, timeout=timeout
+    )
+
+
+def _types(wire: bytes) -> list[int]:
+    return [f.type for f in Decoder(TO_DEVICE).feed(wire)]
+
+
+def _one_error_line(stderr: str, *needles: str) -> str:
+    lines = [ln for ln in stderr.splitlines() if ln.strip()]
+    assert "Traceback" not in stderr, stderr
+    errors = [ln for ln in lines if ln.startswith("emass: error: ")]
+    assert len(errors) == 1, stderr
+    for n in needles:
+        assert n in errors[0], stderr
+    return errors[0]
+
+
+# ------------------------------------------------------------------------------------------------ disk full
+def test_disk_full_during_a_run_turns_the_coils_off_first_and_fails_the_run(
+    small_disk: Callable[[int], Path],
+) -> None:
+    """The log fills the disk while a scenario runs: ESTOP then DISARM go out from the fault path itself
+    (before close()), the run fails in the log and the catalogue, the log stays valid to its last record."""
+    disk = small_disk(1024)
+    device = FakeDevice(FakeConfig(speed_deg_s=2.0))  # slow magnets: the run is still going when it fills
+    try:
+        s = Session(_cfg(device.url, disk))
+        s.open()
+        try:
+            assert s.log_path is not None and reserve_path_of(s.log_path).exists()
+            run_id = s.start_scenario(1)
+            _fill(disk, leave=4096)
+            try:
+                result = s.wait_for_run(run_id, timeout_s=30.0)
+                assert result.status == "fail" and "full" in result.reason, result
+            except LogWriteError as exc:
+                assert "full" in str(exc)
+            deadline = time.monotonic() + 5.0
+            while time.monotonic() < deadline:
+                ex = device.executed_types()
+                if MsgType.DISARM in ex[ex.index(MsgType.RUN_SCENARIO) :]:
+                    break
+                time.sleep(0.02)
+            ex = device.executed_types()
+            after_run = ex[ex.index(MsgType.RUN_SCENARIO) + 1 :]
+            assert after_run[:2] == [MsgType.ESTOP, MsgType.DISARM], (
+                after_run
+            )  # before close(): the fault path
+            with pytest.raises(LogWriteError, match="full"):
+                s.start_scenario(2)  # nothing but coils-off commands after the failure
+        finally:
+            s.close()
+        log_path = s.log_path
+    finally:
+        device.close()
+    assert verify(log_path).ok  # every write was all or nothing
+    recs = list(LogReader(log_path, strict=True))
+    i_fail = next(
+        i
+        for i, r in enumerate(recs)
+        if r.kind == RecordKind.EVENT and r.event()["event"] == "log_write_failed"
+    )
+    tx_before = [_types(r.data) for r in recs[:i_fail] if r.kind == RecordKind.TX_FRAME]
+    assert tx_before[-2:] == [[MsgType.ESTOP], [MsgType.DISARM]]  # sent, then logged, then the event
+    stops = [ev for _, ev in LogReader(log_path).events("run_stop")]
+    assert [ev["status"] for ev in stops] == ["fail"] and "full" in stops[0]["reason"]
+    row = Catalogue(disk, readonly=True).get_run(run_id)
+    assert row.status == "fail" and "full" in (row.reason or "")
+    assert not reserve_path_of(log_path).exists()
+
+
+def test_disk_full_plan_gives_one_error_line_and_a_consistent_catalogue(
+    small_disk: Callable[[int], Path],
+) -> None:
+    """`emass plan` with its data dir on a 300 KB disk: it ends by itself, exit 2, one `emass: error:`
+    line, no traceback; no run stays `running`; the log verifies; the coils were commanded off."""
+    disk = small_disk(300)
+    t0 = time.monotonic()
+    r = _emass("plan", str(PLAN), "--port", SIM, "--no-rrd", "--data-dir", str(disk), data_dir=disk)
+    took = time.monotonic() - t0
+    assert r.returncode == 2, r.stderr
+    _one_error_line(r.stderr, "full", "coils were commanded off")
+    assert took < 60, took
+    (log_path,) = (disk / "logs").glob("*.emlog")
+    assert _emass("log", "verify", str(log_path), data_dir=disk).returncode == 0
+    rows = json.loads(_emass("runs", "list", "--json", "--data-dir", str(disk), data_dir=disk).stdout)
+    assert rows and all(row["status"] in ("success", "fail") for row in rows), rows
+    recs = list(LogReader(log_path))
+    names = [r.event()["event"] if r.kind == RecordKind.EVENT else None for r in recs]
+    i_fail = names.index("log_write_failed")
+    tx = [_types(r.data) for r in recs[:i_fail] if r.kind == RecordKind.TX_FRAME]
+    assert tx[-2:] == [[MsgType.ESTOP], [MsgType.DISARM]]
+    assert names[-1] == "session_stop" and "coils_off" in names[i_fail:]  # the orderly end fitted the reserve
+
+
+def _sample_log(tmp_path: Path) -> Path:
+    data = tmp_path / "sample"
+    assert main(["run", "1", "--port", SIM, "--no-rrd", "--data-dir", str(data)]) == 0
+    (log,) = (data / "logs").glob("*.emlog")
+    return log
+
+
+def _listing(d: Path) -> set[str]:
+    return {p.name for p in d.iterdir() if p.name != "filler"}
+
+
+def test_recover_on_a_full_disk_writes_nothing_partial(
+    tmp_path: Path, small_disk: Callable[[int], Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    src = _sample_log(tmp_path)
+    capsys.readouterr()
+    disk = small_disk(2 * (src.stat().st_size // 1024) + 64)
+    # a torn tail (what a kill during a write leaves), then the disk fills
+    torn = disk / "torn.emlog"
+    good = src.read_bytes()
+    torn.write_bytes(good + good[-30:-10])
+    filler = _fill(disk)
+    before = torn.read_bytes()
+    assert main(["log", "recover", str(torn)]) == 2
+    _one_error_line(capsys.readouterr().err, "nothing was changed", "--no-backup")
+    assert torn.read_bytes() == before and _listing(disk) == {"torn.emlog"}
+    assert main(["log", "recover", str(torn), "--no-backup"]) == 0  # cut in place: needs no space
+    assert torn.read_bytes() == good and verify(torn).ok
+    # damage in the middle needs room for the repaired copy
+    mid = bytearray(good)
+    mid[len(mid) // 2] ^= 0x04
+    filler.unlink()
+    torn.unlink()
+    damaged = disk / "mid.emlog"
+    damaged.write_bytes(bytes(mid))
+    filler = _fill(disk)
+    capsys.readouterr()
+    assert main(["log", "recover", str(damaged), "--no-backup"]) == 2
+    _one_error_line(capsys.readouterr().err, "nothing was changed")
+    assert damaged.read_bytes() == bytes(mid) and _listing(disk) == {"mid.emlog"}
+    filler.unlink()  # space freed: the same command now works and leaves nothing behind
+    assert main(["log", "recover", str(damaged)]) == 0
+    assert verify(damaged).ok and _listing(disk) == {"mid.emlog", "mid.emlog.damaged"}
+    assert (disk / "mid.emlog.damaged").read_bytes() == bytes(mid)
+
+
+# ------------------------------------------------------------------------------------------------ kill -9
+def _running_rows(data_dir: Path) -> list[tuple[int, str]]:
+    db = data_dir / "runs.sqlite"
+    if not db.exists():
+        return []
+    try:
+        with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=1.0) as c:
+            return c.execute("SELECT number, status FROM runs WHERE status = 'running'").fetchall()
+    except sqlite3.DatabaseError:
+        return []
+
+
+def test_a_run_killed_with_sigkill_is_marked_interrupted_by_the_next_command(data_dir: Path) -> None:
+    env = {**os.environ, "EMASS_DATA_DIR": str(data_dir)}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "emass", "plan", str(PLAN), "--no-rrd", "--port", "sim://?clock=wall"],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while not _running_rows(data_dir) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        running = _running_rows(data_dir)
+        assert running, "no run started"
+        # while the session lives its run is not touched by a reader
+        live = json.loads(_emass("runs", "list", "--json", data_dir=data_dir).stdout)
+        assert any(r["status"] == "running" for r in live)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    number = running[0][0]
+    r = _emass("runs", "list", "--json", data_dir=data_dir)
+    assert r.returncode == 0 and "Traceback" not in r.stderr
+    assert "marked interrupted" in r.stderr
+    rows = {row["number"]: row for row in json.loads(r.stdout)}
+    assert rows[number]["status"] == "interrupted"
+    assert "without a stop record" in rows[number]["reason"]
+    assert not any(row["status"] == "running" for row in rows.values())
+    (log,) = (data_dir / "logs").glob("*.emlog")
+    assert not reserve_path_of(log).exists()  # the killed writer's reserve is given back
+    # marked once: the next reader has nothing to do
+    again = _emass("runs", "list", data_dir=data_dir)
+    assert "marked" not in again.stderr
+
+
+def test_a_new_session_reconciles_a_run_whose_stop_is_only_in_the_log(data_dir: Path) -> None:
+    """The catalogue missed a run's end (a crash between the log and SQLite): the log's stop record wins."""
+    with Session(_cfg(SIM, data_dir)) as s:
+        run_id = s.start_scenario(1)
+        result = s.wait_for_run(run_id, timeout_s=30)
+    assert result.status == "success"
+    with sqlite3.connect(data_dir / "runs.sqlite") as c:  # as if the stop had never reached the catalogue
+        c.execute(
+            "UPDATE runs SET status='running', reason=NULL, settle_time_s=NULL WHERE run_id=?", (run_id,)
+        )
+    with Session(_cfg(SIM, data_dir)) as s2:
+        row = s2.catalogue.get_run(run_id) if s2.catalogue else None
+        assert row is not None and row.status == "success" and row.settle_time_s == result.settle_time_s
+        events = [ev for _, ev in LogReader(s2.log_path).events("run_reconciled")] if s2.log_path else []
+    assert [ev["run_id"] for ev in events] == [run_id]
+
+
+# ------------------------------------------------------------------------------------------------ damage
+@pytest.fixture
+def damaged_log(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> tuple[Path, int]:
+    src = _sample_log(tmp_path)
+    recs = list(LogReader(src))
+    victim = recs[len(recs) // 2]
+    buf = bytearray(src.read_bytes())
+    buf[victim.offset + 20] ^= 0x08  # one bit, in the middle of the file
+    bad = tmp_path / "bad.emlog"
+    bad.write_bytes(bytes(buf))
+    capsys.readouterr()
+    return bad, victim.offset
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["log", "export", "{log}", "--out", "{tmp}/export"],
+        ["replay", "{log}", "--fast"],
+        ["analyze", "{log}", "--out", "{tmp}/analysis", "--no-rrd"],
+        ["fit", "{log}", "--out", "{tmp}/fit.toml", "--params", "mu"],
+    ],
+    ids=["export", "replay", "analyze", "fit"],
+)
+def test_readers_stop_at_damage_unless_told_to_salvage(
+    command: list[str],
+    damaged_log: tuple[Path, int],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    bad, offset = damaged_log
+    argv = [a.format(log=bad, tmp=tmp_path) for a in command]
+    assert main(argv) == 2
+    line = _one_error_line(capsys.readouterr().err, str(bad), f"offset {offset}", "record ", "--salvage")
+    assert "damaged" in line
+    if command[0] == "fit":
+        return  # a fit of one salvaged run is the analyze path plus an optimiser: not repeated here
+    assert main([*argv, "--salvage"]) == 0
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and f"emass: warning: {bad}: damaged at offset {offset}" in err
