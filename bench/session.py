@@ -1586,9 +1586,9 @@ class Session:
         buf = self._rx_partial + data
         parts = buf.split(DELIMITER)
         self._rx_partial = parts.pop()  # bytes after the last delimiter: an unfinished frame
+        hoard = b""
         if len(self._rx_partial) > 4096:  # garbage without delimiters: log it rather than hoard it
-            parts.append(self._rx_partial)
-            self._rx_partial = b""
+            hoard, self._rx_partial = self._rx_partial, b""
         records: list[tuple[int, int, int, int | None, bytes, int]] = []
         messages: list[tuple[Any, int]] = []
         lead = b""
@@ -1616,8 +1616,11 @@ class Session:
                 messages.append((msg, fr.seq))
             else:
                 records.append((RecordKind.RX_BAD, mono_ns, wall, None, seg, 0))
-        if lead:
-            records.append((RecordKind.RX_BAD, mono_ns, wall, None, lead, 0))
+        if lead or hoard:
+            # exactly the bytes received: no delimiter is added to a hoard the device has not ended yet
+            records.append((RecordKind.RX_BAD, mono_ns, wall, None, lead + hoard, 0))
+            if hoard:
+                decoder.feed(hoard)  # the decoder drops it as oversize and skips the rest to the delimiter
         if records and not self._log_call(self.log.write_batch, records, arrival):
             self.counters["rx_unlogged"] += len(records)
         if messages:

@@ -56,6 +56,7 @@ class FakeConfig:
     drop_connection_after_s: float | None = None  # close the socket this long after a RUN_SCENARIO
     lose_first_reply_to: set[int] = field(default_factory=set)  # message types whose first ACK is "lost"
     noise_every_s: float | None = None  # send line noise (bytes that are no frame) this often
+    noise: bytes = b"\x13\x37 line noise \xff\x00\x00"  # the line noise: not a frame, then delimiters
     streams_stop_after_s: float | None = None  # TILT/MAGNET_STATE stop this long into a scenario
     fault_after_s: float | None = None  # this long into a scenario the device faults (coils off, FAILED)
     fault: tuple[int, int] = (2, 9)  # FAULT code and detail (OVER_TEMPERATURE on coil 9)
@@ -270,7 +271,7 @@ class FakeDevice:
                     magnet_counter = (magnet_counter + 1) & 0xFFFF
             if self.cfg.noise_every_s and now >= next_noise:
                 next_noise = now + self.cfg.noise_every_s
-                put(b"\x13\x37 line noise \xff\x00\x00")  # not a frame; then a delimiter run
+                put(self.cfg.noise)
             if now >= next_hb:
                 next_hb = now + 0.2
                 send(DeviceHeartbeat(device_time_us=dev_us(), state=state, faults=faults, rx_frames=0,

@@ -329,3 +329,23 @@ def test_readers_stop_at_damage_unless_told_to_salvage(
     assert main([*argv, "--salvage"]) == 0
     err = capsys.readouterr().err
     assert "Traceback" not in err and f"emass: warning: {bad}: damaged at offset {offset}" in err
+
+
+# ------------------------------------------------------------------------------------------------ the log
+def test_rx_records_are_exactly_the_received_bytes_for_oversize_garbage(data_dir: Path) -> None:
+    """Runs of 20,000 non-zero bytes, then 0x00, between valid frames: the RX records, concatenated, are
+    the bytes the device sent (no delimiter is added to a run the device has not ended yet)."""
+    noise = bytes((i % 255) + 1 for i in range(20_000)) + b"\x00"
+    device = FakeDevice(FakeConfig(noise_every_s=0.25, noise=noise))
+    try:
+        with Session(_cfg(device.url, data_dir)) as s:
+            s.wait(1.6)
+            log_path = s.log_path
+            assert s.link_state.value == "up"
+    finally:
+        device.close()
+    rx = [r.data for r in LogReader(log_path) if r.kind in (RecordKind.RX_FRAME, RecordKind.RX_BAD)]
+    logged = b"".join(rx)
+    sent = bytes(device.sent)
+    assert logged.count(noise) >= 4
+    assert logged == sent[: len(logged)]  # byte-exact (what was still in the socket at close is not read)
