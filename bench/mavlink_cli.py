@@ -8,8 +8,10 @@ import signal
 import sys
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
+from emass.bench.mavlink_link import TlogWriter
 from emass.bench.mavlink_trigger import (
     MAV_AUTOPILOT_GENERIC,
     MAV_AUTOPILOT_INVALID,
@@ -37,7 +39,15 @@ examples:
 MAV_CMD_INJECT_FAILURE (420), FAILURE_UNIT_SYSTEM_MOTOR (101): FAILURE_TYPE_OFF (1) of autopilot motor N
 starts the scenario of paper motor MAP[N]; FAILURE_TYPE_OK (0) returns the magnets to neutral. Injection
 needs SYS_FAILURE_EN=1 (--enable-injection, or PARAM_SET from a ground station). Default motor map
-(PX4 and ArduPilot quad-X): 1=I,2=III,3=IV,4=II (see emass.bench.mavlink_trigger.MotorMap).
+(PX4 and ArduPilot quad-X): 1=I,2=III,3=IV,4=II (see emass.bench.mavlink_requests.MotorMap).
+
+recovery: while the coil driver has a latched fault (WATCHDOG, OVER_TEMPERATURE, ...) or is unreachable,
+our HEARTBEAT says MAV_STATE_CRITICAL and a STATUSTEXT names the fault; failures are refused (FAILED).
+INJECT_FAILURE OK (e.g. `long INJECT_FAILURE 101 0 0`) clears WATCHDOG, OVER_TEMPERATURE and COIL_ON_TIME
+(CLEAR_FAULTS) and returns the magnets to neutral; other faults and ESTOP need the operator at the bench.
+A failure during a neutral return pre-empts it.
+
+Every MAVLink frame is also written to a .tlog beside the run log (MAVProxy/QGC can replay it).
 """
 
 
@@ -88,6 +98,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--rpm-min", type=float, default=1000.0,
                    help="rpm watchers: the others must spin at least this fast (rpm, 1000)")
     p.add_argument("--rpm-hold-s", type=float, default=0.2, help="rpm watchers: for this long (s, 0.2)")
+    p.add_argument("--output-range", default="1000:2000", metavar="MIN:MAX",
+                   help="motor-output watcher: the range of a motor output (PWM us, 1000:2000)")
+    p.add_argument("--output-saturation", type=float, default=0.95,
+                   help="motor-output watcher: one output at or above this fraction of the range ... (0.95)")
+    p.add_argument("--output-others-max", type=float, default=0.75,
+                   help="... while the others' median is at most this fraction (0.75) ...")
+    p.add_argument("--output-hold-s", type=float, default=0.3, help="... for this long (s, 0.3)")
+    p.add_argument("--autopilot-compid", type=int, default=1,
+                   help="our vehicle's autopilot component: the only one whose HEARTBEAT, telemetry and "
+                   "ACKs the watchers and --follow-autopilot trust (default 1)")
+    p.add_argument("--no-tlog", action="store_true", help="do not write the .tlog beside the run log")
     p.add_argument("--telemetry-rate", type=float, default=4.0, metavar="HZ",
                    help="NAMED_VALUE_FLOAT/INT rate (CoG, magnet angles, scenario state; 0 = off; 4)")
     p.add_argument("--no-pre-arm", action="store_true",
@@ -115,13 +136,23 @@ def build_trigger_config(args: argparse.Namespace) -> TriggerConfig:
             raise _cli_error(f"--signing-key-file {args.signing_key_file}: {exc.strerror}") from exc
     elif args.signing_key:
         key = parse_signing_key(args.signing_key)
+    low, sep, high = args.output_range.partition(":")
+    try:
+        output_min, output_max = float(low), float(high)
+    except ValueError:
+        sep = ""
+    if not sep:
+        raise _cli_error(f"--output-range {args.output_range!r}: expected MIN:MAX, e.g. 1000:2000")
     watchers = WatcherConfig.parse(args.watch, rpm_collapse_fraction=args.rpm_collapse_fraction,
-                                   rpm_min_spinning=args.rpm_min, rpm_hold_s=args.rpm_hold_s)
+                                   rpm_min_spinning=args.rpm_min, rpm_hold_s=args.rpm_hold_s,
+                                   output_min=output_min, output_max=output_max,
+                                   output_saturation=args.output_saturation,
+                                   output_others_max=args.output_others_max, output_hold_s=args.output_hold_s)
     return TriggerConfig(mav_url=args.mav, system_id=args.sysid, component_id=args.compid,
                          heartbeat_autopilot=_AUTOPILOT_CHOICES[args.autopilot],
                          failure_enabled=args.enable_injection, motor_map=MotorMap.parse(args.motor_map),
                          signing_key=key, watchers=watchers, telemetry_rate_hz=args.telemetry_rate,
-                         follow_autopilot=args.follow_autopilot)
+                         follow_autopilot=args.follow_autopilot, autopilot_component=args.autopilot_compid)
 
 
 def parse_params(items: list[str]) -> dict[str, float]:
@@ -192,6 +223,8 @@ def _run(args: argparse.Namespace) -> int:
                                     params=parse_params(args.param), install_signal_handlers=False)
         with Session(session_cfg) as session:
             target.session = session
+            if not args.no_tlog and session.log_path is not None:
+                endpoint.tlog = TlogWriter(Path(session.log_path).with_suffix(".tlog"))
             if not args.no_pre_arm:
                 session.arm()  # a trigger must not wait for ARM (up to one 200 ms device heartbeat)
             endpoint.on_decision = lambda source, result, text: say(
@@ -215,12 +248,17 @@ def _run(args: argparse.Namespace) -> int:
                     stop.wait(0.1)
             finally:
                 endpoint.stop()
+                if endpoint.tlog is not None:
+                    endpoint.tlog.close()
                 s = endpoint.stats
                 say({"event": "summary", "received": s.received, "sent": s.sent, "commands": s.commands,
                      "duplicates": s.duplicates, "rejected_signature": s.rejected_signature,
                      "acks": s.acks, "scenarios_started": s.scenarios_started, "runs": target.run_ids,
                      "watcher_trips": s.watcher_trips, "log_errors": s.log_errors,
+                     "faults_cleared": s.faults_cleared, "preempted": s.preempted,
+                     "ftp_refused": s.ftp_refused, "rejected_replay": s.rejected_replay,
                      "log": str(session.log_path) if session.log_path else None,
+                     "tlog": str(endpoint.tlog.path) if endpoint.tlog else None,
                      "text": f"{s.commands} INJECT_FAILURE ({s.duplicates} duplicates), "
                      f"{s.rejected_signature} rejected by signing, {s.scenarios_started} scenarios started, "
                      f"acks {s.acks}; log {session.log_path}"})

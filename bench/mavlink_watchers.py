@@ -15,6 +15,8 @@ trips while the vehicle is disarmed. A trip the trigger could not act on (refuse
 * ``esc-status``: ESC_STATUS (291) rpm collapse while armed (see :class:`RpmCollapseWatcher`).
 * ``esc-telemetry``: ArduPilot's ESC_TELEMETRY_1_TO_4 (11030) rpm collapse while armed.
 * ``thrust-loss``: ArduPilot's STATUSTEXT "Potential Thrust Loss (N)", N the 1-based motor number.
+* ``motor-output``: PWM ESCs without telemetry: the autopilot drives one motor's output to saturation
+  (SERVO_OUTPUT_RAW or ACTUATOR_OUTPUT_STATUS; see :class:`OutputSaturationWatcher`).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from typing import Any, Protocol
 
 from emass.protocol.errors import ConfigError
 
-WATCHER_NAMES = ("esc-info", "esc-status", "esc-telemetry", "thrust-loss")
+WATCHER_NAMES = ("esc-info", "esc-status", "esc-telemetry", "thrust-loss", "motor-output")
 
 # ESC_FAILURE_FLAGS (see bench/mavlink_dialect/emass_esc.xml)
 ESC_FAILURE_OVER_CURRENT = 1
@@ -71,6 +73,16 @@ class WatcherConfig:
     # ... for this long (a single glitchy sample never trips).
     rpm_hold_s: float = 0.2
     motor_count: int = 4
+    # motor outputs (channel n = motor n): the range of a motor output (PWM us; ACTUATOR_OUTPUT_STATUS uses
+    # the same units on PX4's PWM outputs) ...
+    output_min: float = 1000.0
+    output_max: float = 2000.0
+    # ... one motor at or above this fraction of the range ...
+    output_saturation: float = 0.95
+    # ... while the median of the others stays at or below this fraction (not a full-throttle climb) ...
+    output_others_max: float = 0.75
+    # ... for this long
+    output_hold_s: float = 0.3
     # a refused trip fires again after this long if its condition still holds
     rearm_s: float = 1.0
 
@@ -83,6 +95,13 @@ class WatcherConfig:
             raise ConfigError(f"rpm_collapse_fraction must be in (0, 1), got {self.rpm_collapse_fraction}")
         if self.rpm_min_spinning <= 0 or self.rpm_hold_s < 0:
             raise ConfigError("rpm_min_spinning must be > 0 and rpm_hold_s >= 0")
+        if not self.output_min < self.output_max:
+            raise ConfigError(f"output_min ({self.output_min}) must be below output_max ({self.output_max})")
+        if not 0.0 < self.output_others_max < self.output_saturation <= 1.0:
+            raise ConfigError("need 0 < output_others_max < output_saturation <= 1, got "
+                              f"{self.output_others_max} and {self.output_saturation}")
+        if self.output_hold_s < 0:
+            raise ConfigError(f"output_hold_s must be >= 0, got {self.output_hold_s}")
         if self.rearm_s < 0:
             raise ConfigError(f"rearm_s must be >= 0, got {self.rearm_s}")
         if not 2 <= self.motor_count <= 16:
@@ -227,6 +246,68 @@ class ThrustLossWatcher:
         self._tripped.discard(motor)
 
 
+class OutputSaturationWatcher:
+    """A motor whose output the autopilot holds at saturation while the others are well below it.
+
+    With PWM ESCs there is no telemetry; what shows a lost motor (or propeller) is the controller: it asks
+    the failed motor for ever more thrust, so its output saturates, while the others, which still produce
+    thrust, stay in the middle of the range. Motor n trips when, armed, for ``output_hold_s`` its output is
+    at least ``output_saturation`` of the range (``output_min``..``output_max``) and the median of the
+    other motors at most ``output_others_max`` of it. Channel n (1-based: servo n_raw, actuator[n-1]) is
+    motor n. A full-throttle climb (every motor high) or a hard manoeuvre shorter than the hold never trips.
+    """
+
+    name = "motor-output"
+
+    def __init__(self, config: WatcherConfig) -> None:
+        self._cfg = config
+        self._held_since: dict[int, float] = {}
+        self._tripped: set[int] = set()
+
+    def _outputs(self, msg: Any) -> list[float] | None:
+        n = self._cfg.motor_count
+        kind = msg.get_type()
+        if kind == "SERVO_OUTPUT_RAW":
+            if getattr(msg, "port", 0) != 0:
+                return None  # port 0 = outputs 1..16
+            return [float(getattr(msg, f"servo{i + 1}_raw", 0)) for i in range(n)]
+        if kind == "ACTUATOR_OUTPUT_STATUS":
+            if msg.active < n:
+                return None
+            return [float(v) for v in msg.actuator[:n]]
+        return None
+
+    def feed(self, msg: Any, now_s: float, armed: bool) -> WatcherTrip | None:
+        outputs = self._outputs(msg)
+        if outputs is None:
+            return None
+        if not armed:
+            self._held_since.clear()
+            return None
+        span = self._cfg.output_max - self._cfg.output_min
+        frac = [(v - self._cfg.output_min) / span for v in outputs]
+        for i, f in enumerate(frac):
+            motor = i + 1
+            others = statistics.median(frac[:i] + frac[i + 1:])
+            if f >= self._cfg.output_saturation and others <= self._cfg.output_others_max:
+                since = self._held_since.setdefault(motor, now_s)
+                if now_s - since >= self._cfg.output_hold_s and motor not in self._tripped:
+                    self._tripped.add(motor)
+                    return WatcherTrip(self.name, motor, f"{msg.get_type()} output {motor} at "
+                                       f"{outputs[i]:.0f} ({f:.0%} of range), others' median {others:.0%}, "
+                                       f"for {now_s - since:.2f} s")
+            else:
+                self._held_since.pop(motor, None)
+        return None
+
+    def reset(self) -> None:
+        self._tripped.clear()
+        self._held_since.clear()
+
+    def rearm(self, motor: int) -> None:
+        self._tripped.discard(motor)
+
+
 @dataclass(slots=True)
 class WatcherSet:
     """The enabled watchers, fed only our vehicle's autopilot, and its armed state (from its HEARTBEAT).
@@ -294,5 +375,7 @@ def build_watchers(config: WatcherConfig, vehicle_system: int | None = None,
         watchers.append(RpmCollapseWatcher("esc-telemetry", "ESC_TELEMETRY_1_TO_4", config))
     if "thrust-loss" in config.enabled:
         watchers.append(ThrustLossWatcher(config))
+    if "motor-output" in config.enabled:
+        watchers.append(OutputSaturationWatcher(config))
     return WatcherSet(watchers=watchers, vehicle_system=vehicle_system,
                       autopilot_component=autopilot_component, rearm_s=config.rearm_s)

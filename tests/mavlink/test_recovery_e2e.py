@@ -17,9 +17,11 @@ import time
 from pathlib import Path
 
 from emass.bench.log import LogReader, RecordKind
+from emass.bench.mavlink_dialect import DIALECT_NAME
 from emass.protocol.frames import Decoder
 from emass.protocol.messages import TO_DEVICE, MsgType
 from mavlink_support import Peer, free_udp_port, statustexts
+from pymavlink import mavutil
 from test_cli_e2e import EMASS, EmassMavlink, diagnosis, scenarios_on_the_link
 
 MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL = 3, 4, 5
@@ -191,3 +193,12 @@ def test_a_failure_during_the_neutral_return_preempts_it(tmp_path: Path) -> None
     runs = [i for i, c in enumerate(cmds) if c == MsgType.RUN_SCENARIO]
     assert MsgType.STOP_SCENARIO in cmds[runs[1]:runs[2]]  # the neutral run stopped before scenario III
     assert any(e.get("event") == "mavlink_preempt" for e in events)
+    # the .tlog beside the run log: pymavlink's log reader (MAVProxy's) replays both directions
+    assert summary["tlog"] == str(Path(summary["log"]).with_suffix(".tlog"))
+    tlog = mavutil.mavlink_connection(summary["tlog"], dialect=DIALECT_NAME)
+    seen: list[tuple[str, int]] = []
+    while (m := tlog.recv_match()) is not None:
+        seen.append((m.get_type(), m.get_srcSystem()))
+        assert abs(m._timestamp - time.time()) < 600  # the tlog's own time stamps (s since the epoch)
+    assert seen.count(("COMMAND_LONG", 255)) == 3 and seen.count(("COMMAND_ACK", 1)) == 3
+    assert ("HEARTBEAT", 1) in seen and ("STATUSTEXT", 1) in seen

@@ -105,7 +105,10 @@ def test_watcher_config_errors() -> None:
         WatcherConfig.parse("esc-info,rpm")
     with pytest.raises(ConfigError, match="rpm_collapse_fraction"):
         WatcherConfig.parse("all", rpm_collapse_fraction=1.5)
-    assert WatcherConfig.parse("all").enabled == {"esc-info", "esc-status", "esc-telemetry", "thrust-loss"}
+    assert WatcherConfig.parse("all").enabled == {"esc-info", "esc-status", "esc-telemetry", "thrust-loss",
+                                                  "motor-output"}
+    with pytest.raises(ConfigError, match="output_others_max"):
+        WatcherConfig.parse("motor-output", output_saturation=0.5, output_others_max=0.6)
     assert WatcherConfig.parse("").enabled == frozenset()
 
 
@@ -154,3 +157,40 @@ def test_a_refused_trip_rearms_and_fires_when_it_can(endpoint_factory, peer_fact
     fc.mav.esc_info_send(0, 0, 3, 4, 1, 0b1111, [0, 0, 32, 0], [0] * 4, [2500] * 4)  # ESC_INFO at 1 Hz
     wait_started(target)
     assert [m for m, _ in target.started] == [4] and endpoint.stats.watcher_trips == 2
+
+
+def servo(fc: Peer, outputs: list[int], n: int = 1, period_s: float = 0.02) -> None:
+    for _ in range(n):
+        fc.mav.servo_output_raw_send(0, 0, *outputs, 0, 0, 0, 0)
+        time.sleep(period_s)
+
+
+def test_motor_output_saturation_trips_after_the_hold(endpoint_factory, peer_factory, target) -> None:
+    endpoint, port = endpoint_factory(watchers=WatcherConfig.parse("motor-output", output_hold_s=0.3))
+    fc = autopilot(peer_factory, port)
+    heartbeat(fc, armed=False)
+    servo(fc, [1000, 1000, 2000, 1000], n=20)  # disarmed: anything goes
+    heartbeat(fc, armed=True)
+    servo(fc, [1500, 1480, 1520, 1510], n=10)  # hover
+    servo(fc, [1960, 1970, 1990, 1955], n=25)  # full-throttle climb: every motor high
+    servo(fc, [1450, 1400, 1990, 1500], n=5)  # a short manoeuvre (0.1 s < hold)
+    servo(fc, [1500, 1480, 1520, 1510], n=5)
+    fc.pump(0.1)
+    assert target.started == []
+    servo(fc, [1450, 1400, 1990, 1500], n=25)  # motor 3 saturated for 0.5 s, the others mid-range
+    wait_started(target)
+    assert [m for m, _ in target.started] == [4]  # motor 3 -> paper IV
+    trig = target.started[0][1]
+    assert trig.source == "watcher:motor-output" and "SERVO_OUTPUT_RAW output 3 at 1990" in trig.detail
+    assert endpoint.stats.watcher_trips == 1
+
+
+def test_motor_output_from_actuator_output_status(endpoint_factory, peer_factory, target) -> None:
+    _, port = endpoint_factory(watchers=WatcherConfig.parse("motor-output", output_hold_s=0.1))
+    fc = autopilot(peer_factory, port)
+    heartbeat(fc, armed=True)
+    for _ in range(15):
+        fc.mav.actuator_output_status_send(0, 8, [1500.0, 2000.0, 1450.0, 1400.0] + [0.0] * 28)
+        time.sleep(0.02)
+    wait_started(target)
+    assert [m for m, _ in target.started] == [3]  # motor 2 -> paper III
