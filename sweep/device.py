@@ -4,8 +4,10 @@ A point is a fresh :class:`~emass.bench.session.Session` (handshake, arm, the sc
 on ``sim://`` (the firmware core on this machine against the physics ``Plant``) or ``emu://`` (the AVR
 binary in simavr), on the virtual clock, seeded with the point's seed (the plant's sensor noise and the
 link's impairments). Swept physics keys go to the device as a config file (``config=``), ``link.*`` keys
-into the URL. The plant's coil currents are watched (peak current, Joule energy at the nominal resistance)
-and its coil temperatures read at the end of the run.
+into the URL. The plant's hottest coil is read at the end of the run (``peak_coil_temp_c``: the thermal time
+constant is minutes, a run seconds); the plant keeps no record of its currents, so ``peak_current_a`` and
+``energy_j`` stay empty on these backends. A point whose session fails (no handshake over a lossy link, a
+lost link) is a row with status ``fail`` and the reason.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from emass.protocol.errors import EmassError
 from emass.sim_backend.physics.config import SCENARIOS
 
 from .results import empty_row, mechanism_mass_kg
@@ -35,34 +38,6 @@ def point_url(spec: SweepSpec, p: Point, config_path: str | None) -> str:
     return f"emu://?elf={ELF}&{query}"
 
 
-class _CurrentWatch:
-    """Wraps a Plant's ``set_coil_currents`` (on the instance) to integrate I^2 R and the peak |I|."""
-
-    def __init__(self, plant: Any, r_ohm: float) -> None:
-        self.plant, self.r, self.peak, self.energy = plant, r_ohm, 0.0, 0.0
-        self.t_last = plant.time_s
-        self.i2 = 0.0
-        self._orig = plant.set_coil_currents
-        plant.set_coil_currents = self._set
-
-    def _close(self) -> None:
-        t = self.plant.time_s
-        self.energy += self.i2 * self.r * max(0.0, t - self.t_last)
-        self.t_last = t
-
-    def _set(self, currents: Any) -> Any:
-        self._close()
-        out = self._orig(currents)
-        vals = [float(x) for x in self.plant.coil_currents_a]
-        self.i2 = sum(x * x for x in vals)
-        self.peak = max(self.peak, max((abs(x) for x in vals), default=0.0))
-        return out
-
-    def finish(self) -> tuple[float, float]:
-        self._close()
-        return self.peak, self.energy
-
-
 def _plant(transport: Any) -> Any:
     dev = getattr(transport, "device", None)
     if dev is not None and hasattr(dev, "plant"):
@@ -77,7 +52,6 @@ def run_point(spec: SweepSpec, p: Point, work_dir: Path) -> dict[str, Any]:
     from emass.bench.plan import parse_law
     from emass.bench.session import Session, SessionConfig
     from emass.protocol.messages import fault_codes
-    from emass.sim_backend.physics.forces import coil_resistance_ohm
 
     from .physics import _fast_config, _is_model_key
 
@@ -104,14 +78,14 @@ def run_point(spec: SweepSpec, p: Point, work_dir: Path) -> dict[str, Any]:
     try:
         s.open()
         plant = _plant(s.transport)
-        watch = _CurrentWatch(plant, coil_resistance_ohm(cfg.geometry, cfg.drive.copper_resistivity_ohm_m)) \
-            if plant is not None else None
         run_id = s.start_scenario(p.scenario, law_id)
         res = s.wait_for_run(run_id, timeout_s=spec.duration_s)
         faults = [getattr(c, "name", str(c)) for c in fault_codes(s.device_faults)]
-        if watch is not None:
-            row["peak_current_a"], row["energy_j"] = watch.finish()
+        if plant is not None:
             row["peak_coil_temp_c"] = float(max(plant.coil_temperature_c))
+    except EmassError as exc:  # the session could not run the point (handshake, link): a failed point
+        row.update(status="fail", error=f"{type(exc).__name__}: {exc}"[:500], wall_s=time.perf_counter() - t0)
+        return row
     except Exception as exc:  # noqa: BLE001 - recorded in the row
         row.update(status="error", error=f"{type(exc).__name__}: {exc}"[:500],
                    wall_s=time.perf_counter() - t0)

@@ -137,12 +137,24 @@ def _batch(model: Model, runs: list[K.Run]) -> list[RunResult]:
     return [model.result(arr[k], states[k]) for k in range(n)]
 
 
+_REC_BUFFERS: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _record_buffer(rows: int, width: int) -> np.ndarray:
+    """A record array reused across runs: Dask's nanny sets MALLOC_TRIM_THRESHOLD_ low, so a fresh 4 MB
+    array per run costs its page faults every time (measured 3x slower)."""
+    buf = _REC_BUFFERS.get((rows, width))
+    if buf is None:
+        _REC_BUFFERS.clear()
+        buf = _REC_BUFFERS[(rows, width)] = np.empty((rows, width))
+    return buf
+
+
 def _recorded(model: Model, run: K.Run, cfg: MechanismConfig) -> tuple[RunResult, dict[str, float]]:
     """One run recorded at every step: the motion result and the electrical figures."""
     run.record_every = 1
     n = int(run.n_steps)
-    width = K.REC_FIXED + cfg.geometry.n_coils
-    rec = np.zeros((n, width))
+    rec = _record_buffer(n, K.REC_FIXED + cfg.geometry.n_coils)
     st = model.initial_state()
     rows = model.lib.em_simulate(C.byref(model.handle.struct), C.byref(run), C.byref(st),
                                  rec.ctypes.data_as(C.POINTER(C.c_double)), n)
@@ -152,22 +164,40 @@ def _recorded(model: Model, run: K.Run, cfg: MechanismConfig) -> tuple[RunResult
 
 def electrical_figures(currents: np.ndarray, dt: float, r_ohm: float,
                        cfg: MechanismConfig) -> dict[str, float]:
-    """Peak |current|, Joule energy and peak coil temperature of a run's currents (rows = steps)."""
-    from scipy.signal import lfilter
-
-    if currents.size:
-        currents = currents[:, np.flatnonzero(np.any(currents != 0.0, axis=0))]  # the coils ever energised
-    p = currents * currents * r_ohm  # W per coil, each step
+    """Peak |current|, Joule energy and peak coil temperature of a run's currents (rows = steps, each held
+    for ``dt``). The currents are cut into intervals of constant currents; over each, every coil's
+    temperature follows the exact first-order response (``[thermal]``: T_ss = ambient + R_th P, time
+    constant R_th C); a coil's peak is at the end of an interval."""
     th = cfg.thermal
-    cap = coil_heat_capacity_j_per_k(cfg.geometry)
-    tau = th.thermal_resistance_k_per_w * cap
-    a = math.exp(-dt / tau)
-    # exact first-order response to a power held over each step: dT_k = a dT_{k-1} + Rth (1 - a) P_k
-    rise = lfilter([th.thermal_resistance_k_per_w * (1 - a)], [1.0, -a], p, axis=0) if len(p) else p
+    if not currents.size:
+        return {"peak_current_a": 0.0, "energy_j": 0.0, "peak_coil_temp_c": th.ambient_c}
+    sub = currents[:, np.flatnonzero(np.count_nonzero(currents, axis=0))]  # the coils ever energised
+    if not sub.shape[1]:
+        return {"peak_current_a": 0.0, "energy_j": 0.0, "peak_coil_temp_c": th.ambient_c}
+    starts = np.concatenate(([0], np.flatnonzero(np.any(sub[1:] != sub[:-1], axis=1)) + 1))
+    dur = np.diff(np.append(starts, len(sub))) * dt
+    seg = sub[starts]
+    power = seg * seg * r_ohm  # W per coil, per interval
+    rth = th.thermal_resistance_k_per_w
+    tau = rth * coil_heat_capacity_j_per_k(cfg.geometry)
+    decay = np.exp(-dur / tau)
+    ss = rth * power
+    t_end = np.cumsum(dur)
+    if t_end[-1] / tau < 50.0:
+        # x_n = a_n x_(n-1) + b_n in closed form: x_n = e^(-T_n/tau) sum_(j<=n) b_j e^(T_j/tau)
+        grow = np.exp(t_end / tau)[:, None]
+        rise = np.cumsum(ss * (1.0 - decay)[:, None] * grow, axis=0) / grow
+        peak = float(rise.max())
+    else:  # a run much longer than the coil's time constant: step through the intervals
+        x = np.zeros(seg.shape[1])
+        peak = 0.0
+        for k in range(len(seg)):
+            x = ss[k] + (x - ss[k]) * decay[k]
+            peak = max(peak, float(x.max()))
     return {
-        "peak_current_a": float(np.abs(currents).max()) if currents.size else 0.0,
-        "energy_j": float(p.sum() * dt),
-        "peak_coil_temp_c": float(th.ambient_c + (rise.max() if rise.size else 0.0)),
+        "peak_current_a": float(np.abs(seg).max()),
+        "energy_j": float((power.sum(axis=1) * dur).sum()),
+        "peak_coil_temp_c": float(th.ambient_c + peak),
     }
 
 

@@ -19,19 +19,6 @@ from sweep_helpers import TcpCluster, dataset_ids, small_spec
 pytestmark = pytest.mark.filterwarnings("ignore::ResourceWarning", "ignore::DeprecationWarning")
 
 
-@pytest.fixture(scope="module")
-def local_client():
-    from distributed import Client, LocalCluster
-
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
-                           host="127.0.0.1")
-    client = Client(cluster)
-    yield client
-    client.close()
-    cluster.close()
-
-
 def heavy_spec(n: int = 50, per_task: int = 50) -> dict:
     """600 recorded points (~5 ms each) in tasks of 50: long enough to kill a worker inside a task."""
     return small_spec(points_per_task=per_task, physics={"electrical": True},

@@ -80,3 +80,28 @@ def test_electrical_metrics_from_the_recorded_run() -> None:
     adiabatic = (cur**2).sum(axis=0).max() * r_ohm * cfg.simulation.dt_s / cap
     rise = row["peak_coil_temp_c"] - cfg.thermal.ambient_c
     assert 0.9 * adiabatic < rise <= adiabatic
+
+
+def test_coil_temperature_is_the_exact_first_order_response() -> None:
+    from emass.sweep.physics import electrical_figures
+
+    cfg = load_config()
+    rng = np.random.default_rng(1)
+    cur = np.zeros((3000, 32))
+    for k in range(0, 3000, 300):  # held currents, some coils on, some off
+        cur[k:k + 300, rng.integers(0, 32, 3)] = rng.uniform(-10, 10, 3)
+    r_ohm, dt = 0.3, 1e-3
+    for rth in (20.0, 0.01):  # minutes of time constant (closed form), and shorter than the run (loop)
+        c = cfg.replace(**{"thermal.thermal_resistance_k_per_w": rth})
+        tau = rth * coil_heat_capacity_j_per_k(c.geometry)
+        a = math.exp(-dt / tau)
+        x = np.zeros(32)
+        peak = 0.0
+        for row in cur:  # step by step
+            ss = rth * row * row * r_ohm
+            x = ss + (x - ss) * a
+            peak = max(peak, x.max())
+        got = electrical_figures(cur, dt, r_ohm, c)
+        assert math.isclose(got["peak_coil_temp_c"] - 25.0, peak, rel_tol=1e-9)
+        assert math.isclose(got["energy_j"], (cur**2).sum() * r_ohm * dt, rel_tol=1e-12)
+        assert got["peak_current_a"] == np.abs(cur).max()
