@@ -52,6 +52,7 @@ import collections
 import datetime as _dt
 import enum
 import functools
+import math
 import os
 import queue
 import signal
@@ -70,6 +71,7 @@ from emass.bench.clockmap import ClockEstimator, ClockMapping, DeviceTimeUnwrapp
 from emass.bench.errors import (
     CommandRejected,
     ConfigError,
+    DeviceError,
     DeviceFault,
     DeviceTimeout,
     EmassError,
@@ -87,6 +89,8 @@ from emass.bench.mechanism import cog_m
 from emass.protocol.clock import WALL_CLOCK, Clock, VirtualClock
 from emass.protocol.frames import DELIMITER, Decoder, LinkTracker, encode_message
 from emass.protocol.messages import (
+    COIL_COUNT,
+    GATE_COUNT,
     PARAM_SPECS,
     PROTOCOL_VERSION,
     SCENARIOS,
@@ -408,6 +412,7 @@ class Session:
         # a fault that ends the session while the link still works (the run log cannot be written): coils
         # are off already; every wait but those of the coils-off commands raises it
         self._failure: EmassError | None = None
+        self._bad_params: dict[str, str] = {}  # device-reported values the SPEC does not allow: why
         self._failure_reported = False
         self._failure_handled = False
         self._cat_jobs: queue.Queue[Callable[[], None] | None] = queue.Queue()
@@ -700,16 +705,28 @@ class Session:
         """SET_PARAM (range-checked first); returns the value the device reports."""
         spec = param_spec(name)
         spec.check(value)
-        self.params.pop(spec.name, None)  # wait for the PARAM_VALUE this command produces
+        previous = self.params.pop(spec.name, None)  # wait for the PARAM_VALUE this command produces
+        self._bad_params.pop(spec.name, None)
         self.command(SetParam(param=spec.param, value=float(value)))
         for attempt in range(HANDSHAKE_ATTEMPTS):
             try:
-                self._wait(lambda: spec.name in self.params, REPLY_DATA_TIMEOUT_S, f"PARAM_VALUE {spec.name}")
+                self._wait(
+                    lambda: spec.name in self.params or spec.name in self._bad_params,
+                    REPLY_DATA_TIMEOUT_S,
+                    f"PARAM_VALUE {spec.name}",
+                )
                 break
             except DeviceTimeout:
                 if attempt == HANDSHAKE_ATTEMPTS - 1:
                     raise
                 self.command(GetParam(param=int(spec.param)))  # the PARAM_VALUE was lost: ask again
+        if spec.name in self._bad_params:
+            if previous is not None:
+                self.params[spec.name] = previous  # the last value the SPEC allows stays in use
+            raise DeviceError(
+                f"after SET_PARAM {spec.name}={value:g} the device on {self.config.port} reports "
+                f"{self._bad_params[spec.name]}: the coils were commanded off"
+            )
         self._event("param_set", name=spec.name, value=float(value), applied=self.params.get(spec.name))
         return self.params[spec.name]
 
@@ -1659,8 +1676,7 @@ class Session:
             self.device_faults = int(msg.faults)
             self.counters["heartbeats"] += 1
         elif t is ParamValue:
-            name = msg.param.name if isinstance(msg.param, Param) else f"PARAM_{int(msg.param)}"
-            self.params[name] = float(msg.value)
+            self._on_param_value(msg)
         elif t is HelloReply:
             self.device = DeviceInfo.from_reply(msg)
         elif t is ScenarioStatus:
@@ -1685,6 +1701,44 @@ class Session:
             self._on_trip(trip)
         if self._view is not None:
             self._view.submit_message(now, msg)
+
+    def _on_param_value(self, msg: ParamValue) -> None:
+        """Keep a device-reported value only if the SPEC allows it; an impossible one (inf, NaN, out of range)
+        is never used (the heartbeat period derives from WATCHDOG_TIMEOUT_S): the handshake refuses such a
+        device, and later the coils are commanded off and the run fails."""
+        name = msg.param.name if isinstance(msg.param, Param) else f"PARAM_{int(msg.param)}"
+        value = float(msg.value)
+        spec = PARAM_SPECS.get(msg.param) if isinstance(msg.param, Param) else None
+        problem = None
+        if spec is not None:
+            try:
+                spec.check(value)
+            except ConfigError as exc:
+                problem = str(exc)
+        elif not math.isfinite(value):
+            problem = f"parameter {name}: value {value!r} is not a finite number"
+        if problem is None:
+            self.params[name] = value
+            self._bad_params.pop(name, None)
+            return
+        self._bad_params[name] = problem
+        self.counters["bad_param_value"] += 1
+        if self.link_state == LinkState.UP:
+            self._coils_off_now(f"the device reported an impossible {name}")
+            self._event("bad_param_value", name=name, value=repr(value), problem=problem)
+            if self._run is not None:
+                self._finish_run("fail", f"the device reported an impossible parameter: {problem}")
+        else:
+            self._event("bad_param_value", name=name, value=repr(value), problem=problem)
+
+    def _check_device(self, dev: DeviceInfo) -> None:
+        """Refuse a device whose HELLO_REPLY describes something other than the mechanism (SPEC §3.1)."""
+        if dev.coil_count != COIL_COUNT or dev.gate_count != GATE_COUNT:
+            raise DeviceError(
+                f"the device on {self.config.port} reports {dev.coil_count} coils and "
+                f"{dev.gate_count} gates; this emass drives the mechanism of {COIL_COUNT} coils and "
+                f"{GATE_COUNT} gates: refusing it"
+            )
 
     def _on_status(self, st: ScenarioStatus, now: float) -> None:
         self.last_status = st
@@ -1802,6 +1856,7 @@ class Session:
                     raise
         dev = self.device
         assert dev is not None
+        self._check_device(dev)
         if dev.protocol != PROTOCOL_VERSION:
             raise VersionMismatch(
                 f"protocol version mismatch: this emass speaks protocol {PROTOCOL_VERSION}, "
@@ -1817,18 +1872,26 @@ class Session:
                     f"flash a newer build (emass flash)"
                 )
         self.params.clear()
+        self._bad_params.clear()
         self._inline_command(GetParam())
         missing = list(PARAM_SPECS)
         for attempt in range(HANDSHAKE_ATTEMPTS + 1):
             try:
                 self._inline_wait(
-                    lambda m=missing: all(PARAM_SPECS[p].name in self.params for p in m),
+                    lambda m=missing: all(
+                        PARAM_SPECS[p].name in self.params or PARAM_SPECS[p].name in self._bad_params
+                        for p in m
+                    ),
                     REPLY_DATA_TIMEOUT_S,
                     "the parameter values (GET_PARAM)",
                 )
                 break
             except DeviceTimeout:
-                missing = [p for p in PARAM_SPECS if PARAM_SPECS[p].name not in self.params]
+                missing = [
+                    p
+                    for p in PARAM_SPECS
+                    if PARAM_SPECS[p].name not in self.params and PARAM_SPECS[p].name not in self._bad_params
+                ]
                 if attempt == HANDSHAKE_ATTEMPTS:
                     names = ", ".join(PARAM_SPECS[p].name for p in missing)
                     raise DeviceTimeout(
@@ -1836,6 +1899,12 @@ class Session:
                     ) from None
                 for p in missing:
                     self._inline_command(GetParam(param=int(p)))
+        if self._bad_params:
+            raise DeviceError(
+                f"the device on {cfg.port} reports impossible parameter values ("
+                + "; ".join(self._bad_params.values())
+                + "): refusing it (its safety limits cannot be trusted); check its firmware"
+            )
         self._event("handshake", device=asdict(dev), params=dict(self.params), initial=initial)
 
     def _inline_command(self, msg: Message) -> Ack | Nack:

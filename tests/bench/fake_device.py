@@ -10,12 +10,13 @@ simulated driver (``sim://``).
 from __future__ import annotations
 
 import socket
+import struct
 import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
-from emass.protocol.frames import Decoder, encode_message
+from emass.protocol.frames import Decoder, encode_frame, encode_message
 from emass.protocol.messages import (
     PARAM_SPECS,
     SCENARIOS,
@@ -62,6 +63,10 @@ class FakeConfig:
     fault: tuple[int, int] = (2, 9)  # FAULT code and detail (OVER_TEMPERATURE on coil 9)
     fault_frame: str = "after"  # the FAULT frame goes "after" or "before" the FAILED status, or is "lost"
     status_law: int = 13  # SCENARIO_STATUS.law: the law the device says it runs
+    coil_count: int = 32  # what HELLO_REPLY reports (raw on the wire: any u8)
+    gate_count: int = 32
+    report_params: dict[int, float] = field(default_factory=dict)  # PARAM_VALUE as sent (inf, NaN too)
+    report_after_set: dict[int, float] = field(default_factory=dict)  # PARAM_VALUE replying to SET_PARAM
 
 
 class FakeDevice:
@@ -210,7 +215,7 @@ class FakeDevice:
                     replies = [ack]
                 wires = []
                 for r in replies:
-                    wires.append(encode_message(r, seq))  # type: ignore[arg-type]
+                    wires.append(self._wire(r, seq, isinstance(msg, SetParam)))
                     seq = (seq + 1) & 0xFFFF
                 remembered[key] = wires
                 while len(remembered) > 8:
@@ -276,6 +281,19 @@ class FakeDevice:
                 next_hb = now + 0.2
                 send(DeviceHeartbeat(device_time_us=dev_us(), state=state, faults=faults, rx_frames=0,
                                      rx_errors=0, tx_dropped=0))
+
+    def _wire(self, r: object, seq: int, after_set: bool) -> bytes:
+        """A reply's wire bytes; the values the configuration asks for are written raw (no validation)."""
+        if isinstance(r, ParamValue):
+            table = self.cfg.report_after_set if after_set else self.cfg.report_params
+            if int(r.param) in table:
+                payload = struct.pack("<Bf", int(r.param), table[int(r.param)])
+                return encode_frame(int(MsgType.PARAM_VALUE), seq, payload)
+        if isinstance(r, HelloReply) and (self.cfg.coil_count, self.cfg.gate_count) != (32, 32):
+            p = bytearray(r.to_payload())
+            p[14], p[15] = self.cfg.coil_count, self.cfg.gate_count
+            return encode_frame(int(MsgType.HELLO_REPLY), seq, bytes(p))
+        return encode_message(r, seq)  # type: ignore[arg-type]
 
     def executed_types(self) -> list[int]:
         return [t for t, _ in self.executed]

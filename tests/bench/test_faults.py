@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 from emass.bench.catalogue import Catalogue
 from emass.bench.cli import main
-from emass.bench.errors import LogWriteError
+from emass.bench.errors import DeviceError, LogWriteError
 from emass.bench.log import LogReader, RecordKind, reserve_path_of, verify
 from emass.bench.session import Session, SessionConfig
 from emass.protocol.frames import Decoder
@@ -236,9 +236,10 @@ def _running_rows(data_dir: Path) -> list[tuple[int, str]]:
 
 
 def test_a_run_killed_with_sigkill_is_marked_interrupted_by_the_next_command(data_dir: Path) -> None:
+    device = FakeDevice(FakeConfig(speed_deg_s=2.0))  # slow magnets: the run lasts until the kill
     env = {**os.environ, "EMASS_DATA_DIR": str(data_dir)}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "emass", "plan", str(PLAN), "--no-rrd", "--port", "sim://?clock=wall"],
+        [sys.executable, "-m", "emass", "run", "1", "--no-rrd", "--port", device.url],
         env=env,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -251,12 +252,13 @@ def test_a_run_killed_with_sigkill_is_marked_interrupted_by_the_next_command(dat
         assert running, "no run started"
         # while the session lives its run is not touched by a reader
         live = json.loads(_emass("runs", "list", "--json", data_dir=data_dir).stdout)
-        assert any(r["status"] == "running" for r in live)
+        assert [r["status"] for r in live] == ["running"]
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=10)
     finally:
         if proc.poll() is None:
             proc.kill()
+        device.close()
     number = running[0][0]
     r = _emass("runs", "list", "--json", data_dir=data_dir)
     assert r.returncode == 0 and "Traceback" not in r.stderr
@@ -349,3 +351,58 @@ def test_rx_records_are_exactly_the_received_bytes_for_oversize_garbage(data_dir
     sent = bytes(device.sent)
     assert logged.count(noise) >= 4
     assert logged == sent[: len(logged)]  # byte-exact (what was still in the socket at close is not read)
+
+
+# ------------------------------------------------------------------------------------------- device values
+@pytest.mark.parametrize("coils, gates", [(0, 32), (255, 32), (32, 0), (32, 255)])
+def test_an_impossible_device_is_refused(
+    coils: int, gates: int, data_dir: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    device = FakeDevice(FakeConfig(coil_count=coils, gate_count=gates))
+    try:
+        assert main(["monitor", "--duration", "0.3", "--no-rrd", "--port", device.url]) == 2
+    finally:
+        device.close()
+    _one_error_line(capsys.readouterr().err, f"reports {coils} coils and {gates} gates", "refusing")
+    assert MsgType.ARM not in device.executed_types()
+
+
+@pytest.mark.parametrize(
+    "param, value, needle",
+    [(5, float("inf"), "WATCHDOG_TIMEOUT_S"), (1, float("nan"), "I_MAX_A"), (1, 1e6, "I_MAX_A")],
+    ids=["watchdog-inf", "imax-nan", "imax-huge"],
+)
+def test_impossible_parameter_values_are_refused_at_the_handshake(
+    param: int, value: float, needle: str, data_dir: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    device = FakeDevice(FakeConfig(report_params={param: value}))
+    try:
+        assert main(["monitor", "--duration", "0.3", "--no-rrd", "--port", device.url]) == 2
+    finally:
+        device.close()
+    _one_error_line(capsys.readouterr().err, needle, "impossible parameter values", "refusing")
+
+
+def test_an_impossible_parameter_during_a_run_turns_the_coils_off(data_dir: Path) -> None:
+    """The device answers SET_PARAM WATCHDOG_TIMEOUT_S with inf mid-run: the value is not used (the
+    heartbeat keeps its rate), the coils are commanded off, the run fails, the caller gets a clear error."""
+    device = FakeDevice(FakeConfig(speed_deg_s=2.0, report_after_set={5: float("inf")}))
+    try:
+        with Session(_cfg(device.url, data_dir)) as s:
+            run_id = s.start_scenario(1)
+            with pytest.raises(DeviceError, match="WATCHDOG_TIMEOUT_S.*coils were commanded off"):
+                s.set_param("WATCHDOG_TIMEOUT_S", 1.0)
+            assert s.params["WATCHDOG_TIMEOUT_S"] == 0.5  # the last valid value stays in use
+            result = s.wait_for_run(run_id, timeout_s=1.0)
+            assert result.status == "fail" and "impossible parameter" in result.reason
+            s.wait(1.0)
+            log_path = s.log_path
+        ex = device.executed_types()
+    finally:
+        device.close()
+    after = ex[ex.index(MsgType.SET_PARAM) + 1 :]
+    assert after[:2] == [MsgType.ESTOP, MsgType.DISARM], after
+    tx = [(r.host_mono_ns, _types(r.data)) for r in LogReader(log_path) if r.kind == RecordKind.TX_FRAME]
+    t_end = tx[-1][0]
+    heartbeats = [t for t, ty in tx if ty == [MsgType.HEARTBEAT] and t > t_end - 0.9e9]
+    assert len(heartbeats) >= 5, heartbeats  # 0.5 s / 4: about 7 in 0.9 s, not a collapsed rate
