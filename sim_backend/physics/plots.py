@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import multiprocessing as mp
+import os
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -15,7 +19,55 @@ from .dynamics import Model, RunResult  # noqa: E402
 from .plant import cog_xy_m  # noqa: E402
 
 DPI = 90
+MAX_WORKERS = 4  # processes drawing the plots in parallel (write_all)
 MAX_POINTS = 1500  # per line: the records hold up to 20000 rows, more than a figure can show
+# Fixed margins per grid (fractions of the figure) instead of matplotlib's constrained layout, which spent
+# more than half of `emass sim reproduce` measuring every tick label of every panel for each figure; these
+# leave room for the titles, the axis labels and tick labels of up to 7 characters.
+MARGINS = {
+    (1, 2): dict(left=0.07, right=0.985, bottom=0.13, top=0.91, wspace=0.22),
+    (2, 4): dict(left=0.045, right=0.99, bottom=0.08, top=0.88, wspace=0.3, hspace=0.42),
+    (5, 2): dict(left=0.065, right=0.985, bottom=0.035, top=0.95, wspace=0.2, hspace=0.42),
+}
+# Titles at a fixed height above their panel (no panel has ticks on top): matplotlib otherwise measures the
+# panel's tick labels at every draw to place its title.
+_RC = {"axes.titley": 1.0}
+_figures: dict[tuple[int, int], tuple[plt.Figure, np.ndarray]] = {}
+
+
+def _subplots(rows: int, cols: int, figsize: tuple[float, float]) -> tuple[plt.Figure, np.ndarray]:
+    """A figure with a rows x cols grid at fixed margins. The next plot of the same grid gets the same figure
+    again, emptied: its panels and their ticks are reused (creating them was a third of the drawing)."""
+    if (rows, cols) in _figures:
+        fig, ax = _figures[rows, cols]
+        for a in fig.axes:
+            _empty(a)
+        return fig, ax
+    with plt.rc_context(_RC):
+        fig, ax = plt.subplots(rows, cols, figsize=figsize)
+    fig.subplots_adjust(**MARGINS[rows, cols])
+    _figures[rows, cols] = (fig, ax)
+    return fig, ax
+
+
+def _empty(a: plt.Axes) -> None:
+    """A panel as it was created: no data, legend, title or labels; colours, aspect and limits automatic."""
+    for artist in [*a.lines, *a.collections, *a.texts]:
+        artist.remove()
+    legend = a.get_legend()
+    if legend is not None:
+        legend.remove()
+    a.set_prop_cycle(None)
+    a.set(title="", xlabel="", ylabel="", aspect="auto")
+    a.relim()
+    a.set_autoscale_on(True)
+
+
+def close_all() -> None:
+    """Close the reused figures (after the last plot)."""
+    for fig, _ in _figures.values():
+        plt.close(fig)
+    _figures.clear()
 
 
 def _thin(record: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -25,13 +77,12 @@ def _thin(record: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 def _save(fig: plt.Figure, out: Path, name: str, written: list[str]) -> None:
     fig.savefig(out / name, dpi=DPI)
-    plt.close(fig)
     written.append(name)
 
 
 def force_profile(out: Path, model: Model, written: list[str]) -> None:
     t = model.tables
-    fig, ax = plt.subplots(1, 2, figsize=(11, 4), layout="constrained")
+    fig, ax = _subplots(1, 2, (11, 4))
     z = np.linspace(-0.1, 0.1, 801)
     ax[0].plot(z * 1000, t.f(z))
     ax[0].set(xlabel="magnet offset from coil centre z (mm)", ylabel="f(z) (N/A)",
@@ -49,7 +100,7 @@ def single(out: Path, res: RunResult, name: str, title: str, coils: tuple[int, .
     """Figs. 9-14: currents, magnetic, friction, damping and total force, acceleration, velocity, position."""
     r = _thin(res.record)
     t = r["t_s"]
-    fig, ax = plt.subplots(2, 4, figsize=(15, 6.5), layout="constrained")
+    fig, ax = _subplots(2, 4, (15, 6.5))
     ax = ax.ravel()
     for c in coils:
         ax[0].plot(t, r["currents_a"][:, c], label=f"coil {c + 1}")
@@ -74,7 +125,7 @@ def malfunction(out: Path, cfg: MechanismConfig, res: RunResult, number: int, la
     sc = SCENARIOS[number]
     r = _thin(res.record)
     t = r["t_s"]
-    fig, ax = plt.subplots(5, 2, figsize=(12, 15), layout="constrained")
+    fig, ax = _subplots(5, 2, (12, 15))
     for j in range(2):
         for c in sc.coils[j]:
             ax[0, j].plot(t, np.abs(r["currents_a"][:, c]), label=f"{c + 1}")
@@ -112,18 +163,46 @@ def malfunction(out: Path, cfg: MechanismConfig, res: RunResult, number: int, la
     _save(fig, out, f"malfunction_{number}_{law}.png", written)
 
 
+PlotJob = tuple[Callable[..., None], tuple[Any, ...]]  # a plot function and its arguments but `written`
+_jobs: list[PlotJob] = []  # what forked workers inherit (the runs hold ctypes handles: not picklable)
+
+
 def write_all(out: Path, model: Model, singles: dict[str, RunResult], paper_runs: dict[int, RunResult],
-              improved_runs: dict[int, RunResult], machine_cfg: MechanismConfig) -> list[str]:
+              improved_runs: dict[int, RunResult], machine_cfg: MechanismConfig,
+              workers: int | None = None) -> list[str]:
+    """Write every plot; the names written, in the report's order. ``workers``: processes drawing in
+    parallel (default: one per CPU, at most 4; 1 draws here). The workers are forked, where the platform
+    can, so that they inherit the runs rather than receive copies."""
+    jobs: list[PlotJob] = [
+        (force_profile, (out, model)),
+        (single, (out, singles["single_coil_drive"], "single_coil_drive.png",
+                  "3.3.1 single-coil drive (eq. 11), coil 2", (1,))),
+        (single, (out, singles["single_coil_braking"], "single_coil_braking.png",
+                  "3.3.2 single-coil braking (eq. 12), coil 2", (1,))),
+        (single, (out, singles["coil_sequence"], "coil_sequence.png",
+                  "3.3.3 coil sequence (eq. 13), coils 2-5, target coil 3", (1, 2, 3, 4))),
+        *((malfunction, (out, model.cfg, res, n, "eq13")) for n, res in paper_runs.items()),
+        *((malfunction, (out, machine_cfg, res, n, "improved")) for n, res in improved_runs.items()),
+    ]
+    if workers is None:
+        workers = min(MAX_WORKERS, os.cpu_count() or 1)
+    workers = min(workers, len(jobs))
+    if workers > 1 and "fork" in mp.get_all_start_methods():
+        _jobs[:] = jobs
+        try:
+            with mp.get_context("fork").Pool(workers) as pool:
+                parts = pool.map(_run_job, range(len(jobs)), chunksize=1)
+        finally:
+            _jobs.clear()
+        return [name for part in parts for name in part]
+    try:
+        return [name for i in range(len(jobs)) for name in _run_job(i, jobs)]
+    finally:
+        close_all()
+
+
+def _run_job(i: int, jobs: list[PlotJob] | None = None) -> list[str]:
+    func, args = (jobs or _jobs)[i]
     written: list[str] = []
-    force_profile(out, model, written)
-    single(out, singles["single_coil_drive"], "single_coil_drive.png",
-           "3.3.1 single-coil drive (eq. 11), coil 2", (1,), written)
-    single(out, singles["single_coil_braking"], "single_coil_braking.png",
-           "3.3.2 single-coil braking (eq. 12), coil 2", (1,), written)
-    single(out, singles["coil_sequence"], "coil_sequence.png",
-           "3.3.3 coil sequence (eq. 13), coils 2-5, target coil 3", (1, 2, 3, 4), written)
-    for n, res in paper_runs.items():
-        malfunction(out, model.cfg, res, n, "eq13", written)
-    for n, res in improved_runs.items():
-        malfunction(out, machine_cfg, res, n, "improved", written)
+    func(*args, written)
     return written

@@ -49,8 +49,29 @@ def test_plot_is_a_png(tmp_path: Path) -> None:
     res = malfunction(model, 1, "eq13", 2.0, record_dt_s=0.002)
     written: list[str] = []
     plots.malfunction(tmp_path, model.cfg, res, 1, "eq13", written)
+    plots.close_all()
     data = (tmp_path / written[0]).read_bytes()
     assert data[:8] == PNG_MAGIC and len(data) > 20_000
+
+
+def test_a_reused_figure_draws_what_a_new_one_draws(tmp_path: Path) -> None:
+    """write_all reuses one figure per grid: emptied, it must draw the next plot as a new figure would."""
+    from PIL import Image, ImageChops
+
+    model = Model(load_config().replace(**{"drive.coupling": "paper"}))
+    runs = {n: malfunction(model, n, "eq13", 2.0, record_dt_s=0.002) for n in (1, 2)}
+    (tmp_path / "reused").mkdir()
+    (tmp_path / "new").mkdir()
+    written: list[str] = []
+    for n in (1, 2):
+        plots.malfunction(tmp_path / "reused", model.cfg, runs[n], n, "eq13", written)
+    plots.close_all()
+    plots.malfunction(tmp_path / "new", model.cfg, runs[2], 2, "eq13", written)
+    plots.close_all()
+    name = written[-1]
+    a = Image.open(tmp_path / "reused" / name).convert("RGB")
+    b = Image.open(tmp_path / "new" / name).convert("RGB")
+    assert ImageChops.difference(a, b).getbbox() is None
 
 
 @pytest.mark.slow
