@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from emass.protocol.errors import EmassError
@@ -59,6 +60,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         rc = args.func(args)
+    except BrokenPipeError:
+        # the reader of our output went away (`emass runs list | head`): not an error of ours to report
+        _silence_stdout()
+        return 128 + 13  # as a process killed by SIGPIPE
     except CliError as exc:
         print(f"emass: error: {exc}", file=sys.stderr)
         return 2
@@ -70,6 +75,16 @@ def main(argv: list[str] | None = None) -> int:
         print("emass: interrupted", file=sys.stderr)
         return 130
     return int(rc or 0)
+
+
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null so that the interpreter's final flush does not fail again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):
+        pass
 
 
 if __name__ == "__main__":

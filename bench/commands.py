@@ -314,6 +314,12 @@ def _scenario_from_args(args: argparse.Namespace) -> tuple[Any, tuple[float, flo
         if not args.targets:
             raise _cli_error("a custom scenario needs --targets ANGLE1 ANGLE2 (degrees)")
         targets = (args.targets[0], args.targets[1])
+        bad = [a for a in targets if not 0.0 <= a <= 360.0]
+        if bad:
+            raise _cli_error(
+                f"--targets {bad[0]:g}: target angles are 0..360 deg (from the y axis towards x), "
+                f"got {targets[0]:g} {targets[1]:g}"
+            )
     elif args.targets or args.coils1 or args.coils2:
         raise _cli_error(
             "--targets/--coils1/--coils2 are only for the custom scenario: the paper's scenarios "
@@ -328,6 +334,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from emass.bench.plan import parse_law
 
     scen, targets = _scenario_from_args(args)
+    if not args.timeout > 0:
+        raise _cli_error(f"--timeout must be > 0 s, got {args.timeout:g}")
     law = parse_law(args.law, "--law") if args.law is not None else None
     s = _open_session(args)
     try:
@@ -355,6 +363,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 @_handler
 def cmd_step(args: argparse.Namespace) -> int:
     """Move one magnet by N coils (STEP_MAGNET)."""
+    if not args.settle >= 0:
+        raise _cli_error(f"--settle must be >= 0 s, got {args.settle:g}")
     s = _open_session(args)
     try:
         run_id = s.step_magnet(args.magnet - 1, args.steps)
@@ -408,6 +418,8 @@ def cmd_coil(args: argparse.Namespace) -> int:
 @_handler
 def cmd_monitor(args: argparse.Namespace) -> int:
     """Show and log the live streams without sending any command beyond the handshake."""
+    if args.duration is not None and not args.duration > 0:
+        raise _cli_error(f"--duration must be > 0 s, got {args.duration:g}")
     s = _open_session(args)
     counts: dict[str, int] = {}
     t_end = None if args.duration is None else s.clock.monotonic() + args.duration

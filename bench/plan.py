@@ -346,6 +346,8 @@ def load_plan(path: str | Path) -> Plan:
         raise PlanError(f"cannot read plan file {p}: {exc}") from None
     try:
         data = tomllib.loads(text)
+        return parse_plan(data, str(p))
     except tomllib.TOMLDecodeError as exc:
         raise PlanError(f"plan file {p} is not valid TOML: {exc}") from None
-    return parse_plan(data, str(p))
+    except RecursionError:
+        raise PlanError(f"plan file {p} nests tables or arrays too deeply to be a test plan") from None

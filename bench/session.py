@@ -993,6 +993,8 @@ class Session:
         if scen == Scenario.CUSTOM:
             if targets_deg is None:
                 raise ConfigError("a custom scenario needs target angles (targets_deg)")
+            if not all(math.isfinite(a) and 0.0 <= a <= 360.0 for a in targets_deg):
+                raise ConfigError(f"custom scenario targets must be 0..360 deg, got {tuple(targets_deg)}")
             t1, t2 = (int(round(a * 100)) % 36000 for a in targets_deg)
             return RunScenario(
                 scenario=scen,

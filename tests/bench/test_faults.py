@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 from emass.bench.catalogue import Catalogue
 from emass.bench.cli import main
-from emass.bench.errors import DeviceError, LogWriteError
+from emass.bench.errors import ConfigError, DeviceError, LogWriteError
 from emass.bench.log import LogReader, RecordKind, reserve_path_of, verify
 from emass.bench.session import Session, SessionConfig
 from emass.protocol.frames import Decoder
@@ -406,3 +406,60 @@ def test_an_impossible_parameter_during_a_run_turns_the_coils_off(data_dir: Path
     t_end = tx[-1][0]
     heartbeats = [t for t, ty in tx if ty == [MsgType.HEARTBEAT] and t > t_end - 0.9e9]
     assert len(heartbeats) >= 5, heartbeats  # 0.5 s / 4: about 7 in 0.9 s, not a collapsed rate
+
+
+# ------------------------------------------------------------------------------------------- bad input
+def test_output_piped_into_head_ends_quietly(data_dir: Path) -> None:
+    """`emass runs list | head -1`: the reader goes away; no BrokenPipeError traceback."""
+    cat = Catalogue(data_dir)
+    with cat._tx() as db:  # many rows at once (one transaction): more output than a pipe buffers
+        for i in range(3000):
+            db.execute(
+                "INSERT INTO runs (run_id, session_id, kind, started_wall, status, log_path,"
+                " log_offset_start, start_json) VALUES (?, 's', 'scenario', '2026-01-01T00:00:00', "
+                "'success', '/nonexistent.emlog', 0, '{}')",
+                (f"{i:08x}-0000-0000-0000-000000000000",),
+            )
+    cat.close()
+    env = {**os.environ, "EMASS_DATA_DIR": str(data_dir)}
+    for argv in (["runs", "list", "--limit", "3000"], ["runs", "list", "--limit", "3000", "--json"]):
+        emass = subprocess.Popen(
+            [sys.executable, "-m", "emass", *argv], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE
+        )
+        assert emass.stdout is not None
+        emass.stdout.read(10)
+        emass.stdout.close()  # what `head` does once it has its line
+        _, err = emass.communicate(timeout=60)
+        assert b"Traceback" not in err and b"BrokenPipe" not in err, err.decode()
+        assert emass.returncode == 141, err.decode()
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["run", "1", "--port", SIM, "--timeout", "0"], "--timeout must be > 0 s"),
+        (["run", "1", "--port", SIM, "--timeout", "-1"], "--timeout must be > 0 s"),
+        (["run", "custom", "--port", SIM, "--targets", "400", "-5"], "target angles are 0..360 deg"),
+        (["monitor", "--port", SIM, "--duration", "-1"], "--duration must be > 0 s"),
+        (["step", "1", "2", "--port", SIM, "--settle", "-1"], "--settle must be >= 0 s"),
+    ],
+)
+def test_bad_values_are_refused_before_anything_is_sent(
+    argv: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(argv) == 2
+    _one_error_line(capsys.readouterr().err, message)
+
+
+def test_a_deeply_nested_plan_is_a_plan_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    plan = tmp_path / "deep.toml"
+    plan.write_text("version = 1\nx = " + "[" * 5000 + "]" * 5000 + "\n")
+    assert main(["plan", str(plan), "--check"]) == 2
+    _one_error_line(capsys.readouterr().err, "nests tables or arrays too deeply")
+
+
+def test_the_session_api_refuses_custom_targets_out_of_range(data_dir: Path) -> None:
+    with Session(_cfg(SIM, data_dir)) as s:
+        with pytest.raises(ConfigError, match="0..360"):
+            s.start_scenario(0, targets_deg=(400.0, -5.0))
+        assert s.active_run_id is None
