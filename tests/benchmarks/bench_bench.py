@@ -12,8 +12,9 @@ streams valid frames (TILT_SAMPLE and MAGNET_STATE with consistent counters and 
 * ``ingest_frames_per_s``: the device sends as fast as the socket takes; frames logged per second by the
   session (the log's record count over the measurement window), with the live view on.
 * ``cpu_percent_at_115200``: the device paces its stream to what a 115200-baud 8N1 link carries (11520
-  bytes/s); CPU time of the host process (``time.process_time``, all its threads) per wall second, in % of
-  one core.
+  bytes/s); CPU time of the host process (``time.process_time``, all its threads) and of the live view's
+  writer process (rerun, ``bench/view_writer.py``) per wall second, in % of one core; the writer's share is
+  also reported alone (``view_writer_cpu_percent``).
 * ``frame_to_durable_ms_p99``: time from a frame's arrival (the transport read that returned it) to the end
   of the ``fdatasync`` that made it durable, 99th percentile, at 115200 baud; the same at maximal ingest is
   reported as ``frame_to_durable_ms_p99_at_max_ingest``.
@@ -41,6 +42,17 @@ TARGETS = {
     "cpu_percent_at_115200": ("<=", 10.0),
     "frame_to_durable_ms_p99": ("<=", 50.0),
 }
+
+
+def _process_cpu_s(pid: int | None) -> float:
+    """User + system CPU seconds of another process so far (Linux /proc), 0 if unknown."""
+    if pid is None:
+        return 0.0
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _start_device(mode: str, rate_bytes_s: float) -> tuple[subprocess.Popen[str], int]:
@@ -73,9 +85,11 @@ def _measure(mode: str, rate_bytes_s: float, seconds: float, data_dir: Path) -> 
             time.sleep(0.2)
             rec0, frames0 = s.log.stats.records, s.link.seq.received
             lat0 = len(s.log.stats.latencies_s)
-            w0, c0 = time.monotonic(), time.process_time()
+            writer = getattr(getattr(s._view, "_writer", None), "proc", None)
+            wpid = writer.pid if writer is not None else None
+            w0, c0, v0 = time.monotonic(), time.process_time(), _process_cpu_s(wpid)
             time.sleep(seconds)
-            w1, c1 = time.monotonic(), time.process_time()
+            w1, c1, v1 = time.monotonic(), time.process_time(), _process_cpu_s(wpid)
             rec1, frames1 = s.log.stats.records, s.link.seq.received
             lat = sorted(s.log.stats.latencies_s[lat0:])
             lost = s.link.seq.lost
@@ -95,7 +109,8 @@ def _measure(mode: str, rate_bytes_s: float, seconds: float, data_dir: Path) -> 
         "wall_s": wall,
         "records_logged_per_s": (rec1 - rec0) / wall,
         "frames_per_s": (frames1 - frames0) / wall,
-        "cpu_percent": 100.0 * (c1 - c0) / wall,
+        "cpu_percent": 100.0 * (c1 - c0 + v1 - v0) / wall,
+        "view_writer_cpu_percent": 100.0 * (v1 - v0) / wall,
         "durable_ms_p50": pct(50),
         "durable_ms_p90": pct(90),
         "durable_ms_p99": pct(99),
