@@ -22,6 +22,14 @@ operator would), OK (-> RUN_SCENARIO 5, neutral), stop again; m cycles 1..4, unt
 triggers (default 1000) were ACCEPTED (refusals, e.g. after a device fault on a loaded machine, are counted
 and the cycle repeated). Each executed trigger is paired with the first RUN_SCENARIO frame of its scenario
 stamped after its arrival.
+
+Then the real-fault watchers (``--watcher-cycles`` each, default 100), with their default thresholds: a
+pymavlink "autopilot" (system 1, component 1, armed) streams ESC_STATUS and SERVO_OUTPUT_RAW at
+``--telemetry-hz`` (50); in each cycle one motor's rpm collapses (``esc-status``) or its output saturates
+(``motor-output``) until the scenario's RUN_SCENARIO is on the link, then OK returns to neutral. Two figures
+per watcher: *detection* from the first faulty sample sent (the condition's onset) to RUN_SCENARIO, which
+includes the watcher's hold time (0.2 s rpm, 0.3 s outputs) and up to one sample period by design; and
+*processing* from the sample that completed the hold (its ``rx_monotonic_ns``) to RUN_SCENARIO.
 """
 
 from __future__ import annotations
@@ -121,10 +129,61 @@ def _cpu_times() -> tuple[float, float]:
     return sum(fields) - idle, sum(fields)
 
 
-def run_benchmark(cycles: int, workdir: Path) -> dict[str, Any]:
+class FakeAutopilot:
+    """System 1 / component 1, armed: streams ESC_STATUS and SERVO_OUTPUT_RAW; one motor can be failed."""
+
+    def __init__(self, port: int, rate_hz: float, dialect: str) -> None:
+        from pymavlink import mavutil
+
+        self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1,
+                                               source_component=1, dialect=dialect)
+        self.period_s = 1.0 / rate_hz
+        self.failed: tuple[str, int] | None = None  # ("rpm" | "output", motor 1..4)
+        self.onset_ns: int | None = None  # monotonic_ns just before the first faulty sample was sent
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def fail(self, kind: str, motor: int) -> None:
+        self.onset_ns = None
+        self.failed = (kind, motor)
+
+    def _run(self) -> None:
+        mav = self.conn.mav
+        next_hb = 0.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now >= next_hb:
+                mav.heartbeat_send(2, 12, 128 | 1, 0, 4)  # quadrotor, PX4, armed
+                next_hb = now + 0.5
+            failed = self.failed
+            rpm = [5000, 5000, 5000, 5000]
+            out = [1500, 1500, 1500, 1500]
+            if failed is not None:
+                kind, motor = failed
+                if kind == "rpm":
+                    rpm[motor - 1] = 100
+                else:
+                    out = [1450, 1450, 1450, 1450]
+                    out[motor - 1] = 1990
+                if self.onset_ns is None:
+                    self.onset_ns = time.monotonic_ns()
+            mav.esc_status_send(0, 0, rpm, [16.0] * 4, [3.0] * 4)
+            mav.servo_output_raw_send(0, 0, *out, 0, 0, 0, 0)
+            self._stop.wait(self.period_s)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        self.conn.close()
+
+
+def run_benchmark(cycles: int, workdir: Path, watcher_cycles: int = 100,
+                  telemetry_hz: float = 50.0) -> dict[str, Any]:
     from emass.bench.mavlink_dialect import DIALECT_NAME, load_dialect
     from emass.bench.mavlink_session import SessionFaultTarget
     from emass.bench.mavlink_trigger import MAV_RESULT_ACCEPTED, MavlinkTrigger, TriggerConfig
+    from emass.bench.mavlink_watchers import WatcherConfig
     from emass.bench.session import Session, SessionConfig
     from pymavlink import mavutil
 
@@ -159,8 +218,10 @@ def run_benchmark(cycles: int, workdir: Path) -> dict[str, Any]:
                 f"{name}: {fields.get('reason', '')}") if name.startswith("link_") and name != "link_stats"
                 else None)
             target = SessionFaultTarget(session)
+            # the watchers look only at system 1 / component 1: the GCS (255) triggers cannot reach them
             endpoint = MavlinkTrigger(TriggerConfig(mav_url=f"udpin:127.0.0.1:{mav_port}",
-                                                    failure_enabled=True, telemetry_rate_hz=4.0),
+                                                    failure_enabled=True, telemetry_rate_hz=4.0,
+                                                    watchers=WatcherConfig.parse("esc-status,motor-output")),
                                       target).start()
             gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{mav_port}", source_system=255,
                                              source_component=190, dialect=DIALECT_NAME)
@@ -210,6 +271,33 @@ def run_benchmark(cycles: int, workdir: Path) -> dict[str, Any]:
                     failures += 1
                 stop_and_rearm()
             wall_s = time.monotonic() - t0
+            # the watchers: onset of the fault -> trip, cycle by cycle
+            watcher_onsets: list[tuple[str, int, int]] = []  # (watcher, onset_ns, trigger_log index)
+            watcher_misses = 0
+            if watcher_cycles > 0:
+                fc = FakeAutopilot(mav_port, telemetry_hz, DIALECT_NAME)
+                time.sleep(0.3)  # armed, every motor reported
+                try:
+                    for i in range(2 * watcher_cycles):
+                        kind, watcher = (("rpm", "esc-status"), ("output", "motor-output"))[i % 2]
+                        motor = i // 2 % 4 + 1
+                        n_before = len(endpoint.trigger_log)
+                        fc.fail(kind, motor)
+                        end = time.monotonic() + 3.0
+                        while time.monotonic() < end and len(endpoint.trigger_log) == n_before:
+                            time.sleep(0.0005)
+                        fc.failed = None
+                        if len(endpoint.trigger_log) == n_before or fc.onset_ns is None:
+                            watcher_misses += 1
+                        else:
+                            watcher_onsets.append((watcher, fc.onset_ns, n_before))
+                        stop_and_rearm()
+                        if trigger(0, motor) != MAV_RESULT_ACCEPTED:
+                            failures += 1
+                        stop_and_rearm()
+                        time.sleep(2.5 / telemetry_hz)  # normal samples again before the next onset
+                finally:
+                    fc.close()
             busy1, total1 = _cpu_times()
             load_after = os.getloadavg()
             endpoint.stop()
@@ -239,9 +327,12 @@ def run_benchmark(cycles: int, workdir: Path) -> dict[str, Any]:
     ok_ms: list[float] = []
     endpoint_ms: list[float] = []
     session_ms: list[float] = []  # session call -> RUN_SCENARIO on the link (the bench session's share)
+    detection_ms: dict[str, list[float]] = {"esc-status": [], "motor-output": []}
+    processing_ms: dict[str, list[float]] = {"esc-status": [], "motor-output": []}
+    onset_of = {index: (watcher, onset_ns) for watcher, onset_ns, index in watcher_onsets}
     j = 0
     unpaired_frames = 0
-    for info, action, called_ns in triggers:
+    for k, (info, action, called_ns) in enumerate(triggers):
         expected = 5 if action == "neutral" else {"I": 1, "II": 2, "III": 3, "IV": 4}[action.split()[1]]
         while j < len(frames) and (frames[j][0] < info.rx_monotonic_ns or frames[j][2] != expected):
             j += 1
@@ -250,6 +341,12 @@ def run_benchmark(cycles: int, workdir: Path) -> dict[str, Any]:
             raise RuntimeError(f"no RUN_SCENARIO {expected} on the link after the trigger {action}")
         t_ns = frames[j][0]
         j += 1
+        if info.source.startswith("watcher:"):
+            watcher, onset_ns = onset_of.get(k, (info.source.split(":", 1)[1], None))
+            processing_ms[watcher].append((t_ns - info.rx_monotonic_ns) / 1e6)
+            if onset_ns is not None:
+                detection_ms[watcher].append((t_ns - onset_ns) / 1e6)
+            continue
         (ok_ms if action == "neutral" else off_ms).append((t_ns - info.rx_monotonic_ns) / 1e6)
         # the endpoint's share: datagram readable -> the session's start_scenario/neutral called
         endpoint_ms.append((called_ns - info.rx_monotonic_ns) / 1e6)
@@ -266,6 +363,13 @@ def run_benchmark(cycles: int, workdir: Path) -> dict[str, Any]:
         "all_triggers": summary(both),
         "endpoint_share_ms": summary(endpoint_ms),
         "session_share_ms": summary(session_ms),
+        "watchers": {w: {"detection_ms": summary(detection_ms[w]) if detection_ms[w] else None,
+                         "processing_ms": summary(processing_ms[w]) if processing_ms[w] else None}
+                     for w in detection_ms},
+        "watcher_detection_ms_p50": {w: summary(v)["p50"] for w, v in detection_ms.items() if v},
+        "watcher_detection_ms_p99": {w: summary(v)["p99"] for w, v in detection_ms.items() if v},
+        "watcher_cycles_missed": watcher_misses,
+        "watcher_telemetry_hz": telemetry_hz,
         "cycles": attempts,
         "failed_triggers": failures,
         "unpaired_run_scenario_frames": unpaired_frames,
@@ -290,6 +394,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("build/bench/mavlink.json"))
     parser.add_argument("--cycles", type=int, default=1000, help="OFF triggers to measure (>= 1000 for the "
                         "issue's figure); each cycle also measures one OK trigger")
+    parser.add_argument("--watcher-cycles", type=int, default=100,
+                        help="fault onsets per watcher (esc-status, motor-output); 0 = skip")
+    parser.add_argument("--telemetry-hz", type=float, default=50.0,
+                        help="rate of the fake autopilot's ESC_STATUS / SERVO_OUTPUT_RAW (50)")
     parser.add_argument("--relay", help=argparse.SUPPRESS)
     parser.add_argument("--stamps", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -297,7 +405,7 @@ def main(argv: list[str] | None = None) -> int:
         return relay_main(args.relay, args.stamps)
     clear(args.out)
     with tempfile.TemporaryDirectory(prefix="emass-bench-mavlink-") as tmp:
-        result = run_benchmark(args.cycles, Path(tmp))
+        result = run_benchmark(args.cycles, Path(tmp), args.watcher_cycles, args.telemetry_hz)
     write_json(args.out, result)
     off, ok = result["off_triggers"], result["ok_triggers"]
     print(f"trigger -> RUN_SCENARIO on the coil-driver link, {off['n']} OFF triggers: "
@@ -312,6 +420,13 @@ def main(argv: list[str] | None = None) -> int:
     ss = result["session_share_ms"]
     print(f"  and the bench session (start_scenario called -> frame on the link): p50 {ss['p50']:.3f} ms, "
           f"p99 {ss['p99']:.3f} ms")
+    for name, w in result["watchers"].items():
+        det, proc = w["detection_ms"], w["processing_ms"]
+        if det and proc:
+            hz = result["watcher_telemetry_hz"]
+            print(f"  watcher {name} ({det['n']} onsets at {hz:g} Hz): fault onset -> "
+                  f"RUN_SCENARIO p50 {det['p50']:.1f} ms, p99 {det['p99']:.1f} ms (hold included); "
+                  f"completing sample -> RUN_SCENARIO p50 {proc['p50']:.3f} ms, p99 {proc['p99']:.3f} ms")
     m = result["machine"]
     print(f"  machine: load average (1/5/15 min) {m['load_average_1_5_15_before']} before, "
           f"{m['load_average_1_5_15_after']} after, on {m['cpus']} CPUs; all CPUs "
