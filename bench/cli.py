@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import os
 import sys
 
@@ -29,11 +30,52 @@ SUBCOMMAND_MODULES: list[str] = [
 ]
 
 
+# The top-level commands of the modules above, in their order, with their one-line help: `emass --help`
+# lists them and `emass COMMAND ...` imports only COMMAND's module (importing every part costs more than
+# the interpreter's start). A module not named here is imported for every command, as before; a test
+# (tests/bench/test_startup.py) checks this table against what the modules register.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "protocol": ("emass.protocol.cli", "decode captures, listen to a link, encode messages"),
+    "sim": ("emass.sim_backend.cli", "physics simulation and the simulated coil driver"),
+    "devices": ("emass.bench.commands", "list serial ports and simulated backends"),
+    "run": ("emass.bench.commands", "run one malfunction scenario"),
+    "step": ("emass.bench.commands", "step one magnet by N coils"),
+    "coil": ("emass.bench.commands", "energise one coil (manual jog, with limits)"),
+    "monitor": ("emass.bench.commands", "show and log the live streams"),
+    "plan": ("emass.bench.commands", "run a TOML test plan (each scenario step becomes a run)"),
+    "runs": ("emass.bench.commands", "the run catalogue: list, show"),
+    "log": ("emass.bench.commands", "run logs: verify, recover, export"),
+    "replay": ("emass.bench.commands", "replay a run through the live view or to a port"),
+    "mavlink": (
+        "emass.bench.mavlink_cli",
+        "MAVLink fault trigger: a motor failure on the vehicle's network starts its scenario",
+    ),
+    "flash": (
+        "emass.bench.flash",
+        "write the coil-driver firmware to an Arduino Mega 2560 (avrdude, stk500v2 bootloader)",
+    ),
+    "emu": ("emass.sim_backend.emu.cli", "the firmware binary in the simavr emulator, with the physics"),
+    "analyze": (
+        "emass.analysis.cli",
+        "compare runs with their re-simulation: metrics.json, HTML report, .rrd",
+    ),
+    "fit": (
+        "emass.analysis.cli",
+        "identify friction, damping, force scale, gate latency, pendulum from runs",
+    ),
+    "summary": ("emass.analysis.cli", "summary table across runs from the catalogue"),
+    "sweep": ("emass.sweep.cli", "run a parameter sweep / Monte Carlo on Dask (or: sweep report DIR)"),
+}
+
+
 class CliError(Exception):
     """A user-facing error: printed as ``emass: error: ...`` with exit status 2."""
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: list[str] | None = None, *, lazy: bool = False) -> argparse.ArgumentParser:
+    """The ``emass`` parser with every part's commands. ``lazy``: only the module of the command ``argv``
+    names (none for ``emass --help``) is imported; the other commands of :data:`COMMANDS` are listed with
+    their help but have no options (enough to print the top-level help or to parse the chosen command)."""
     parser = argparse.ArgumentParser(
         prog="emass",
         description="E-MASS Bench: drive, simulate, log and analyse the electromagnetic CoG-shifting "
@@ -41,7 +83,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"emass {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    chosen = _command_named(sys.argv[1:] if argv is None else argv) if lazy else None
     for name in SUBCOMMAND_MODULES:
+        listed = [cmd for cmd, (module, _) in COMMANDS.items() if module == name]
+        if lazy and listed and chosen not in listed:
+            if importlib.util.find_spec(name) is not None:  # a partial checkout lists what it has
+                for cmd in listed:
+                    sub.add_parser(cmd, help=COMMANDS[cmd][1], add_help=False)
+            continue
         try:
             mod = importlib.import_module(name)
         except ModuleNotFoundError as exc:
@@ -52,8 +101,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _command_named(argv: list[str]) -> str | None:
+    """The command in ``argv``: its first word that is not an option (the top-level options take no value)."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    parser = build_parser(argv, lazy=True)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
