@@ -5,14 +5,13 @@ driver is that code compiled for this machine (as ArduPilot SITL runs the autopi
 sensors), and ``emu://`` is the same code as the AVR binary in simavr. They differ only in timing fidelity:
 here a main-loop pass takes ``loop_us`` of device time, the physics advances in windows of ``step_us``.
 
-Each window [t, t + step]: the host bytes that arrive in it enter the firmware's receiver with their arrival
-times; the firmware runs its main loop through the window; the plant then advances through the same
-window with the coil outputs the firmware switched, each change at its instant (piecewise, so the coils act
-exactly when the firmware switched them); the gate edges of the window go to the firmware's gate sampler
-with their times (it takes them in its next passes, as from the Mega's sampling ISR ring: an edge reaches
-the estimator up to one window late, timestamped exactly); the bytes the firmware sent go onto the link at
-the times it wrote them. While the magnets rest under unchanged coil outputs, windows grow to
-``IDLE_STEP_S``.
+The host's bytes enter the firmware's receiver with their arrival times; the co-simulation loop
+(``cosim.c``, :mod:`emass.sim_backend.cosim`) then runs windows of firmware passes and plant steps in C:
+each window [t, t + step] the firmware runs through the window, the plant follows with the coil outputs
+the firmware switched, each change at its instant, and the gate edges go to the firmware's gate sampler
+with their times (an edge reaches the estimator up to one window late, timestamped exactly, as from the
+Mega's sampling ISR ring). While the magnets rest under unchanged coil outputs, windows grow to
+``IDLE_STEP_S``. The bytes the firmware sent go onto the link at the times it wrote them.
 
 Nothing here reads the wall clock, so the same run gives the same bytes on any machine.
 """
@@ -34,17 +33,21 @@ from emass.protocol.messages import (
     ResetCause,
     ScenarioState,
 )
+from emass.sim_backend.cosim import CoSim
 from emass.sim_backend.link import ImpairedLink
 from emass.sim_backend.sitl import Firmware, FirmwareStatus
 
 IDLE_STEP_S = 0.01
 """Longest window while both magnets rest under unchanged coil outputs (nothing can move)."""
-IMU_PERIOD_S = 0.005
-"""The plant's tilt is read for the accelerometer this often (the firmware's TWI reads at 200 Hz)."""
 ACCEL_LSB_PER_G = 16384.0
 """MPU-6050 at +-2 g."""
 DEFAULT_BAUD = 115200
 """The rig's serial link (USB and the HC-05)."""
+HOST_SLICE_US = 20_000
+"""While host bytes are in flight the co-simulation runs in slices of this much device time, each with
+the bytes that have arrived by its end in the receiver."""
+MAX_SLICE_US = 100_000
+"""Longest run of the co-simulation between two takes of the firmware's output (its buffer is finite)."""
 
 
 def git_build_hash() -> bytes:
@@ -145,12 +148,7 @@ class SimDevice:
         self.t_s = start_s
         self._boot_s = start_s
         self._us = 0  # device time since boot, us, not wrapped
-        self._plant_us = 0  # the plant's time, us (it may lag while nothing moves)
         self._coil_on_a = mechanism.drive.max_current_a
-        self._currents = [0.0] * n
-        self._energised = 0
-        self._coils_changed = False  # the outputs changed since the plant's last step
-        self._next_imu_us = 0
         self.counters = DeviceCounters()
         self._tx_decoder = Decoder("to_host") if self.options.record_tx else None
         self._rx_decoder = Decoder("to_device") if self.options.record_tx else None
@@ -161,8 +159,11 @@ class SimDevice:
             reset_cause=int(ResetCause.POWER_ON), gate_levels=gate_levels, start_us=0,
             pass_us=self.options.loop_us, baud=(baud, baud), imu_present=self.options.imu,
             force_ideal=self.options.ideal_sensing)
-        self._step_us = max(1, int(round(self.options.step_s * 1e6)))
-        self._feed_accel()
+        self._cosim = CoSim(self.firmware, self.plant, step_us=max(1, int(round(self.options.step_s * 1e6))),
+                            idle_us=int(IDLE_STEP_S * 1e6), imu=self.options.imu,
+                            ideal_sensing=self.options.ideal_sensing,
+                            coil_on_a=self._coil_on_a, accel_lsb_per_g=ACCEL_LSB_PER_G)
+        self._cosim.feed_accel()
         self._collect()  # FAULT RESET, the coils-off of begin()
 
     # ================================================================== time
@@ -170,15 +171,23 @@ class SimDevice:
     def run_until(self, t_s: float, stop_on_tx: bool = False) -> float:
         """Run firmware, plant and link up to simulation time ``t_s`` (or the end of the pass that
         reaches it: the device may be up to one main-loop pass ahead), or with ``stop_on_tx`` only until
-        the end of the first pass that sent bytes; returns the simulation time reached."""
+        the end of the first window that sent bytes; returns the simulation time reached."""
         target = int(math.floor((t_s - self._boot_s) * 1e6 + 1e-6))
-        step_us = max(1, int(round(self.options.step_s * 1e6)))
-        idle_us = int(IDLE_STEP_S * 1e6)
+        cosim = self._cosim
         while self._us < target:
-            quiet = self._resting_under_same_coils()
-            end = min(target, self._us + (idle_us if quiet else step_us))
-            if self._window(end, stop_on_tx) and stop_on_tx:
+            # host bytes enter the receiver with their arrival times; while some are in flight, in slices
+            # (the receiver holds what is on the wire, not a whole backlog)
+            in_flight = self.link.to_device.next_arrival_s() is not None
+            end = min(target, self._us + (HOST_SLICE_US if in_flight else MAX_SLICE_US))
+            self._feed_host(end)
+            stopped = cosim.run(end, stop_on_tx)
+            self._us = cosim.us
+            self.t_s = self._boot_s + self._us * 1e-6
+            sent = self._collect()
+            if stopped or (sent and stop_on_tx):
                 break
+        self.counters.windows = cosim.windows
+        self.counters.plant_steps = cosim.plant_steps
         # the target microsecond is reached: that is the target (float times differ in their last bits)
         return t_s if self._us >= target else self.t_s
 
@@ -186,62 +195,6 @@ class SimDevice:
         """A u32 device time near now as microseconds since boot."""
         d = (t_us - self._us) & 0xFFFF_FFFF
         return self._us + (d - (1 << 32) if d >= 1 << 31 else d)
-
-    def _plant_resting(self) -> bool:
-        v = self.plant.velocities_deg_s
-        return v[0] == 0.0 and v[1] == 0.0
-
-    def _resting_under_same_coils(self) -> bool:
-        """Both magnets at rest after a step under the coil outputs they still have: a fixed point of the
-        mechanism (static friction holds them, the kernel's stick-slip is exact), so nothing moves until
-        the firmware switches a coil."""
-        return not self._coils_changed and self._plant_resting()
-
-    def _window(self, end_us: int, stop_on_tx: bool = False) -> bool:
-        """One co-simulation window (the module docstring); True if it sent bytes."""
-        fw = self.firmware
-        self.counters.windows += 1
-        self._feed_host(end_us)
-        reached_us = self._unwrap(fw.run(end_us, stop_on_tx))
-        events = fw.take_coils()
-        if events:
-            for t, energised, negative in events:
-                self._advance_plant(self._unwrap(t), force=True)
-                self._set_coils(energised, negative)
-        # the plant follows at least every step_s (a window cut short by output does not step it)
-        if reached_us - self._plant_us >= self._step_us:
-            self._advance_plant(reached_us)
-            if self._energised or self.options.ideal_sensing:
-                self._feed_truth()
-        self._us = reached_us
-        self.t_s = self._boot_s + reached_us * 1e-6
-        if reached_us >= self._next_imu_us:
-            self._feed_accel()
-        return self._collect()
-
-    def _advance_plant(self, t_us: int, force: bool = False) -> None:
-        """Bring the plant to ``t_us``. While both magnets rest under unchanged coil outputs, nothing can
-        change but the damped tilt and the coil temperatures (exact exponentials for constant currents), so
-        the plant is then advanced at the latest every IDLE_STEP_S, or when a coil switches."""
-        dt_us = t_us - self._plant_us
-        if dt_us <= 0:
-            return
-        if not force and dt_us < IDLE_STEP_S * 1e6 and self._resting_under_same_coils():
-            return
-        self._plant_us = t_us
-        self._coils_changed = False
-        self.counters.plant_steps += 1
-        fw = self.firmware
-        for edge in self.plant.advance(dt_us * 1e-6):
-            fw.gate(int(round(edge.t_s * 1e6)), edge.gate, edge.blocked)
-
-    def _set_coils(self, energised: int, negative: int) -> None:
-        self._energised = energised
-        self._coils_changed = True
-        i = self._coil_on_a
-        self._currents = [0.0 if not energised >> c & 1 else (-i if negative >> c & 1 else i)
-                          for c in range(self.coil_count)]
-        self.plant.set_coil_currents(self._currents)
 
     def _feed_host(self, end_us: int) -> None:
         """Host bytes that reach the device by ``end_us`` enter the firmware's receiver at their arrival."""
@@ -253,25 +206,6 @@ class SimDevice:
                 for f in self._rx_decoder.feed(data):
                     self.counters.frames_received += 1
                     self.counters.rx_log.append((f.seq, int(f.type)))
-
-    def _feed_accel(self) -> None:
-        """The plant's tilt as MPU-6050 counts: roll about x, pitch about y (as emu://'s co-simulation)."""
-        self._next_imu_us = self._us + int(IMU_PERIOD_S * 1e6)
-        if not self.options.imu:
-            return
-        self._advance_plant(self._us, force=True)
-        roll, pitch = self.plant.tilt_deg()
-        r, p = math.radians(roll), math.radians(pitch)
-        g = ACCEL_LSB_PER_G
-        self.firmware.accel(round(-math.sin(p) * g), round(math.sin(r) * math.cos(p) * g),
-                            round(math.cos(r) * math.cos(p) * g))
-
-    def _feed_truth(self) -> None:
-        """The plant's positions for a scenario run with ideal sensing (the firmware ignores them else)."""
-        a = self.plant.angles_deg
-        v = self.plant.velocities_deg_s
-        self.firmware.truth((int(round(a[0] * 1e4)), int(round(a[1] * 1e4))),
-                            (int(round(v[0] * 1e3)), int(round(v[1] * 1e3))))
 
     def _collect(self) -> bool:
         """The firmware's bytes onto the link, at the device times they were written; True if any."""
@@ -318,7 +252,8 @@ class SimDevice:
     @property
     def coil_currents_a(self) -> list[float]:
         """The currents the coils carry now (A): the firmware's outputs at the driver's on-current."""
-        return list(self._currents)
+        e, neg, i = self._cosim.energised, self._cosim.negative, self._coil_on_a
+        return [0.0 if not e >> c & 1 else (-i if neg >> c & 1 else i) for c in range(self.coil_count)]
 
     @property
     def estimates_deg(self) -> tuple[float, float]:

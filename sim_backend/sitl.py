@@ -25,7 +25,7 @@ from pathlib import Path
 
 from emass.protocol.errors import EmassError
 
-ABI = 2
+ABI = 3
 """EMASS_SITL_ABI of emass_sitl.h this module speaks."""
 
 
@@ -149,6 +149,10 @@ def lib() -> C.CDLL:
             L.emass_sitl_take_tx.restype = u32
             L.emass_sitl_take_coils.argtypes = [vp, C.POINTER(u32), C.POINTER(u32), C.POINTER(u32), u32]
             L.emass_sitl_take_coils.restype = u32
+            L.emass_sitl_tx_chunks.argtypes = [vp, u8]
+            L.emass_sitl_tx_chunks.restype = u32
+            L.emass_sitl_next_accel_us.argtypes = [vp]
+            L.emass_sitl_next_accel_us.restype = u32
             L.emass_sitl_get_status.argtypes = [vp, C.POINTER(Status)]
             L.emass_sitl_param.argtypes = [vp, u8]
             L.emass_sitl_param.restype = C.c_float
@@ -213,6 +217,11 @@ class Firmware:
         self._run = L.emass_sitl_run
         self._take_coils = L.emass_sitl_take_coils
         self._take_tx = L.emass_sitl_take_tx
+
+    @property
+    def address(self) -> int:
+        """Address of the device's memory (for the C co-simulation loop)."""
+        return int(self._ptr.value or 0)
 
     def rx(self, link: int, data: bytes, t_us: int, dt_ns: int = 0) -> int:
         """Bytes arriving on ``link`` from device time ``t_us``, one every ``dt_ns``; returns how many

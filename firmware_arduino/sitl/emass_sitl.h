@@ -9,9 +9,10 @@
  * caller-owned memory of emass_sitl_size() bytes, so a copy of that memory is a snapshot of the device.
  *
  * Board model (sitl_board.cpp): one main-loop pass takes pass_us of device time; gates are sampled on a
- * 50 kHz grid like the Mega's timer ISR (edge times rounded up to the next 20 us sample); the accelerometer
- * is read every 5 ms like the TWI reader; each UART transmits at its baud rate (10 bits a byte; 0 =
- * unlimited) from a 256-byte ring like the Mega's.
+ * 50 kHz grid like the Mega's timer ISR (an edge is seen at the next 20 us sample and stamped, as
+ * board_mega.cpp does, at the middle of the period before it); the accelerometer is read every 5 ms like
+ * the TWI reader (emass_sitl_next_accel_us tells when); each UART transmits at its baud rate (10 bits a
+ * byte; 0 = unlimited) from a 256-byte ring like the Mega's.
  */
 #ifndef EMASS_SITL_H
 #define EMASS_SITL_H
@@ -23,7 +24,7 @@
 extern "C" {
 #endif
 
-#define EMASS_SITL_ABI 2
+#define EMASS_SITL_ABI 3
 
 typedef struct {
   uint16_t capabilities; /* Capability bits announced in HELLO_REPLY (IMU follows imu_present) */
@@ -82,6 +83,11 @@ uint32_t emass_sitl_run(void* s, uint32_t until_us, uint32_t flags);
  * time and length. Returns the number of chunks (at most chunk_cap; the rest stay for the next call). */
 uint32_t emass_sitl_take_tx(void* s, uint8_t link, uint8_t* out, uint32_t out_cap, uint32_t* chunk_t_us,
                             uint16_t* chunk_len, uint32_t chunk_cap);
+/* Chunks `link` has written and the caller has not taken yet. */
+uint32_t emass_sitl_tx_chunks(const void* s, uint8_t link);
+/* Device time from which the next main-loop pass reads the accelerometer (the caller feeds the reading
+ * for that instant). */
+uint32_t emass_sitl_next_accel_us(const void* s);
 /* Takes the coil output changes since the last call (time, energised, negative). Returns their number. */
 uint32_t emass_sitl_take_coils(void* s, uint32_t* t_us, uint32_t* energised, uint32_t* negative,
                                uint32_t cap);

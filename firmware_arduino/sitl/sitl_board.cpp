@@ -132,7 +132,9 @@ class SitlBoard : public emass::fw::Hal {
     uint32_t i = gate_head_;
     if (dt_us(now_, gate_t_[i]) < 0) return false;  // not sampled yet
     *blocked = gate_b_[i];
-    *t = gate_t_[i];
+    // as board_mega.cpp: the edge happened within the sampling period before the sample, its estimate is
+    // the middle of that period
+    *t = gate_t_[i] - kGateSampleUs / 2;
     gate_head_ = (gate_head_ + 1) % kGateFifo;
     --gate_count_;
     return true;
@@ -241,6 +243,11 @@ class SitlBoard : public emass::fw::Hal {
     t.n_chunks -= n;
     return n;
   }
+
+  uint32_t tx_chunks(uint8_t link) const { return tx_[link % kLinks].n_chunks; }
+
+  // the first pass at or after this time reads the accelerometer
+  uint32_t next_accel_us() const { return imu_started_ ? imu_last_us_ + kImuPeriodUs : now_; }
 
   uint32_t take_coils(uint32_t* t, uint32_t* e, uint32_t* neg, uint32_t cap) {
     uint32_t n = coil_count_ < cap ? coil_count_ : cap;
@@ -372,6 +379,10 @@ uint32_t emass_sitl_take_tx(void* s, uint8_t link, uint8_t* out, uint32_t out_ca
 uint32_t emass_sitl_take_coils(void* s, uint32_t* t_us, uint32_t* energised, uint32_t* negative, uint32_t cap) {
   return board(s)->take_coils(t_us, energised, negative, cap);
 }
+
+uint32_t emass_sitl_tx_chunks(const void* s, uint8_t link) { return board(s)->tx_chunks(link); }
+
+uint32_t emass_sitl_next_accel_us(const void* s) { return board(s)->next_accel_us(); }
 
 void emass_sitl_get_status(const void* s, emass_sitl_status* out) { board(s)->status(out); }
 

@@ -35,10 +35,6 @@ def _runs(recs: list[dict]) -> list:
     return [r for rec in recs for r in load_runs(rec["log"])]
 
 
-PENDULUM_BIASED = ("pivot_to_cog_m", "tilt_damping_ratio")
-"""Identified from TILT_SAMPLE, whose timing the simulated board gets ~2 ms late (the xfail below)."""
-
-
 def test_self_check_identifies_the_perturbed_parameters_within_5_percent(
         truth_runs: tuple[Path, Path, list[dict], list[dict]], tmp_path: Path) -> None:
     data, _, fit_recs, held_recs = truth_runs
@@ -76,23 +72,20 @@ def test_self_check_confidence_intervals_cover_the_truth(
     result = fit_runs(_runs(fit_recs), ALL, jackknife=True)
     for n in ALL:
         lo, hi = result.ci95[n]
-        if n not in PENDULUM_BIASED:
-            # widened by the simulated board's systematic part (analysis_helpers)
-            slack = SIM_GATE_STAMP_S if n == "gate_latency_s" else SIM_SYSTEMATIC_REL * TRUTH_PARAMS[n]
-            assert lo - slack <= TRUTH_PARAMS[n] <= hi + slack, (n, result.ci95[n])
+        # widened by the simulated board's systematic part (analysis_helpers)
+        slack = SIM_GATE_STAMP_S if n == "gate_latency_s" else SIM_SYSTEMATIC_REL * TRUTH_PARAMS[n]
+        assert lo - slack <= TRUTH_PARAMS[n] <= hi + slack, (n, result.ci95[n])
         # and the intervals are informative (the damping ratio: see the module docstring)
         width = 0.5 if n == "tilt_damping_ratio" else 0.1  # within +-5% of the value
         assert hi - lo < width * TRUTH_PARAMS[n], (n, result.ci95[n])
 
 
-@pytest.mark.xfail(reason="the simulated board's accelerometer is fed every 5 ms and read by the firmware "
-                   "every 5 ms on its own schedule (sim_backend/device.py): TILT_SAMPLE lags the plant by "
-                   "~2 ms, which biases the pendulum's fit by ~1 % (pivot) beyond its interval", strict=False)
 def test_self_check_pendulum_confidence_intervals_cover_the_truth(
         truth_runs: tuple[Path, Path, list[dict], list[dict]]) -> None:
+    """TILT_SAMPLE as the rig's: the accelerometer reading of the instant the firmware reads it."""
     _, _, fit_recs, _ = truth_runs
     result = fit_runs(_runs(fit_recs), ALL, jackknife=True)
-    for n in PENDULUM_BIASED:
+    for n in ("pivot_to_cog_m", "tilt_damping_ratio"):
         lo, hi = result.ci95[n]
         assert lo <= TRUTH_PARAMS[n] <= hi, (n, result.ci95[n])
 
