@@ -66,6 +66,39 @@ def _fast_config(cfg: MechanismConfig, params: dict[str, Any]) -> MechanismConfi
                                        for s, kv in by_section.items()})
 
 
+# config and law keys that set one field of the kernel's per-run struct (as Model.run_struct does)
+RUN_FIELDS = {
+    "masses.magnet_mass_kg": "mass_kg", "mechanics.friction_coefficient": "mu",
+    "mechanics.static_friction_ratio": "mu_static_ratio", "mechanics.damping_n_s_per_m": "b",
+    "mechanics.gravity_m_s2": "g", "mechanics.force_scale": "force_scale",
+    "simulation.settle_tolerance_m": "settle_tol_m", "drive.supply_voltage_v": "supply_v",
+    "drive.switch_drop_v": "switch_drop_v", "law.brake_decel_m_s2": "brake_decel_m_s2",
+    "law.switch_ahead_m": "switch_ahead_m", "law.hold_enter_m": "hold_enter_m",
+    "law.hold_enter_v_m_s": "hold_enter_v", "law.hold_exit_m": "hold_exit_m", "law.dwell_s": "dwell_s",
+}
+_LIMITS = ("drive.max_current_a", "law.hold_current_a")  # i_max, and the holding current capped by it
+_NO_RUN = ("masses.coils_and_tube_mass_kg", "masses.non_moving_mass_kg", "masses.drone_mass_kg",
+           "drive.copper_temp_coeff_per_k")
+
+
+def _no_run_effect(name: str) -> bool:
+    """Keys the kernel does not read (they change only the row: CoG denominator, mass, thermal limits)."""
+    return name in _NO_RUN or name.startswith(("thermal.", "sensors."))
+
+
+def _apply_run_fields(run: K.Run, params: dict[str, Any]) -> None:
+    """Set a copied base run's fields for the point's per-run keys (the fast path of run_struct)."""
+    for name, v in params.items():
+        field = RUN_FIELDS.get(name)
+        if field is not None:
+            setattr(run, field, v)
+    if "drive.max_current_a" in params or "law.hold_current_a" in params:
+        i_max = params.get("drive.max_current_a", run.i_max)
+        hold = params.get("law.hold_current_a", ImprovedParams().hold_current_a)
+        run.i_max = i_max
+        run.hold_current_a = min(hold, i_max)
+
+
 def law_for(kind: str, scenario: int, params: dict[str, Any]) -> LawSpec:
     sc = SCENARIOS[scenario]
     tuning = {k[4:]: v for k, v in params.items() if k.startswith("law.")}
@@ -101,13 +134,24 @@ def run_points(spec: SweepSpec, pts: list[Point]) -> list[dict[str, Any]]:
                 rows[k] = _error_row(spec, pts[k], base, f"invalid: {exc}")
             continue
         runs: list[tuple[int, K.Run, MechanismConfig]] = []
+        base_run = None
         for k in idx:
             p = pts[k]
             try:
-                cfg = _fast_config(model.cfg, p.params)
-                view = copy.copy(model)
-                view.cfg = cfg
-                run = view.run_struct(law_for(law_kind, scenario, p.params), spec.duration_s)
+                fast = all(_is_model_key(n) or n in RUN_FIELDS or n in _LIMITS or _no_run_effect(n)
+                           for n in p.params)
+                cfg = _fast_config(model.cfg, p.params) if any(
+                    n.startswith(("masses.", "thermal.")) for n in p.params) else model.cfg
+                if fast:
+                    if base_run is None:
+                        view = copy.copy(model)
+                        base_run = view.run_struct(law_for(law_kind, scenario, {}), spec.duration_s)
+                    run = K.Run.from_buffer_copy(base_run)
+                    _apply_run_fields(run, p.params)
+                else:
+                    view = copy.copy(model)
+                    view.cfg = _fast_config(model.cfg, p.params)
+                    run = view.run_struct(law_for(law_kind, scenario, p.params), spec.duration_s)
             except (ConfigError, ValueError, TypeError) as exc:
                 rows[k] = _error_row(spec, p, model.cfg, f"invalid: {exc}")
                 continue

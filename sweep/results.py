@@ -94,7 +94,13 @@ def write_part(out_dir: Path, spec: SweepSpec, ids: list[int], rows: list[dict[s
     got = sorted(r["point_id"] for r in rows)
     if got != sorted(ids):
         raise RuntimeError(f"task rows do not match its point ids ({len(got)} rows for {len(ids)} ids)")
-    table = pa.table({f.name: [_cell(r.get(f.name), f.type) for r in rows] for f in sch}, schema=sch)
+    cols = {}
+    for f in sch:
+        values = [r.get(f.name) for r in rows]
+        if pa.types.is_string(f.type) and not all(v is None or isinstance(v, str) for v in values):
+            values = [_cell(v, f.type) for v in values]
+        cols[f.name] = values
+    table = pa.table(cols, schema=sch)
     pdir = Path(out_dir) / "points"
     pdir.mkdir(parents=True, exist_ok=True)
     final = pdir / part_name(ids)

@@ -31,6 +31,7 @@ class TaskSummary:
     compute_s: float
     worker: str
     path: str
+    cpu_s: float = 0.0  # CPU time of the task's thread: below wall_s when the machine's cores are shared
 
 
 @dataclass
@@ -49,6 +50,9 @@ class SweepOutcome:
     workers: int = 0
     points_per_s: float | None = None
     task_compute_s_mean: float | None = None
+    task_wall_s_sum: float = 0.0  # the tasks' own time (compute + writing their file), summed
+    task_cpu_s_sum: float = 0.0  # their threads' CPU time, summed
+    submit_s: float = 0.0  # from the first submission to the last result
 
     def as_dict(self) -> dict[str, Any]:
         from dataclasses import asdict
@@ -70,6 +74,7 @@ def compute_points(spec: SweepSpec, pts: list[Point]) -> list[dict[str, Any]]:
 def run_task(spec_dict: dict[str, Any], pts: list[Point], out_dir: str) -> TaskSummary:
     """One Dask task: compute the points, write their file, return a summary."""
     t0 = time.perf_counter()
+    c0 = time.thread_time()
     spec = SweepSpec.from_dict(spec_dict)
     rows = compute_points(spec, pts)
     t1 = time.perf_counter()
@@ -84,7 +89,7 @@ def run_task(spec_dict: dict[str, Any], pts: list[Point], out_dir: str) -> TaskS
     except (ImportError, ValueError):
         worker = f"pid {os.getpid()}"
     return TaskSummary(pts[0].point_id, len(pts), statuses, time.perf_counter() - t0, t1 - t0, worker,
-                       str(path))
+                       str(path), time.thread_time() - c0)
 
 
 def plan_tasks(spec: SweepSpec, out_dir: Path, points_per_task: int | None = None) -> tuple[list[list[Point]],
@@ -164,25 +169,31 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int | None = Non
     try:
         dash = client.dashboard_link if _has_dashboard(client) else None
         n_workers = len(client.scheduler_info(n_workers=-1).get("workers", {}))
+        address = client.scheduler.address
         print(f"sweep: {spec.n_points} points, {done} already in {out}, {sum(map(len, tasks))} to compute in "
-              f"{len(tasks)} tasks on {n_workers} workers ({client.scheduler.address})", file=log)
+              f"{len(tasks)} tasks on {n_workers} workers ({address})", file=log)
         if dash:
             print(f"sweep: Dask dashboard at {dash}", file=log)
         spec_dict = spec.as_dict()
         digest = spec.digest()
+        t_submit = time.perf_counter()
         futures = [client.submit(run_task, spec_dict, t, str(out), key=f"sweep-{digest}-{t[0].point_id}-"
                                  f"{t[-1].point_id}-{len(t)}", pure=False, retries=2)
                    for t in tasks]
         bar = Progress(sum(map(len, tasks)), log, progress)
         statuses: dict[str, int] = {}
         computes: list[float] = []
+        task_walls = task_cpu = 0.0
         for fut in as_completed(futures):
             s: TaskSummary = fut.result()
             computes.append(s.compute_s)
+            task_walls += s.wall_s
+            task_cpu += s.cpu_s
             for k, v in s.statuses.items():
                 statuses[k] = statuses.get(k, 0) + v
             bar.update(s.n_points)
         bar.update(0, final=True)
+        submit_s = time.perf_counter() - t_submit
     finally:
         if own:
             cluster = getattr(client, "cluster", None)
@@ -192,9 +203,9 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int | None = Non
     wall = time.perf_counter() - t0
     computed = sum(map(len, tasks))
     return SweepOutcome(str(out), spec.n_points, done, computed, len(tasks), wall, statuses, dash,
-                        None if own and not scheduler else scheduler, n_workers,
+                        address, n_workers,
                         computed / wall if computed else None,
-                        sum(computes) / len(computes) if computes else None)
+                        sum(computes) / len(computes) if computes else None, task_walls, task_cpu, submit_s)
 
 
 def _has_dashboard(client: Any) -> bool:

@@ -105,3 +105,33 @@ def test_coil_temperature_is_the_exact_first_order_response() -> None:
         assert math.isclose(got["peak_coil_temp_c"] - 25.0, peak, rel_tol=1e-9)
         assert math.isclose(got["energy_j"], (cur**2).sum() * r_ohm * dt, rel_tol=1e-12)
         assert got["peak_current_a"] == np.abs(cur).max()
+
+
+def test_fast_run_fields_equal_run_struct() -> None:
+    """The per-point fast path (a copied base run, fields set) gives the same kernel struct as run_struct."""
+    import copy
+    import ctypes
+
+    from emass.sweep.physics import RUN_FIELDS, _apply_run_fields, _fast_config, law_for
+
+    model = Model(load_config())
+    values = {"masses.magnet_mass_kg": 0.05, "mechanics.friction_coefficient": 0.07,
+              "mechanics.static_friction_ratio": 1.3, "mechanics.damping_n_s_per_m": 0.2,
+              "mechanics.gravity_m_s2": 9.0, "mechanics.force_scale": 1.1,
+              "simulation.settle_tolerance_m": 0.003, "drive.supply_voltage_v": 12.0,
+              "drive.switch_drop_v": 0.5,
+              "law.brake_decel_m_s2": 7.0, "law.switch_ahead_m": 0.004, "law.hold_enter_m": 0.002,
+              "law.hold_enter_v_m_s": 0.06, "law.hold_exit_m": 0.005, "law.dwell_s": 0.5}
+    assert set(values) == set(RUN_FIELDS)
+    for extra in ({}, {"drive.max_current_a": 3.0}, {"drive.max_current_a": 8.0, "law.hold_current_a": 5.0},
+                  {"law.hold_current_a": 2.0}):
+        params = {**values, **extra}
+        for kind in ("improved", "stepping"):
+            view = copy.copy(model)
+            base = view.run_struct(law_for(kind, 2, {}), 2.0)
+            fast = type(base).from_buffer_copy(base)
+            _apply_run_fields(fast, params)
+            view.cfg = _fast_config(model.cfg, params)
+            ref = view.run_struct(law_for(kind, 2, params), 2.0)
+            assert ctypes.string_at(ctypes.addressof(fast), ctypes.sizeof(fast)) == \
+                ctypes.string_at(ctypes.addressof(ref), ctypes.sizeof(ref)), (kind, extra)
