@@ -14,19 +14,26 @@ the paper's FEM model of Section 3.1.1):
 coil centre along the tube: odd in z, negative for z > 0 (a positive current pulls the magnet to the coil
 centre, Section 3.1.1). ``F_r(d)`` is the repulsion between two like-poles-facing magnets whose centres are d
 apart (contact at d = L_m), positive = apart. Both are tabulated once per geometry (about 0.2 s) and
-interpolated linearly; the tables are cached in-process. The self-inductance of a coil (for the RL option,
-eq. 9) comes from the same mutual-inductance formula.
+interpolated linearly; the tables are cached in-process and on disk (``$EMASS_CACHE_DIR``, default
+``~/.cache/emass``, as the C kernel: a ``.npz`` named by a hash of the geometry, this file and the scipy
+version), so that a process that finds them there imports neither scipy nor spends the 0.2 s (the
+simulated device's start, ``emass run --port sim://``): the arrays loaded are the ones computed, bit for
+bit. The self-inductance of a coil (for the RL option, eq. 9) comes from the same mutual-inductance formula.
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
+import importlib.metadata
 import math
+import os
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from emass.protocol.errors import ConfigError
-from scipy.special import ellipe, ellipk
 
 from .config import MU0, Geometry, MechanismConfig
 
@@ -39,6 +46,8 @@ def loop_mutual_inductance(a: np.ndarray | float, b: np.ndarray | float, h: np.n
     a, b, h = np.asarray(a, float), np.asarray(b, float), np.asarray(h, float)
     m = 4.0 * a * b / ((a + b) ** 2 + h**2)
     k = np.sqrt(m)
+    from scipy.special import ellipe, ellipk  # here: a process that finds the tables cached needs no scipy
+
     return MU0 * np.sqrt(a * b) * ((2.0 / k - k) * ellipk(m) - (2.0 / k) * ellipe(m))
 
 
@@ -51,6 +60,8 @@ def loop_axial_force(a: np.ndarray | float, b: np.ndarray | float, h: np.ndarray
     a, b, h = np.asarray(a, float), np.asarray(b, float), np.asarray(h, float)
     m = 4.0 * a * b / ((a + b) ** 2 + h**2)
     k = np.sqrt(m)
+    from scipy.special import ellipe, ellipk
+
     return -MU0 * h * k / (4.0 * np.sqrt(a * b)) * ((2.0 - m) / (1.0 - m) * ellipe(m) - 2.0 * ellipk(m))
 
 
@@ -152,8 +163,69 @@ def _tables_key(g: Geometry) -> tuple[float, ...]:
             g.magnet_remanence_t, g.radius_m)
 
 
+def _cache_dir() -> Path:
+    """``$EMASS_CACHE_DIR``, else ``~/.cache/emass`` if it can be created, else the temp directory (the
+    C kernel's convention, kernel.py)."""
+    if os.environ.get("EMASS_CACHE_DIR"):
+        return Path(os.environ["EMASS_CACHE_DIR"])
+    home = Path.home() / ".cache" / "emass"
+    try:
+        home.mkdir(parents=True, exist_ok=True)
+        if os.access(home, os.W_OK):
+            return home
+    except OSError:
+        pass
+    return Path(tempfile.gettempdir()) / f"emass-{os.getuid()}"
+
+
+def _tables_cache_path(key: tuple[float, ...]) -> Path:
+    """The cache file of the tables of ``key``: named by the key, the table steps, this source and scipy."""
+    h = hashlib.sha256(repr((key, FORCE_TABLE_STEP_M, REPULSION_TABLE_STEP_M)).encode())
+    h.update(Path(__file__).read_bytes())
+    try:
+        h.update(importlib.metadata.version("scipy").encode())
+    except importlib.metadata.PackageNotFoundError:
+        pass
+    return _cache_dir() / f"force_tables_{h.hexdigest()[:16]}.npz"
+
+
+_TABLE_FIELDS = ("z0_m", "dz_m", "f_n_per_a", "d0_m", "dd_m", "repulsion_n", "support_m")
+
+
+def _load_tables(path: Path) -> ForceTables | None:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            v = {name: data[name] for name in _TABLE_FIELDS}
+    except (OSError, KeyError, ValueError):
+        return None  # absent or unreadable: computed again
+    scalars = {k: float(x) for k, x in v.items() if x.ndim == 0}
+    return ForceTables(**scalars, f_n_per_a=v["f_n_per_a"], repulsion_n=v["repulsion_n"])
+
+
+def _save_tables(path: Path, t: ForceTables) -> None:
+    """Write atomically (a temporary file renamed), so that concurrent processes never read half a file."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp.npz")
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **{name: getattr(t, name) for name in _TABLE_FIELDS})
+        os.replace(tmp, path)
+    except OSError:
+        pass  # a read-only cache only costs the next process the computation
+
+
 @functools.lru_cache(maxsize=8)
 def _build_tables(key: tuple[float, ...], g: Geometry) -> ForceTables:
+    path = _tables_cache_path(key)
+    cached = _load_tables(path)
+    if cached is not None:
+        return cached
+    tables = _compute_tables(g)
+    _save_tables(path, tables)
+    return tables
+
+
+def _compute_tables(g: Geometry) -> ForceTables:
     z_max = 4.0 * g.coil_length_m
     n = 2 * int(round(z_max / FORCE_TABLE_STEP_M)) + 1  # odd: z = 0 is a node
     z = np.linspace(-z_max, z_max, n)

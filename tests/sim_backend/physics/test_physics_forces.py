@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 from emass.sim_backend.physics.config import Geometry
@@ -111,3 +116,41 @@ def test_fem_style_csv_tables(tmp_path) -> None:
     (tmp_path / "cols.toml").write_text('version = 1\n[forces]\ncoil_profile_csv = "cols.csv"\n')
     with pytest.raises(ConfigError, match="z_m, f_n_per_a"):
         Model(load_config(tmp_path / "cols.toml"))
+
+
+def test_tables_from_the_disk_cache_are_the_computed_ones(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The cached .npz gives back the computed arrays bit for bit, and a process that finds it there does
+    not import scipy (the simulated device's start)."""
+    from emass.sim_backend.physics import forces
+
+    monkeypatch.setenv("EMASS_CACHE_DIR", str(tmp_path))
+    key = forces._tables_key(G)
+    computed = forces._compute_tables(G)
+    path = forces._tables_cache_path(key)
+    forces._save_tables(path, computed)
+    loaded = forces._load_tables(path)
+    assert loaded is not None
+    for name in forces._TABLE_FIELDS:
+        a, b = getattr(loaded, name), getattr(computed, name)
+        assert type(a) is type(b) and np.array_equal(a, b)
+        if isinstance(a, np.ndarray):
+            assert a.dtype == b.dtype
+    probe = (
+        "import sys; from emass.sim_backend.physics.forces import force_tables;"
+        "from emass.sim_backend.physics.config import Geometry; force_tables(Geometry());"
+        "print('scipy' in sys.modules)"
+    )
+    env = {**os.environ, "EMASS_CACHE_DIR": str(tmp_path)}
+    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
+def test_an_unreadable_cache_file_is_computed_again(tmp_path: Path) -> None:
+    from emass.sim_backend.physics import forces
+
+    bad = tmp_path / "force_tables_bad.npz"
+    bad.write_bytes(b"not a zip")
+    assert forces._load_tables(bad) is None
+    assert forces._load_tables(tmp_path / "absent.npz") is None
