@@ -27,7 +27,8 @@ Rules (facts checked in shared/notes/mavlink.md):
   is running or settled is a no-op (ACCEPTED), whatever the timing. Refused requests are evaluated afresh
   on every copy (a retry after TEMPORARILY_REJECTED can succeed).
 * gating: the parameter ``SYS_FAILURE_EN`` (as PX4), readable and settable with PARAM_REQUEST_READ /
-  PARAM_REQUEST_LIST / PARAM_SET; 0 -> DENIED. MAVSDK reads it before sending.
+  PARAM_REQUEST_LIST / PARAM_SET; 0 -> DENIED. MAVSDK reads it before sending. The watchers' options are
+  parameters too (``EMASS_*``, :mod:`emass.bench.mavlink_params`).
 * signing (MAVLink 2): with a key every message except HEARTBEAT and RADIO_STATUS must carry a valid
   signature; rejected messages are logged (``direction="rejected"``, as "unsigned", "wrong signature" or
   "replay") and never acted on.
@@ -70,6 +71,7 @@ from emass.bench.mavlink_link import (
     signing_key_from_passphrase,
     statustext_chunks,
 )
+from emass.bench.mavlink_params import PARAM_FAILURE_ENABLE, ParamTable, bridge_params
 from emass.bench.mavlink_requests import (
     FAILURE_TYPE_NAMES,
     FAILURE_TYPE_OFF,
@@ -111,7 +113,7 @@ from emass.protocol.errors import ConfigError, EmassError, TransportError
 __all__ = [  # re-exported: the names callers used before the split
     "FAILURE_TYPE_NAMES", "FAILURE_TYPE_OFF", "FAILURE_TYPE_OK", "FAILURE_UNIT_SYSTEM_MOTOR",
     "MAV_CMD_INJECT_FAILURE", "MOTOR_MAP_PRESETS", "QUAD_X_MOTOR_MAP", "FailureRequest",
-    "InvalidFailureRequest", "MotorMap", "parse_inject_failure",
+    "InvalidFailureRequest", "MotorMap", "parse_inject_failure", "PARAM_FAILURE_ENABLE",
     "MAV_RESULT_ACCEPTED", "MAV_RESULT_DENIED", "MAV_RESULT_FAILED", "MAV_RESULT_NAMES",
     "MAV_RESULT_TEMPORARILY_REJECTED", "MAV_RESULT_UNSUPPORTED", "FaultTarget", "FaultTargetBusy",
     "FaultTargetError", "MavlinkRecord", "TargetSnapshot", "TriggerInfo", "STATUSTEXT_MAX", "check_mav_url",
@@ -123,13 +125,10 @@ MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_AUTOPILOT_GENERIC = 0
 MAV_AUTOPILOT_INVALID = 8
 MAV_COMP_ID_ONBOARD_COMPUTER = 191
-MAV_PARAM_TYPE_INT32 = 6
-MAV_PARAM_TYPE_REAL32 = 9
 MSG_ID_HEARTBEAT = 0
 MSG_ID_RADIO_STATUS = 109
 UNSIGNED_ALLOWED_MSG_IDS = frozenset({MSG_ID_HEARTBEAT, MSG_ID_RADIO_STATUS})
 
-PARAM_FAILURE_ENABLE = "SYS_FAILURE_EN"  # PX4's name: MAVSDK's failure plugin reads exactly this one
 NAMED_VALUE_NAME_MAX = 10
 
 # NAMED_VALUE_FLOAT / _INT names (char[10]); checked against NAMED_VALUE_NAME_MAX at import below.
@@ -261,9 +260,8 @@ class MavlinkTrigger:
         if config.signing_key is not None:
             self._conn.setup_signing(config.signing_key, sign_outgoing=True,
                                      allow_unsigned_callback=self._allow_unsigned)
-        self._params: dict[str, tuple[float, int]] = {
-            PARAM_FAILURE_ENABLE: (1.0 if config.failure_enabled else 0.0, MAV_PARAM_TYPE_INT32),
-        }
+        self._params: ParamTable = bridge_params(config.failure_enabled, lambda: self.config.watchers,
+                                                 self._set_watchers)
         self._watchers: WatcherSet = build_watchers(config.watchers, config.system_id,
                                                     config.autopilot_component)
         # follow_autopilot: INJECT_FAILURE addressed to our autopilot, by sender, until the autopilot ACKs it
@@ -391,10 +389,17 @@ class MavlinkTrigger:
 
     @property
     def failure_enabled(self) -> bool:
-        return self._params[PARAM_FAILURE_ENABLE][0] != 0.0
+        return self._params.get(PARAM_FAILURE_ENABLE).value != 0.0
 
     def param(self, name: str) -> float:
-        return self._params[name][0]
+        return self._params.get(name).value
+
+    def _set_watchers(self, watchers: WatcherConfig) -> None:
+        """New watcher options (a PARAM_SET): the watchers start afresh; the armed state is kept."""
+        armed = self._watchers.armed
+        self.config.watchers = watchers
+        self._watchers = build_watchers(watchers, self.config.system_id, self.config.autopilot_component)
+        self._watchers.armed = armed
 
     # ------------------------------------------------------------ the loop
 
@@ -503,8 +508,8 @@ class MavlinkTrigger:
             self._handle_param_read(msg)
         elif kind == "PARAM_REQUEST_LIST":
             if self._addressed_to_us(msg.target_system, msg.target_component):
-                for index, name in enumerate(self._params):
-                    self._send_param(name, index)
+                for index, param in enumerate(self._params):
+                    self._send_param(param.name, index)
         elif kind == "PARAM_SET":
             self._handle_param_set(msg)
         elif kind == "FILE_TRANSFER_PROTOCOL":
@@ -664,15 +669,15 @@ class MavlinkTrigger:
     def _handle_param_read(self, msg: Any) -> None:
         if not self._addressed_to_us(msg.target_system, msg.target_component):
             return
-        names = list(self._params)
         name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace")
         name = name.rstrip("\x00")
         if msg.param_index >= 0 and not name:
-            if msg.param_index < len(names):
-                self._send_param(names[msg.param_index], msg.param_index)
+            param = self._params.by_index(msg.param_index)
+            if param is not None:
+                self._send_param(param.name, msg.param_index)
             return
         if name in self._params:
-            self._send_param(name, names.index(name))
+            self._send_param(name, self._params.index(name))
         # an unknown name gets no answer: that is how the parameter protocol says "no such parameter"
 
     def _handle_param_set(self, msg: Any) -> None:
@@ -682,30 +687,18 @@ class MavlinkTrigger:
         name = name.rstrip("\x00")
         if name not in self._params:
             return
-        value, cast = self._decode_param_value(msg.param_value, msg.param_type)
-        if name == PARAM_FAILURE_ENABLE:
-            value = 1.0 if value != 0 else 0.0
-        self._params[name] = (value, self._params[name][1])
-        self._send_param(name, list(self._params).index(name), cast=cast)
-        self._send_statustext(MAV_SEVERITY_INFO, f"EMASS: {name}={value:g}")
-
-    @staticmethod
-    def _decode_param_value(raw: float, param_type: int) -> tuple[float, bool]:
-        """(value, peer_used_cast). Integer parameters travel bytewise (PX4, MAVSDK) or cast to float
-        (ArduPilot, MAVProxy). An integer-valued float >= 1 can only be a cast value: bytewise the integers
-        that small are denormals, and integers >= 0x3F800000 are far outside any of our parameters."""
-        if param_type == MAV_PARAM_TYPE_REAL32:
-            return float(raw), True
-        if math.isfinite(raw) and raw == round(raw) and abs(raw) >= 1.0:
-            return float(raw), True
-        return float(struct.unpack("<i", struct.pack("<f", raw))[0]), False
+        param, cast, error = self._params.set(name, msg.param_value, msg.param_type)
+        self._send_param(name, self._params.index(name), cast=cast)
+        if error is not None:
+            self._send_statustext(MAV_SEVERITY_WARNING, f"EMASS: {name} not set: {error}")
+        else:
+            self._send_statustext(MAV_SEVERITY_INFO, f"EMASS: {name}={param.value:g}")
 
     def _send_param(self, name: str, index: int, cast: bool = False) -> None:
-        value, ptype = self._params[name]
-        wire = value
-        if ptype == MAV_PARAM_TYPE_INT32 and not cast:
-            wire = struct.unpack("<f", struct.pack("<i", int(value)))[0]
-        self._send(self._mav.param_value_encode(name.encode("ascii"), wire, ptype, len(self._params), index))
+        param = self._params.get(name)
+        wire = ParamTable.wire(param, cast)
+        self._send(self._mav.param_value_encode(name.encode("ascii"), wire, param.ptype, len(self._params),
+                                                index))
 
     # ------------------------------------------------------------ sending
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import struct
 from dataclasses import replace
 
+import pytest
 from emass.bench.mavlink_link import FTP_OP_ACK, FTP_OP_NAK, statustext_chunks
 from emass.bench.mavlink_trigger import signing_key_from_passphrase
 from mavlink_support import Peer, RecordingTarget, statustexts
@@ -106,3 +107,34 @@ def test_mavftp_is_refused_at_once(endpoint_factory, peer_factory, target) -> No
     reply = peer.wait_for("FILE_TRANSFER_PROTOCOL", lambda m: peer.mine(m))
     assert reply.payload[3] == FTP_OP_ACK
     assert endpoint.stats.ftp_refused == 2
+
+
+def test_watcher_options_are_parameters(endpoint_factory, peer_factory, target) -> None:
+    """A ground station lists the bridge's parameters, turns a watcher on and sets its hold time; a value
+    the configuration rejects is not applied (the reply carries the value in force, a STATUSTEXT why)."""
+    endpoint, port = endpoint_factory(failure_enabled=True)
+    gcs = peer_factory(port)
+    gcs.mav.param_request_list_send(1, 191)
+    gcs.pump(0.4)
+    listed = {m.param_id: m for m in gcs.received if m.get_type() == "PARAM_VALUE"}
+    expected = {"SYS_FAILURE_EN", "EMASS_WATCH", "EMASS_RPM_HOLD", "EMASS_OUT_SAT", "EMASS_REARM_S"}
+    assert expected <= listed.keys()
+    assert {m.param_count for m in listed.values()} == {len(listed)}
+    assert listed["EMASS_OUT_SAT"].param_value == pytest.approx(0.95)
+    gcs.received.clear()
+    gcs.mav.param_set_send(1, 191, b"EMASS_WATCH", 2.0, 6)  # bit 1 = esc-status (cast, as MAVProxy)
+    assert gcs.wait_for("PARAM_VALUE", lambda m: m.param_id == "EMASS_WATCH").param_value == 2.0
+    gcs.mav.param_set_send(1, 191, b"EMASS_RPM_HOLD", 0.05, 9)
+    assert gcs.wait_for("PARAM_VALUE", lambda m: m.param_id == "EMASS_RPM_HOLD").param_value == \
+        pytest.approx(0.05)
+    gcs.mav.param_set_send(1, 191, b"EMASS_RPM_FRAC", 1.5, 9)  # outside (0, 1): refused
+    assert gcs.wait_for("PARAM_VALUE", lambda m: m.param_id == "EMASS_RPM_FRAC").param_value == 0.25
+    assert statustexts(gcs, lambda t: "EMASS_RPM_FRAC not set" in t)
+    assert endpoint.config.watchers.enabled == {"esc-status"}
+    assert endpoint.config.watchers.rpm_hold_s == pytest.approx(0.05)
+    fc = peer_factory(port, system=1, component=1)  # the watcher set from the ground station now trips
+    fc.mav.heartbeat_send(2, 12, 129, 0, 4)
+    for _ in range(10):
+        fc.mav.esc_status_send(0, 0, [5200, 5100, 5000, 80], [16.0] * 4, [3.0] * 4)
+        fc.pump(0.02)
+    assert [m for m, _ in target.started] == [2]  # motor 4 -> paper II

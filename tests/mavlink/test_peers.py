@@ -151,7 +151,7 @@ def test_mavproxy_gets_the_parameters_at_once_and_sets_the_gate(tmp_path) -> Non
                         extra=("--target-system=1", "--target-component=191"))
     try:
         t0 = time.monotonic()
-        peer.wait_line("Received 1 parameters", timeout_s=8)
+        peer.wait_line("Received 11 parameters", timeout_s=8)
         assert time.monotonic() - t0 < 8
         assert endpoint.stats.ftp_refused >= 1
         peer.cmd("param set SYS_FAILURE_EN 1")

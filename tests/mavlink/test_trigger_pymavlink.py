@@ -87,7 +87,7 @@ def test_gating_parameter_read_set_list(endpoint_factory, peer_factory, target) 
 
     peer.mav.param_request_read_send(1, 191, PARAM_FAILURE_ENABLE.encode(), -1)
     value = peer.wait_for("PARAM_VALUE", lambda m: m.param_id == PARAM_FAILURE_ENABLE)
-    assert value.param_type == 6 and value.param_count == 1 and value.param_index == 0
+    assert value.param_type == 6 and value.param_count == 11 and value.param_index == 0
     assert struct.unpack("<i", struct.pack("<f", value.param_value))[0] == 0
 
     # bytewise INT32 set (PX4/MAVSDK convention): the float whose bits are the integer 1
