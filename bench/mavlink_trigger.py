@@ -173,7 +173,9 @@ class TriggerConfig:
     # On a vehicle the ground station addresses INJECT_FAILURE to the autopilot (component 1), which turns
     # the motor off and ACKs. With follow_autopilot the bench watches such commands and reacts when our
     # system's autopilot ACCEPTS one (then its motor is off), without sending an ACK itself. The autopilot
-    # has applied its own gate (PX4: its SYS_FAILURE_EN), so ours is not consulted for these.
+    # has applied its own gate (PX4: its SYS_FAILURE_EN), so ours is not consulted for these. Commands to
+    # every component of our vehicle (target 1/0 or 0/0; PX4 forwards these to its other links) are the
+    # autopilot's then too; PX4's failure injector ACKs them to target 0/0.
     follow_autopilot: bool = False
     # our vehicle's autopilot: the one component of our system whose HEARTBEAT (armed state), telemetry
     # and COMMAND_ACKs the watchers and follow_autopilot trust; everything from other systems is ignored
@@ -538,14 +540,21 @@ class MavlinkTrigger:
 
     # ------------------------------------------------------------ commands
 
+    def _for_the_autopilot(self, msg: Any) -> bool:
+        """With follow_autopilot: an INJECT_FAILURE our autopilot executes and ACKs, addressed to it or to
+        every component of our vehicle (PX4 forwards those to its other links, ours included)."""
+        target = (msg.target_system, msg.target_component)
+        return (self.config.follow_autopilot and msg.command == MAV_CMD_INJECT_FAILURE
+                and target in ((self.config.system_id, self.config.autopilot_component),
+                               (self.config.system_id, 0), (0, 0)))
+
     def _handle_command(self, msg: Any, kind: str, rx_ns: int) -> None:
+        if self._for_the_autopilot(msg):
+            # remember it, act when the autopilot accepts it
+            self._autopilot_pending[(msg.get_srcSystem(), msg.get_srcComponent())] = (
+                kind, (msg.param1, msg.param2, msg.param3, msg.param4), rx_ns)
+            return
         if not self._addressed_to_us(msg.target_system, msg.target_component):
-            if (self.config.follow_autopilot and msg.command == MAV_CMD_INJECT_FAILURE
-                    and (msg.target_system, msg.target_component) == (self.config.system_id,
-                                                                      self.config.autopilot_component)):
-                # addressed to our vehicle's autopilot: remember it, act when the autopilot accepts it
-                self._autopilot_pending[(msg.get_srcSystem(), msg.get_srcComponent())] = (
-                    kind, (msg.param1, msg.param2, msg.param3, msg.param4), rx_ns)
             return  # another component's command: its addressee acks it
         if msg.command != MAV_CMD_INJECT_FAILURE:
             # a broadcast command of another kind is for whoever implements it: answer only if addressed to us
@@ -577,8 +586,13 @@ class MavlinkTrigger:
         if ack.command != MAV_CMD_INJECT_FAILURE or ack.result != MAV_RESULT_ACCEPTED:
             return
         sender = (ack.target_system, ack.target_component)
+        if sender == (0, 0) and self._autopilot_pending:
+            # PX4's failure injector ACKs to nobody in particular (target 0/0): the latest pending command
+            sender = max(self._autopilot_pending, key=lambda s: self._autopilot_pending[s][2])
         pending = self._autopilot_pending.pop(sender, None)
         if pending is None:
+            self._log("rx", b"", "AUTOPILOT_FOLLOW", ack.get_srcSystem(), ack.get_srcComponent(),
+                      "autopilot ACCEPTED an INJECT_FAILURE we did not see: motor unknown, nothing done")
             return  # the command itself never reached us: we cannot know which motor
         kind, params, cmd_rx_ns = pending
         self.stats.commands += 1

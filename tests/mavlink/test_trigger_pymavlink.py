@@ -328,6 +328,27 @@ def test_follow_autopilot_reacts_to_the_autopilots_acceptance(endpoint_factory, 
     assert len(follow) == 3 and "ACCEPTED: scenario III started" in follow[0]
 
 
+def test_follow_autopilot_px4_style_vehicle_command_and_broadcast_ack(endpoint_factory, peer_factory,
+                                                                      target) -> None:
+    """PX4 forwards an INJECT_FAILURE addressed to the whole vehicle (1/0) to its other links and its failure
+    injector ACKs with target 0/0: followed; other systems' ACKs and ACKs of unseen commands start nothing."""
+    endpoint, port = endpoint_factory(follow_autopilot=True)
+    gcs = peer_factory(port, system=255, component=190)
+    fc = peer_factory(port, system=1, component=1)
+    stranger = peer_factory(port, system=7, component=1)
+    fc.mav.command_ack_send(420, MAV_RESULT_ACCEPTED, 0, 0, 0, 0)  # a command we never saw: motor unknown
+    send_long(gcs, MOTOR, OFF, 4, target=(1, 0))
+    stranger.mav.command_ack_send(420, MAV_RESULT_ACCEPTED, 0, 0, 0, 0)  # not our vehicle's autopilot
+    gcs.pump(0.3)
+    assert target.started == [] and gcs.acks() == []  # the autopilot ACKs, we follow
+    fc.mav.command_ack_send(420, MAV_RESULT_ACCEPTED, 0, 0, 0, 0)
+    gcs.pump(0.3)
+    assert [m for m, _ in target.started] == [2]  # motor 4 -> paper II
+    assert (target.started[0][1].sender_system, target.started[0][1].sender_component) == (255, 190)
+    notes = [r.note for r in target.records if r.msg_type == "AUTOPILOT_FOLLOW"]
+    assert any("did not see" in n for n in notes)
+
+
 def test_serial_link_over_a_pty_pair(tmp_path, target) -> None:
     """The companion's usual link to the autopilot is a UART (TELEM2): a socat pty pair stands in for it."""
     import shutil
