@@ -1,4 +1,5 @@
-"""``python -m emass.sweep ...``: as ``emass sweep ...``, without loading the other parts' commands."""
+"""``python -m emass.sweep ...`` (or ``... design ...``): as ``emass sweep`` / ``emass design``, without
+loading the other parts' commands."""
 
 from __future__ import annotations
 
@@ -15,7 +16,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m emass.sweep")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     register(sub)
-    args = parser.parse_args(["sweep", *(sys.argv[1:] if argv is None else argv)])
+    argv = sys.argv[1:] if argv is None else argv
+    args = parser.parse_args(argv if argv[:1] == ["design"] else ["sweep", *argv])
     try:
         return int(args.func(args) or 0)
     except (CliError, EmassError) as exc:

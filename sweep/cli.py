@@ -28,6 +28,42 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="one JSON document on stdout")
     p.set_defaults(func=cmd_sweep)
 
+    d = sub.add_parser("design", help="the lightest swept mechanism that reaches a CoG shift in time",
+                       description=(__import__("emass.sweep.design", fromlist=["x"]).__doc__ or ""),
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    d.add_argument("sweeps", nargs="+", metavar="DIR", help="sweep directories (emass sweep --out DIR)")
+    d.add_argument("--total-mass", type=float, required=True, metavar="KG", help="the UAV's total mass")
+    d.add_argument("--arm-m", type=float, required=True, metavar="M", help="arm length: the magnet circle's "
+                   "radius must not exceed it")
+    d.add_argument("--shift-mm", type=float, required=True, metavar="X", help="CoG shift needed")
+    d.add_argument("--time-s", type=float, required=True, metavar="T", help="within this settle time")
+    d.add_argument("--min-margin-c", type=float, default=0.0, metavar="C",
+                   help="coil temperature margin below thermal.max_coil_temperature_c (default 0)")
+    d.add_argument("--top", type=int, default=10, metavar="N")
+    d.add_argument("--json", action="store_true", help="one JSON document on stdout")
+    d.set_defaults(func=cmd_design)
+
+
+def cmd_design(args: argparse.Namespace) -> int:
+    from .design import design
+
+    found, counts = design([Path(x) for x in args.sweeps], args.total_mass, args.arm_m, args.shift_mm,
+                           args.time_s, args.min_margin_c, args.top)
+    if args.json:
+        print(json.dumps({"candidates": [c.as_dict() for c in found], "counts": counts}, default=str))
+        return 0 if found else 1
+    print(f"design: {counts.get('configurations', 0)} configurations ({counts['points']} points), "
+          f"{counts.get('qualifying', 0)} reach {args.shift_mm:g} mm on {args.total_mass:g} kg within "
+          f"{args.time_s:g} s")
+    for k, c in enumerate(found, 1):
+        margin = "unknown (no coil temperatures in the sweep)" if c.coil_temp_margin_c is None else \
+            f"{c.coil_temp_margin_c:.1f} C"
+        params = ", ".join(f"{n}={v:.4g}" if isinstance(v, float) else f"{n}={v}"
+                           for n, v in c.params.items())
+        print(f"{k:2d}. {c.mechanism_mass_kg * 1e3:.0f} g added, settles in {c.settle_time_s:.3f} s, shift "
+              f"{c.shift_mm:.2f} mm, coil margin {margin}; law {c.law}; {params or 'base config'}")
+    return 0 if found else 1
+
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from emass.bench.cli import CliError
