@@ -10,7 +10,9 @@ import argparse
 import importlib
 import importlib.util
 import os
+import signal
 import sys
+import threading
 
 from emass.protocol.errors import EmassError
 
@@ -106,7 +108,18 @@ def _command_named(argv: list[str]) -> str | None:
     return next((a for a in argv if not a.startswith("-")), None)
 
 
+def _exit_on_sigterm(signum: int, _frame: object) -> None:
+    raise SystemExit(128 + signum)
+
+
 def main(argv: list[str] | None = None) -> int:
+    # SIGTERM exits through the normal unwinding (what is open gets closed, a session's coils off) from the
+    # start; a session installs its own handler while it runs
+    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) in (
+        signal.SIG_DFL,
+        None,
+    ):
+        signal.signal(signal.SIGTERM, _exit_on_sigterm)
     parser = build_parser(argv, lazy=True)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

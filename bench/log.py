@@ -189,7 +189,9 @@ class LogWriter:
         self.on_trouble = on_trouble
         self.write_errors = 0
         self._sync_error: str | None = None
-        self._lock = threading.Lock()
+        # reentrant: a signal handler on the main thread (coils off, then close) may write a record while
+        # that thread was interrupted inside a write; a plain lock would deadlock the process there
+        self._lock = threading.RLock()
         self._sync_lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
         self._dirty = False

@@ -433,19 +433,14 @@ class Session:
         from emass.protocol.transport import open_transport
 
         cfg = self.config
-        self.transport = open_transport(cfg.port, **cfg.transport_options)
-        self.clock = getattr(self.transport, "clock", None) or WALL_CLOCK
-        self._free_run = (
-            cfg.free_run if cfg.free_run is not None else not isinstance(self.clock, VirtualClock)
-        )
-        # lockstep on a virtual clock keeps every write on the I/O thread: its behaviour must not change
-        self._direct_tx = self._free_run and not isinstance(self.clock, VirtualClock)
         stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%d-%H%M%S")
         self.log_path = (
             Path(cfg.log_path)
             if cfg.log_path
             else self.data_dir / "logs" / f"{stamp}-{self.session_id[:8]}.emlog"
         )
+        # the log first, then the signal handlers, then the port: a signal at any moment of the start is
+        # handled (logged, everything opened is released) rather than killing the process unrecorded
         try:
             self.log = LogWriter(
                 self.log_path, reserve_bytes=cfg.log_reserve_bytes, on_trouble=self._on_log_trouble
@@ -453,13 +448,8 @@ class Session:
             self._log_open = True
             if self.catalogue is None:
                 self.catalogue = Catalogue(self.data_dir)
-            if self._view is None and (cfg.save_rrd or cfg.view):
-                from emass.bench.view import LiveView
-
-                self.rrd_path = self.log_path.with_suffix(".rrd") if cfg.save_rrd else None
-                self._view = LiveView(self.rrd_path, spawn=cfg.view, recording_id=self.session_id)
         except OSError as exc:
-            self.close()  # nothing was sent yet: release the port and whatever else was opened
+            self.close()  # nothing was sent yet: release whatever was opened
             raise ConfigError(
                 f"cannot write the run log and catalogue under {self.data_dir}: "
                 f"{exc.strerror or exc}; choose another --data-dir (or EMASS_DATA_DIR)"
@@ -468,8 +458,27 @@ class Session:
             self.close()
             raise
         _live_sessions.add(self)
-        self._cat_thread.start()
         self._install_signal_handlers()
+        try:
+            self.transport = open_transport(cfg.port, **cfg.transport_options)
+            self.clock = getattr(self.transport, "clock", None) or WALL_CLOCK
+            self._free_run = (
+                cfg.free_run if cfg.free_run is not None else not isinstance(self.clock, VirtualClock)
+            )
+            # lockstep on a virtual clock keeps every write on the I/O thread: its behaviour must not change
+            self._direct_tx = self._free_run and not isinstance(self.clock, VirtualClock)
+            if self._view is None and (cfg.save_rrd or cfg.view):
+                from emass.bench.view import LiveView
+
+                self.rrd_path = self.log_path.with_suffix(".rrd") if cfg.save_rrd else None
+                self._view = LiveView(self.rrd_path, spawn=cfg.view, recording_id=self.session_id)
+        except BaseException as exc:
+            self._event("session_error", error=f"{type(exc).__name__}: {exc}", port=cfg.port)
+            self.close()  # nothing was sent yet: release the port and whatever else was opened
+            if isinstance(exc, OSError) and not isinstance(exc, EmassError):
+                raise SessionError(f"cannot start the session on {cfg.port}: {exc.strerror or exc}") from exc
+            raise
+        self._cat_thread.start()
         self._event(
             "session_start",
             session_id=self.session_id,
@@ -1383,12 +1392,18 @@ class Session:
         sent: list[tuple[float, bytes]] = []
         with self._tx_lock:
             for msg in (Estop(), Disarm()):
-                wire = encode_message(msg, self._next_seq())
+                seq = self._next_seq()
+                wire = encode_message(msg, seq)
                 try:
                     self.transport.write(wire)
                 except Exception:  # noqa: BLE001 - the link is failing; nothing more can be sent
                     break
-                sent.append((self.clock.monotonic(), wire))
+                now = self.clock.monotonic()
+                sent.append((now, wire))
+                # in flight like any command: retransmitted if its ACK does not come, and the ACK sets the
+                # device state (a heartbeat sent before the device saw them must not be the last word)
+                p = _Pending(msg, seq, wire, attempts=1, deadline_s=now + self.config.ack_timeout_s)
+                self._inflight[(seq, int(msg.TYPE))] = p
             if len(sent) == 2:
                 self.device_state = DeviceState.IDLE  # what ESTOP then DISARM leave (heartbeats confirm it)
         for t, wire in sent:

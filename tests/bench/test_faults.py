@@ -463,3 +463,61 @@ def test_the_session_api_refuses_custom_targets_out_of_range(data_dir: Path) -> 
         with pytest.raises(ConfigError, match="0..360"):
             s.start_scenario(0, targets_deg=(400.0, -5.0))
         assert s.active_run_id is None
+
+
+# ------------------------------------------------------------------------------- soak (make test-slow)
+@pytest.mark.slow
+def test_disk_full_plans_under_load_end_by_themselves_and_answer_sigterm(
+    small_disk: Callable[[int], Path],
+) -> None:
+    """20 plans on a 300 KB disk with both cores busy: each ends within 10 s by itself (exit 2, one error
+    line) or, sent SIGTERM at a random moment, within 10 s of it; never a traceback, never a run left
+    `running`, the log always verifies."""
+    import random
+
+    rng = random.Random(15)
+    burners = [
+        subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        for _ in range(max(2, os.cpu_count() or 2))
+    ]
+    try:
+        for i in range(20):
+            disk = small_disk(300)
+            env = {**os.environ, "EMASS_DATA_DIR": str(disk)}
+            t0 = time.monotonic()
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "emass", "plan", str(PLAN), "--port", SIM, "--no-rrd"],
+                env=env,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+            term_at = rng.uniform(0.5, 4.0) if i % 2 else None
+            if term_at is not None:
+                try:
+                    proc.wait(timeout=term_at)
+                except subprocess.TimeoutExpired:
+                    proc.send_signal(signal.SIGTERM)
+                    t0 = time.monotonic()
+            try:
+                _, err = proc.communicate(timeout=10.0 + (0 if term_at is not None else 20.0))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                pytest.fail(f"plan {i} did not end (SIGTERM at {term_at})")
+            took = time.monotonic() - t0
+            assert "Traceback" not in err, err
+            # -SIGTERM: the signal came while the interpreter was starting (nothing begun) or finalising
+            # (everything closed): Python's handlers are not installed then; the checks below still hold
+            assert proc.returncode in (1, 2, 143, -signal.SIGTERM), (proc.returncode, err)
+            if proc.returncode == 2:
+                _one_error_line(err)
+            assert took < 10.0 or term_at is None, took
+            for log in (disk / "logs").glob("*.emlog"):
+                assert verify(log).ok or verify(log).torn_tail
+            if (disk / "runs.sqlite").exists():  # the next command reconciles what the catalogue missed
+                listed = _emass("runs", "list", "--json", data_dir=disk)
+                assert listed.returncode == 0, listed.stderr
+                assert not any(row["status"] == "running" for row in json.loads(listed.stdout))
+    finally:
+        for b in burners:
+            b.kill()
