@@ -469,8 +469,18 @@ void Device::plan_magnet(uint8_t mg, uint32_t now) {
   int32_t other = est_.magnet(static_cast<uint8_t>(1 - mg)).angle_e4;
   pl.start_e4 = from;
   pl.target_e4 = wrap(rq.target_e4);
-  if (rq.table) {
-    pl.dir = rq.last >= rq.first ? 1 : -1;
+  // the way round that does not run into the other magnet (on its way to its own target)
+  const PlanRequest& ro = req_[1 - mg];
+  int32_t froms[2], tos[2];
+  int8_t dirs[2];
+  froms[mg] = from;
+  froms[1 - mg] = other;
+  tos[mg] = pl.target_e4;
+  tos[1 - mg] = ro.active ? wrap(ro.target_e4) : other;
+  travel_dirs(froms, tos, dirs);
+  int8_t way = dirs[mg] ? dirs[mg] : 1;
+  if (rq.table && way == (rq.last >= rq.first ? 1 : -1)) {
+    pl.dir = way;
     for (uint8_t c = rq.first;; c = static_cast<uint8_t>(c + pl.dir)) {
       pl.coils[pl.n++] = c;
       if (c == rq.last) break;
@@ -479,17 +489,16 @@ void Device::plan_magnet(uint8_t mg, uint32_t now) {
     pl.coils[pl.n++] = static_cast<uint8_t>((rq.last + kCoils + pl.dir) & (kCoils - 1));
     finish_plan(pl);
   } else {
-    if (rq.n >= 2) {
+    // a table set that goes the other way (the magnets did not start where the paper's sets do) is
+    // replaced by every coil on the way
+    if (rq.n >= 2 && !rq.table) {
       pl.dir = sign_of(diff(coil_angle(rq.coils[1]), coil_angle(rq.coils[0])));
-    } else if (rq.n == 1) {
+    } else if (rq.n == 1 && !rq.table) {
       pl.dir = sign_of(diff(coil_angle(rq.coils[0]), from));
     } else {
-      // the way round that does not run into the other magnet
-      int32_t ahead = wrap(pl.target_e4 - from);
-      int32_t to_other = wrap(other - from);
-      pl.dir = (to_other > 0 && to_other < ahead) ? -1 : 1;
+      pl.dir = way;
     }
-    if (rq.n == 0) {
+    if (rq.n == 0 || rq.table) {
       fill_sequence(pl, from);
     } else {
       for (uint8_t j = 0; j < rq.n; ++j) pl.coils[j] = rq.coils[j];

@@ -53,6 +53,33 @@ int32_t path_of(const MagnetPlan& plan, int32_t a_e4) {
   return wrap(d + kQuarterTurn) - kQuarterTurn;
 }
 
+void travel_dirs(const int32_t from_e4[2], const int32_t to_e4[2], int8_t dir[2]) {
+  // unwrapped: magnet 2 is gap ahead of magnet 1; moves x, y keep x < gap + y < x + kTurn (linear in the
+  // ends, so it holds all the way if it holds at both); each move is its offset mod kTurn, or that - kTurn
+  int32_t gap = wrap(from_e4[1] - from_e4[0]);
+  int32_t x0 = wrap(to_e4[0] - from_e4[0]), y0 = wrap(to_e4[1] - from_e4[1]);
+  int32_t best = -1;
+  dir[0] = dir[1] = 0;
+  for (uint8_t k = 0; k < 4; ++k) {
+    int32_t x = (k & 1) && x0 ? x0 - kTurn : x0;
+    int32_t y = (k & 2) && y0 ? y0 - kTurn : y0;
+    if (((k & 1) && !x0) || ((k & 2) && !y0)) continue;
+    int32_t d = gap + y - x;
+    if (d <= 0 || d >= kTurn) continue;
+    int32_t cost = (x < 0 ? -x : x) + (y < 0 ? -y : y);
+    if (best >= 0 && cost >= best) continue;
+    best = cost;
+    dir[0] = static_cast<int8_t>(x > 0 ? 1 : (x < 0 ? -1 : 0));
+    dir[1] = static_cast<int8_t>(y > 0 ? 1 : (y < 0 ? -1 : 0));
+  }
+  if (best < 0) {  // (targets in the wrong order: the shortest way each)
+    for (uint8_t m = 0; m < 2; ++m) {
+      int32_t e = diff(to_e4[m], from_e4[m]);
+      dir[m] = static_cast<int8_t>(e > 0 ? 1 : (e < 0 ? -1 : 0));
+    }
+  }
+}
+
 void fill_sequence(MagnetPlan& plan, int32_t from_e4) {
   plan.n = 0;
   uint8_t c = slot_of(from_e4);
@@ -151,7 +178,10 @@ const ImprovedTuning kImprovedDefault = {515662, 8594, 2865, 11459, 14324};
 
 
 uint32_t law_improved(MagnetPlan& plan, int32_t phi_m_e4, int32_t v_mdeg_s, const ImprovedTuning& k) {
-  int32_t e = diff(plan.target_e4, phi_m_e4);  // step 1: shortest way to the target
+  // step 1: the error along the plan's way round (the magnets cannot pass each other, so the shortest way
+  // can be the wrong one), as an angle
+  int32_t e = path_of(plan, plan.target_e4) - path_of(plan, phi_m_e4);
+  if (plan.dir < 0) e = -e;
   int32_t ae = abs32(e);
   // step 2: hold near the target
   if (plan.holding) {

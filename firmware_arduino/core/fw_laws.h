@@ -61,6 +61,10 @@ int32_t path_of(const MagnetPlan& plan, int32_t a_e4);
 // lets it help braking.
 void fill_sequence(MagnetPlan& plan, int32_t from_e4);
 
+// The way round for each magnet from from_e4 to to_e4 without passing the other (the tube keeps them in
+// order): of the four combinations of directions, the valid one with the least travel. dir 0: no travel.
+void travel_dirs(const int32_t from_e4[2], const int32_t to_e4[2], int8_t dir[2]);
+
 // Computes plan.members from plan.coils (call after filling the sequence).
 void finish_plan(MagnetPlan& plan);
 

@@ -152,3 +152,72 @@ TEST(Laws, PathCoordinateKeepsOvershootBehindTheStartOrdered) {
   EXPECT_EQ(path_of(p, e4(340.0)), -e4(10.0));
   EXPECT_EQ(path_of(p, e4(200.0)), e4(210.0));
 }
+
+namespace {
+
+// Whether moving magnet 1 by x and magnet 2 by y (signed, e4) keeps them from passing each other: with
+// magnet 2 gap ahead of magnet 1, every point of the linear motion keeps 0 < gap + t (y - x) < kTurn.
+bool keeps_order(int32_t gap, int64_t x, int64_t y) {
+  for (int k = 0; k <= 100; ++k) {
+    int64_t d = gap + (y - x) * k / 100;
+    if (d <= 0 || d >= kTurn) return false;
+  }
+  return true;
+}
+
+int64_t travel(int32_t from, int32_t to, int8_t dir) {
+  int64_t d = ((static_cast<int64_t>(to) - from) % kTurn + kTurn) % kTurn;
+  if (dir < 0 && d) d -= kTurn;
+  return dir ? d : 0;
+}
+
+}  // namespace
+
+TEST(Laws, TravelDirectionsFromParkAreThePapersSets) {
+  // Section 3.4's sets from 90 / 270 deg: I 10->15, 24->19; II 10->23, 26->27; III 8->3, 26->31; IV 8->7, 24->11
+  const double targets[4][2] = {{157.5, 202.5}, {247.5, 292.5}, {22.5, 337.5}, {67.5, 112.5}};
+  const int8_t expect[4][2] = {{1, -1}, {1, 1}, {-1, 1}, {-1, -1}};
+  for (int s = 0; s < 4; ++s) {
+    int32_t from[2] = {e4(90.0), e4(270.0)}, to[2] = {e4(targets[s][0]), e4(targets[s][1])};
+    int8_t dir[2];
+    travel_dirs(from, to, dir);
+    EXPECT_EQ(dir[0], expect[s][0]) << "scenario " << s + 1;
+    EXPECT_EQ(dir[1], expect[s][1]) << "scenario " << s + 1;
+  }
+}
+
+TEST(Laws, TravelDirectionsFromAnotherScenarioDoNotPassTheOtherMagnet) {
+  // III after II: magnet 1 from 247.5 to 22.5 the long way (the short way runs into magnet 2)
+  int32_t from[2] = {e4(247.5), e4(292.5)}, to[2] = {e4(22.5), e4(337.5)};
+  int8_t dir[2];
+  travel_dirs(from, to, dir);
+  EXPECT_EQ(dir[0], -1);
+  EXPECT_EQ(dir[1], 1);
+  // every ordered start and target pair on a 7.5 deg grid: the chosen moves keep the order
+  int checked = 0;
+  for (int a = 0; a < 48; ++a)
+    for (int g = 1; g < 48; ++g)
+      for (int ta = 0; ta < 48; ta += 5)
+        for (int tg = 1; tg < 48; tg += 3) {
+          int32_t f[2] = {a * 75000, ((a + g) % 48) * 75000};
+          int32_t t[2] = {ta * 75000, ((ta + tg) % 48) * 75000};
+          travel_dirs(f, t, dir);
+          int64_t x = travel(f[0], t[0], dir[0]), y = travel(f[1], t[1], dir[1]);
+          ASSERT_TRUE(keeps_order(g * 75000, x, y)) << a << " " << g << " " << ta << " " << tg;
+          ++checked;
+        }
+  EXPECT_GT(checked, 10000);
+}
+
+TEST(Laws, ImprovedDrivesAlongThePlansWayNotTheShortestOne) {
+  // from 247.5 to 22.5 decreasing (225 deg): the shortest way (+135) would be the wrong way round
+  MagnetPlan p = plan_from(247.5, 22.5, -1);
+  uint32_t m = law_improved(p, e4(247.5), 0, kImprovedDefault);
+  ASSERT_NE(m, 0u);
+  // a pulled magnet driven towards decreasing angles: the energised coils lie below it
+  for (uint8_t c = 0; c < kCoils; ++c) {
+    if (m & (1ul << c)) {
+      EXPECT_LT(diff(coil_angle(c), e4(247.5)), 0) << int(c);
+    }
+  }
+}
