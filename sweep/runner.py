@@ -71,14 +71,15 @@ def compute_points(spec: SweepSpec, pts: list[Point]) -> list[dict[str, Any]]:
     return run_device_points(spec, pts)
 
 
-def run_task(spec_dict: dict[str, Any], pts: list[Point], out_dir: str) -> TaskSummary:
-    """One Dask task: compute the points, write their file, return a summary."""
+def run_task(spec_dict: dict[str, Any], ids: list[int], out_dir: str) -> TaskSummary:
+    """One Dask task: build its points from their ids, compute them, write their file, return a summary."""
     t0 = time.perf_counter()
     c0 = time.thread_time()
     spec = SweepSpec.from_dict(spec_dict)
+    pts = points(spec, ids)
     rows = compute_points(spec, pts)
     t1 = time.perf_counter()
-    path = write_part(Path(out_dir), spec, [p.point_id for p in pts], rows)
+    path = write_part(Path(out_dir), spec, list(ids), rows)
     statuses: dict[str, int] = {}
     for r in rows:
         statuses[r["status"]] = statuses.get(r["status"], 0) + 1
@@ -88,15 +89,15 @@ def run_task(spec_dict: dict[str, Any], pts: list[Point], out_dir: str) -> TaskS
         worker = get_worker().address
     except (ImportError, ValueError):
         worker = f"pid {os.getpid()}"
-    return TaskSummary(pts[0].point_id, len(pts), statuses, time.perf_counter() - t0, t1 - t0, worker,
+    return TaskSummary(ids[0], len(pts), statuses, time.perf_counter() - t0, t1 - t0, worker,
                        str(path), time.thread_time() - c0)
 
 
-def plan_tasks(spec: SweepSpec, out_dir: Path, points_per_task: int | None = None) -> tuple[list[list[Point]],
+def plan_tasks(spec: SweepSpec, out_dir: Path, points_per_task: int | None = None) -> tuple[list[list[int]],
                                                                                            int]:
-    """The tasks still to run (lists of points) and how many points are already done."""
+    """The tasks still to run (lists of point ids) and how many points are already done."""
     done = done_ids(out_dir)
-    todo = [p for p in points(spec) if p.point_id not in done]
+    todo = [i for i in range(spec.n_points) if i not in done]
     size = points_per_task or spec.points_per_task
     return [todo[k:k + size] for k in range(0, len(todo), size)], len(done)
 
@@ -177,8 +178,8 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int | None = Non
         spec_dict = spec.as_dict()
         digest = spec.digest()
         t_submit = time.perf_counter()
-        futures = [client.submit(run_task, spec_dict, t, str(out), key=f"sweep-{digest}-{t[0].point_id}-"
-                                 f"{t[-1].point_id}-{len(t)}", pure=False, retries=2)
+        futures = [client.submit(run_task, spec_dict, t, str(out), pure=False, retries=2,
+                                 key=f"sweep-{digest}-{t[0]}-{t[-1]}-{len(t)}")
                    for t in tasks]
         bar = Progress(sum(map(len, tasks)), log, progress)
         statuses: dict[str, int] = {}
@@ -194,6 +195,7 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int | None = Non
             bar.update(s.n_points)
         bar.update(0, final=True)
         submit_s = time.perf_counter() - t_submit
+        _remove_stale_temporaries(out)
     finally:
         if own:
             cluster = getattr(client, "cluster", None)
@@ -206,6 +208,17 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int | None = Non
                         address, n_workers,
                         computed / wall if computed else None,
                         sum(computes) / len(computes) if computes else None, task_walls, task_cpu, submit_s)
+
+
+def _remove_stale_temporaries(out: Path, age_s: float = 60.0) -> None:
+    """Temporary files of killed tasks (never renamed into place: they hold no counted point)."""
+    now = time.time()
+    for f in (out / "points").glob(".tmp-*"):
+        try:
+            if now - f.stat().st_mtime > age_s:
+                f.unlink()
+        except OSError:
+            pass
 
 
 def _has_dashboard(client: Any) -> bool:

@@ -39,6 +39,7 @@ import itertools
 import json
 import math
 import tomllib
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -338,9 +339,16 @@ def _range(name: str, r: Any, backend: str, base: MechanismConfig, where: str) -
 # ---------------------------------------------------------------- points
 
 
+_M64 = (1 << 64) - 1
+
+
 def point_seed(root: int, point_id: int) -> int:
-    """The seed of one point: from the spec's root seed and the point id only (uint32)."""
-    return int(np.random.SeedSequence(entropy=root, spawn_key=(point_id,)).generate_state(1)[0])
+    """The seed of one point (uint32): SplitMix64 of the spec's root seed and the point id, nothing else (so a
+    point has its seed whatever task, worker or rerun computes it)."""
+    z = ((root << 32) + point_id + 0x9E3779B97F4A7C15) & _M64
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _M64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _M64
+    return (z ^ (z >> 31)) >> 32
 
 
 def random_draws(spec: SweepSpec) -> list[dict[str, float]]:
@@ -379,11 +387,24 @@ class Point:
     params: dict[str, Any]
 
 
-def points(spec: SweepSpec, ids: list[int] | None = None) -> list[Point]:
-    """The points of a spec (all, or those with the given ids), in id order."""
-    grid_names = list(spec.grid)
-    combos = list(itertools.product(*spec.grid.values())) if grid_names else [()]
-    draws = random_draws(spec)
+_LAYOUTS: dict[str, tuple[list[str], list[tuple[Any, ...]], list[dict[str, float]]]] = {}
+
+
+def _layout(spec: SweepSpec) -> tuple[list[str], list[tuple[Any, ...]], list[dict[str, float]]]:
+    """The grid's names and combinations and the random draws (cached per spec: a worker draws them once,
+    then builds any task's points from their ids)."""
+    key = spec.digest()
+    if key not in _LAYOUTS:
+        _LAYOUTS.clear()
+        grid_names = list(spec.grid)
+        combos = list(itertools.product(*spec.grid.values())) if grid_names else [()]
+        _LAYOUTS[key] = (grid_names, combos, random_draws(spec))
+    return _LAYOUTS[key]
+
+
+def points(spec: SweepSpec, ids: Iterable[int] | None = None) -> list[Point]:
+    """The points of a spec (all, or those with the given ids, in the order given)."""
+    grid_names, combos, draws = _layout(spec)
     per_law = len(combos) * len(draws) * spec.seeds
     per_scenario = per_law * len(spec.laws)
     want = range(spec.n_points) if ids is None else ids
@@ -397,5 +418,6 @@ def points(spec: SweepSpec, ids: list[int] | None = None) -> list[Point]:
         d, rep = divmod(rest, spec.seeds)
         params = dict(zip(grid_names, combos[c], strict=True))
         params.update(draws[d])
-        out.append(Point(pid, spec.scenarios[s], spec.laws[law], rep, point_seed(spec.seed, pid), params))
+        out.append(Point(int(pid), spec.scenarios[s], spec.laws[law], rep, point_seed(spec.seed, int(pid)),
+                         params))
     return out
