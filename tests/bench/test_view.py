@@ -34,13 +34,17 @@ def _quiet_rerun(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
 _WALL_CLOCK_COLUMNS = ("RecordingInfo:start_time", "log_time")
 
 
-def _rows(path: Path) -> list[tuple[str, bool, str]]:
-    """Every chunk's entity, staticness and data (row ids and wall-clock stamps left out)."""
+def _rows(path: Path) -> list[tuple[str, bool, str, str]]:
+    """Every chunk's entity, staticness, columns (name, Arrow type, nullability, rerun's field metadata) and
+    data (row ids and wall-clock stamps left out)."""
     out = []
     for chunk in RrdReader(str(path)).store().stream():
         rb = chunk.to_record_batch()
         keep = [n for n in rb.schema.names if "RowId" not in n and n not in _WALL_CLOCK_COLUMNS]
-        out.append((str(chunk.entity_path), bool(chunk.is_static), repr(rb.select(keep).to_pydict())))
+        rb = rb.select(keep)
+        fields = repr([(f.name, str(f.type), f.nullable, sorted((f.metadata or {}).items()))
+                       for f in rb.schema])  # fmt: skip
+        out.append((str(chunk.entity_path), bool(chunk.is_static), fields, repr(rb.to_pydict())))
     return sorted(out)
 
 
@@ -69,7 +73,7 @@ def test_the_rrd_is_complete_with_every_stream_when_close_returns(tmp_path: Path
     lv.close()
     assert lv.writer_status == 0
     assert lv.dropped == 0
-    entities = {e for e, _, _ in _rows(rrd)}
+    entities = {row[0] for row in _rows(rrd)}
     for path in (
         "/tilt/roll_deg", "/magnets/angle1_deg", "/cog/x_mm", "/gates/8", "/scenario/state", "/events",
         "/mechanism/state", "/mechanism/cog_trail", "/coils/current_a", "/mechanism/coils",
@@ -77,7 +81,9 @@ def test_the_rrd_is_complete_with_every_stream_when_close_returns(tmp_path: Path
         assert path in entities
 
 
-def test_the_writer_process_writes_what_the_sdk_writes_here(tmp_path: Path) -> None:
+def test_the_writer_process_writes_what_the_sdk_writes(tmp_path: Path) -> None:
+    """The writer (Arrow arrays through rerun_bindings, in its process) and the public SDK here write the same
+    recording: the same chunks, column types, descriptors and values."""
     lv = view.LiveView(None)  # only for its digest of the messages; it writes nothing
     batch = lv._digest([(type(m).__name__, t, m) for t, m in _messages()])
     lv.close()

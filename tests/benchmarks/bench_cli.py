@@ -18,6 +18,9 @@ shifts both alike; the medians are the figures, with min and max:
   part of the host are told apart while either changes.
 * ``reproduce_wall_s``: ``emass sim reproduce --out DIR`` with all plots (baseline ``--no-plots``).
 
+Each command's CPU time (it and the processes it waited for: the ``.rrd`` writer, the plot workers) is
+reported too (``cpu_s_median``): on a loaded machine the wall time stretches, the CPU time much less.
+
 Targets: ``TARGETS`` below (help <= 0.2 s, run <= 1.0 s, reproduce <= 3 s).
 """
 
@@ -27,6 +30,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import statistics
 import subprocess
 import sys
@@ -51,10 +55,15 @@ def _emass() -> list[str]:
     return [str(script)] if script.exists() else [sys.executable, "-m", "emass"]
 
 
-def _wall(cmd: list[str], env: dict[str, str]) -> float:
+def _wall(cmd: list[str], env: dict[str, str]) -> tuple[float, float]:
+    """Wall time of the command, and the CPU time of it and every process it waited for (the .rrd writer,
+    the plot workers): the CPU time shows what the command costs when the load stretches the wall time."""
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL)
-    return time.perf_counter() - t0
+    wall = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
 
 
 def _stats(values: list[float]) -> dict[str, float]:
@@ -66,12 +75,20 @@ def _stats(values: list[float]) -> dict[str, float]:
     }
 
 
-def _interleaved(repeat: int, cases: dict[str, Callable[[int], float]]) -> dict[str, dict[str, float]]:
-    times: dict[str, list[float]] = {name: [] for name in cases}
+def _interleaved(
+    repeat: int, cases: dict[str, Callable[[int], tuple[float, float]]]
+) -> dict[str, dict[str, Any]]:
+    """Each case ``repeat`` times, the cases taking turns; per case the wall-time statistics and the median
+    CPU time (``cpu_s_median``)."""
+    walls: dict[str, list[float]] = {name: [] for name in cases}
+    cpus: dict[str, list[float]] = {name: [] for name in cases}
     for i in range(repeat):
         for name, case in cases.items():
-            times[name].append(case(i))
-    return {name: _stats(v) for name, v in times.items()}
+            wall, cpu = case(i)
+            walls[name].append(wall)
+            cpus[name].append(cpu)
+    return {name: {**_stats(walls[name]), "cpu_s_median": round(statistics.median(cpus[name]), 3)}
+            for name in cases}
 
 
 def _rrd_complete(path: Path, env: dict[str, str]) -> bool:
@@ -85,14 +102,14 @@ def _measure_run(repeat: int, tmp: Path, env: dict[str, str]) -> dict[str, Any]:
     emass = _emass()
     rrd_ok: list[bool] = []
 
-    def with_rrd(i: int) -> float:
+    def with_rrd(i: int) -> tuple[float, float]:
         data = tmp / f"run{i}"
-        wall = _wall([*emass, *RUN_ARGS, "--data-dir", str(data)], env)
+        measured = _wall([*emass, *RUN_ARGS, "--data-dir", str(data)], env)
         rrds = sorted((data / "logs").glob("*.rrd"))
         rrd_ok.append(len(rrds) == 1 and _rrd_complete(rrds[0], env))  # right after the command returned
-        return wall
+        return measured
 
-    def without_rrd(i: int) -> float:
+    def without_rrd(i: int) -> tuple[float, float]:
         return _wall([*emass, *RUN_ARGS, "--data-dir", str(tmp / f"norrd{i}"), "--no-rrd"], env)
 
     walls = _interleaved(repeat, {"run": with_rrd, "run_no_rrd": without_rrd})
@@ -217,7 +234,8 @@ def main() -> int:
     }
     write_json(Path(args.out), result)
     for name, stats in (*help_.items(), *run["wall_s"].items(), *repro.items()):
-        print(f"{name:22s} median {stats['median']:.3f} s (min {stats['min']:.3f}, max {stats['max']:.3f})")
+        print(f"{name:22s} median {stats['median']:.3f} s (min {stats['min']:.3f}, max {stats['max']:.3f}); "
+              f"CPU {stats['cpu_s_median']:.3f} s")
     print(f"run: .rrd complete when the command returned: {run['rrd_complete_on_return']}")
     print("run split (median s): " + ", ".join(f"{k} {v:.3f}" for k, v in run["split_median_s"].items()))
     print(f"load average (1/5/15 min) before {result['machine']['load_average_1_5_15_before']}, "
