@@ -67,6 +67,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "summary": ("emass.analysis.cli", "summary table across runs from the catalogue"),
     "sweep": ("emass.sweep.cli", "run a parameter sweep / Monte Carlo on Dask (or: sweep report DIR)"),
+    "design": ("emass.sweep.cli", "the lightest swept mechanism that reaches a CoG shift in time"),
 }
 
 
