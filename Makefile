@@ -103,7 +103,7 @@ fuzz: $(FUZZ_BIN)
 # ---------------------------------------------------------------- demo
 # The main job on the simulated backend: the paper's four malfunctions through the protocol (table), then
 # the same as a logged, catalogued test plan through the bench session, then the offline comparison of
-# those logged runs with the simulation.
+# those logged runs with the simulation, then a small sweep on Dask and its report.
 DEMO_DIR := $(BUILD)/demo
 DEMO_PORT := sim://?clock=virtual&seed=1
 demo: deps
@@ -116,7 +116,12 @@ demo: deps
 	@echo; echo "== offline comparison of the logged runs with the simulation"
 	@$(VENV)/bin/emass analyze --data-dir $(DEMO_DIR) --out $(DEMO_DIR)/analysis \
 	  $$($(PY) -c 'import json; print(" ".join(r["run_id"] for r in json.load(open("$(DEMO_DIR)/plan.json"))["runs"]))')
-	@echo; echo "demo done: logs, catalogue and rerun files in $(DEMO_DIR); report in $(DEMO_DIR)/analysis/report.html"
+	@echo; echo "== a small sweep on Dask (physics batch, 2 workers) and its report"
+	@$(VENV)/bin/emass sweep tests/data/sweeps/demo.toml --out $(DEMO_DIR)/sweep --workers 2 --no-progress
+	@$(VENV)/bin/emass sweep report $(DEMO_DIR)/sweep
+	@$(VENV)/bin/emass design $(DEMO_DIR)/sweep --total-mass 2.6 --arm-m 0.25 --shift-mm 5 --time-s 0.5 --top 3 || true
+	@echo; echo "demo done: logs, catalogue and rerun files in $(DEMO_DIR); report in $(DEMO_DIR)/analysis/report.html;" \
+	  "sweep report in $(DEMO_DIR)/sweep/report.html"
 
 # ---------------------------------------------------------------- benchmarks
 BENCHES := $(patsubst tests/benchmarks/bench_%.py,%,$(wildcard tests/benchmarks/bench_*.py))

@@ -39,6 +39,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--time-s", type=float, required=True, metavar="T", help="within this settle time")
     d.add_argument("--min-margin-c", type=float, default=0.0, metavar="C",
                    help="coil temperature margin below thermal.max_coil_temperature_c (default 0)")
+    d.add_argument("--worst-over", action="append", default=[], metavar="KEY",
+                   help="a swept key that is a condition, not a choice (e.g. "
+                   "mechanics.friction_coefficient): qualify at all its values (repeatable)")
     d.add_argument("--top", type=int, default=10, metavar="N")
     d.add_argument("--json", action="store_true", help="one JSON document on stdout")
     d.set_defaults(func=cmd_design)
@@ -48,7 +51,7 @@ def cmd_design(args: argparse.Namespace) -> int:
     from .design import design
 
     found, counts = design([Path(x) for x in args.sweeps], args.total_mass, args.arm_m, args.shift_mm,
-                           args.time_s, args.min_margin_c, args.top)
+                           args.time_s, args.min_margin_c, args.top, tuple(args.worst_over))
     if args.json:
         print(json.dumps({"candidates": [c.as_dict() for c in found], "counts": counts}, default=str))
         return 0 if found else 1

@@ -8,7 +8,7 @@ sweep recorded coil temperatures (``[physics] electrical = true``, or the sim/em
 coil stays below the config's ``thermal.max_coil_temperature_c`` by ``--min-margin-c``. The qualifying
 points are ranked by the mass the mechanism adds (magnets, coils and tube), lightest first; the worst
 case over scenarios is taken per configuration (a configuration must reach the shift in every scenario
-the sweep ran).
+the sweep ran), and over the keys named with ``--worst-over`` (conditions such as friction or link loss).
 """
 
 from __future__ import annotations
@@ -40,8 +40,11 @@ class Candidate:
 
 
 def design(dirs: list[Path], total_mass_kg: float, arm_m: float, shift_mm: float, time_s: float,
-           min_margin_c: float = 0.0, top: int = 10) -> tuple[list[Candidate], dict[str, int]]:
-    """The lightest qualifying configurations of the sweeps in ``dirs`` and counts of what was filtered."""
+           min_margin_c: float = 0.0, top: int = 10,
+           worst_over: tuple[str, ...] = ()) -> tuple[list[Candidate], dict[str, int]]:
+    """The lightest qualifying configurations of the sweeps in ``dirs`` and counts of what was filtered.
+    ``worst_over``: swept keys that are conditions, not design choices (friction, link loss...): a
+    configuration must qualify at every value of them (as for the scenarios)."""
     import pandas as pd
 
     if total_mass_kg <= 0 or arm_m <= 0 or shift_mm <= 0 or time_s <= 0:
@@ -51,7 +54,12 @@ def design(dirs: list[Path], total_mass_kg: float, arm_m: float, shift_mm: float
         spec = load_store_spec(d)
         df = read_results(d)
         cfg = spec.config()
-        df["_params"] = [tuple((p, r[p]) for p in spec.parameters) for r in df.to_dict("records")]
+        unknown = sorted(set(worst_over) - set(spec.parameters))
+        if unknown:
+            raise ConfigError(f"design: --worst-over {', '.join(unknown)}: not swept in {d} "
+                              f"(swept: {', '.join(spec.parameters) or 'nothing'})")
+        chosen = [p for p in spec.parameters if p not in worst_over]
+        df["_params"] = [tuple((p, r[p]) for p in chosen) for r in df.to_dict("records")]
         if "geometry.radius_m" not in df:
             df["geometry.radius_m"] = cfg.geometry.radius_m
         if "masses.non_moving_mass_kg" not in df:

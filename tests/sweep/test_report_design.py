@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from emass.protocol.errors import ConfigError
 from emass.sweep.__main__ import main
 from emass.sweep.design import design
 from emass.sweep.physics import run_points
@@ -72,6 +73,13 @@ def test_design(sweep_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
     big, _ = design([sweep_dir], total_mass_kg=2.6, arm_m=0.3, shift_mm=7.0, time_s=1.0)
     assert all(c.params["masses.magnet_mass_kg"] == 0.06 for c in big)
     assert design([sweep_dir], 2.6, arm_m=0.1, shift_mm=3.0, time_s=1.0)[0] == []  # the ring is 0.2 m
+    # a condition, not a choice: the configuration must qualify at every force scale drawn
+    robust, counts = design([sweep_dir], 2.6, 0.3, 3.0, 1.0, top=50, worst_over=("mechanics.force_scale",))
+    assert counts["configurations"] == 6 and all(len(c.point_ids) == 12 for c in robust)
+    chosen = {c.params["masses.magnet_mass_kg"] for c in found}
+    assert {c.params["masses.magnet_mass_kg"] for c in robust} <= chosen
+    with pytest.raises(ConfigError, match="not swept"):
+        design([sweep_dir], 2.6, 0.3, 3.0, 1.0, worst_over=("mechanics.mu",))
     assert main(["design", str(sweep_dir), "--total-mass", "2.6", "--arm-m", "0.3", "--shift-mm", "3",
                  "--time-s", "1", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
