@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import multiprocessing as mp
-import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -19,7 +17,6 @@ from .dynamics import Model, RunResult  # noqa: E402
 from .plant import cog_xy_m  # noqa: E402
 
 DPI = 90
-MAX_WORKERS = 4  # processes drawing the plots in parallel (write_all)
 MAX_POINTS = 1500  # per line: the records hold up to 20000 rows, more than a figure can show
 # Fixed margins per grid (fractions of the figure) instead of matplotlib's constrained layout, which spent
 # more than half of `emass sim reproduce` measuring every tick label of every panel for each figure; these
@@ -76,7 +73,7 @@ def _thin(record: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 
 def _save(fig: plt.Figure, out: Path, name: str, written: list[str]) -> None:
-    fig.savefig(out / name, dpi=DPI)
+    fig.savefig(out / name, dpi=DPI, pil_kwargs={"compress_level": 3})  # zlib 6: 1.5x the time, 7 % smaller
     written.append(name)
 
 
@@ -163,46 +160,31 @@ def malfunction(out: Path, cfg: MechanismConfig, res: RunResult, number: int, la
     _save(fig, out, f"malfunction_{number}_{law}.png", written)
 
 
-PlotJob = tuple[Callable[..., None], tuple[Any, ...]]  # a plot function and its arguments but `written`
-_jobs: list[PlotJob] = []  # what forked workers inherit (the runs hold ctypes handles: not picklable)
+PlotJob = tuple[str, tuple[Any, ...]]  # a plot function's name and its arguments but `written`
 
 
-def write_all(out: Path, model: Model, singles: dict[str, RunResult], paper_runs: dict[int, RunResult],
-              improved_runs: dict[int, RunResult], machine_cfg: MechanismConfig,
-              workers: int | None = None) -> list[str]:
-    """Write every plot; the names written, in the report's order. ``workers``: processes drawing in
-    parallel (default: one per CPU, at most 4; 1 draws here). The workers are forked, where the platform
-    can, so that they inherit the runs rather than receive copies."""
-    jobs: list[PlotJob] = [
-        (force_profile, (out, model)),
-        (single, (out, singles["single_coil_drive"], "single_coil_drive.png",
-                  "3.3.1 single-coil drive (eq. 11), coil 2", (1,))),
-        (single, (out, singles["single_coil_braking"], "single_coil_braking.png",
-                  "3.3.2 single-coil braking (eq. 12), coil 2", (1,))),
-        (single, (out, singles["coil_sequence"], "coil_sequence.png",
-                  "3.3.3 coil sequence (eq. 13), coils 2-5, target coil 3", (1, 2, 3, 4))),
-        *((malfunction, (out, model.cfg, res, n, "eq13")) for n, res in paper_runs.items()),
-        *((malfunction, (out, machine_cfg, res, n, "improved")) for n, res in improved_runs.items()),
-    ]
-    if workers is None:
-        workers = min(MAX_WORKERS, os.cpu_count() or 1)
-    workers = min(workers, len(jobs))
-    if workers > 1 and "fork" in mp.get_all_start_methods():
-        _jobs[:] = jobs
-        try:
-            with mp.get_context("fork").Pool(workers) as pool:
-                parts = pool.map(_run_job, range(len(jobs)), chunksize=1)
-        finally:
-            _jobs.clear()
-        return [name for part in parts for name in part]
+def run_job(name: str, args: tuple[Any, ...]) -> list[str]:
+    """Draw one plot (``force_profile``, ``single`` or ``malfunction``); the names written."""
+    plots: dict[str, Callable[..., None]] = {
+        "force_profile": force_profile, "single": single, "malfunction": malfunction,
+    }  # fmt: skip
+    plot = plots[name]
+    written: list[str] = []
+    plot(*args, written)
+    return written
+
+
+def run_jobs(jobs: list[PlotJob]) -> list[str]:
+    """Draw the plots here, one after the other (reusing one figure per grid); the names written."""
     try:
-        return [name for i in range(len(jobs)) for name in _run_job(i, jobs)]
+        return [name for job in jobs for name in run_job(*job)]
     finally:
         close_all()
 
 
-def _run_job(i: int, jobs: list[PlotJob] | None = None) -> list[str]:
-    func, args = (jobs or _jobs)[i]
-    written: list[str] = []
-    func(*args, written)
-    return written
+def write_all(out: Path, model: Model, singles: dict[str, RunResult], paper_runs: dict[int, RunResult],
+              improved_runs: dict[int, RunResult], machine_cfg: MechanismConfig) -> list[str]:
+    """Every plot of the reproduction report, drawn here; the names written, in the report's order."""
+    from .reproduce import plot_jobs
+
+    return run_jobs(plot_jobs(out, model, singles, paper_runs, improved_runs, machine_cfg))

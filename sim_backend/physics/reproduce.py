@@ -13,8 +13,11 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing as mp
+import os
 from collections.abc import Callable
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -32,6 +35,7 @@ PAPER = {
     "cog_shift_m": 0.06,
 }
 MALFUNCTION_DURATION_S = 4.0
+MAX_PLOT_WORKERS = 4  # processes drawing the report's plots in parallel (PlotWorkers)
 IMPROVED_DURATION_S = 2.0
 ROBUSTNESS_GRID = [(fs, mu) for fs in (0.7, 1.0, 1.3) for mu in (0.7, 1.0, 1.3)]
 
@@ -161,6 +165,16 @@ def fit_force_scale(model_factory: Callable[[float], Model], target_s: float) ->
 def run_reproduction(out_dir: str | Path, config: MechanismConfig | None = None, *, plots: bool = True
                      ) -> dict[str, Any]:
     """Run everything, write reproduction.json, report.md and (with ``plots``) the PNGs; return the data."""
+    workers = PlotWorkers.start() if plots else None
+    try:
+        return _run_reproduction(out_dir, config, plots, workers)
+    finally:
+        if workers is not None:
+            workers.close()
+
+
+def _run_reproduction(out_dir: str | Path, config: MechanismConfig | None, plots: bool,
+                      workers: PlotWorkers | None) -> dict[str, Any]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     base = config or load_config()
@@ -299,10 +313,70 @@ def run_reproduction(out_dir: str | Path, config: MechanismConfig | None = None,
     (out / "reproduction.json").write_text(json.dumps(data, indent=2, sort_keys=False) + "\n")
     plots_written: list[str] = []
     if plots:
-        from . import plots as P  # matplotlib only when plots are asked for
-        plots_written = P.write_all(out, pm, singles, paper_runs, improved_runs, machine_cfg)
+        jobs = plot_jobs(out, SimpleNamespace(tables=pm.tables, cfg=pm.cfg), singles, paper_runs,
+                         improved_runs, machine_cfg)  # fmt: skip
+        plots_written = workers.draw(jobs) if workers is not None else _draw_here(jobs)
     (out / "report.md").write_text(render_report(data, plots_written))
     return data
+
+
+def _draw_here(jobs: list[tuple[str, tuple[Any, ...]]]) -> list[str]:
+    from . import plots as P  # matplotlib only when plots are asked for
+
+    return P.run_jobs(jobs)
+
+
+def plot_jobs(out: Path, model: Any, singles: dict[str, RunResult], paper_runs: dict[int, RunResult],
+              improved_runs: dict[int, RunResult], machine_cfg: MechanismConfig
+              ) -> list[tuple[str, tuple[Any, ...]]]:
+    """The report's plots in its order, as (plot function of plots.py, arguments); ``model`` needs only
+    ``tables`` and ``cfg`` (the jobs are pickled to the plot workers)."""
+    return [
+        ("force_profile", (out, model)),
+        ("single", (out, singles["single_coil_drive"], "single_coil_drive.png",
+                    "3.3.1 single-coil drive (eq. 11), coil 2", (1,))),
+        ("single", (out, singles["single_coil_braking"], "single_coil_braking.png",
+                    "3.3.2 single-coil braking (eq. 12), coil 2", (1,))),
+        ("single", (out, singles["coil_sequence"], "coil_sequence.png",
+                    "3.3.3 coil sequence (eq. 13), coils 2-5, target coil 3", (1, 2, 3, 4))),
+        *(("malfunction", (out, model.cfg, res, n, "eq13")) for n, res in paper_runs.items()),
+        *(("malfunction", (out, machine_cfg, res, n, "improved")) for n, res in improved_runs.items()),
+    ]  # fmt: skip
+
+
+def _import_plots() -> None:
+    from . import plots  # noqa: F401 - a plot worker's first act: matplotlib, while the runs are computed
+
+
+def _plot_job(name: str, args: tuple[Any, ...]) -> list[str]:
+    from . import plots
+
+    return plots.run_job(name, args)
+
+
+class PlotWorkers:
+    """Processes that draw the plots in parallel, one per CPU (at most :data:`MAX_PLOT_WORKERS`). Forked
+    before the runs are computed, so that their import of matplotlib (half a second of CPU) overlaps the
+    runs; each reuses its figures from plot to plot. None where the platform cannot fork or has one CPU."""
+
+    def __init__(self, n: int) -> None:
+        self._pool = mp.get_context("fork").Pool(n, initializer=_import_plots)
+
+    @classmethod
+    def start(cls, n: int | None = None) -> PlotWorkers | None:
+        n = min(MAX_PLOT_WORKERS, os.cpu_count() or 1) if n is None else n
+        if n < 2 or "fork" not in mp.get_all_start_methods():
+            return None
+        return cls(n)
+
+    def draw(self, jobs: list[tuple[str, tuple[Any, ...]]]) -> list[str]:
+        """Draw every job; the names written, in the jobs' order."""
+        parts = self._pool.starmap(_plot_job, jobs, chunksize=1)
+        return [name for part in parts for name in part]
+
+    def close(self) -> None:
+        self._pool.terminate()
+        self._pool.join()
 
 
 def _fmt(x: float | None, unit: str = "s", nd: int = 3) -> str:

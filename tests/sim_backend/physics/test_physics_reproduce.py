@@ -106,3 +106,30 @@ def test_kernel_agrees_with_scipy_reference_on_braking() -> None:
     ref = simulate_reference(cfg, law, 2.5, n_magnets=1, initial_deg=(0.0, 180.0))
     ours = Model(cfg).simulate(law, 2.5, n_magnets=1, initial_deg=(0.0, 180.0))
     assert ours.settle_s() == pytest.approx(ref.settle_s[0], rel=0.01)
+
+
+def test_plot_workers_draw_what_this_process_draws(tmp_path: Path) -> None:
+    """The forked plot workers (jobs pickled to them) write the same files, in the same order, as drawing
+    here."""
+    from emass.sim_backend.physics.reproduce import PlotWorkers
+    from PIL import Image, ImageChops
+
+    model = Model(load_config().replace(**{"drive.coupling": "paper"}))
+    runs = {n: malfunction(model, n, "eq13", 2.0, record_dt_s=0.002) for n in (1, 3)}
+    jobs = {
+        d: [("malfunction", (tmp_path / d, model.cfg, res, n, "eq13")) for n, res in runs.items()]
+        for d in ("here", "workers")
+    }
+    for d in jobs:
+        (tmp_path / d).mkdir()
+    here = plots.run_jobs(jobs["here"])
+    workers = PlotWorkers(2)
+    try:
+        there = workers.draw(jobs["workers"])
+    finally:
+        workers.close()
+    assert here == there == ["malfunction_1_eq13.png", "malfunction_3_eq13.png"]
+    for name in here:
+        a = Image.open(tmp_path / "here" / name).convert("RGB")
+        b = Image.open(tmp_path / "workers" / name).convert("RGB")
+        assert ImageChops.difference(a, b).getbbox() is None
