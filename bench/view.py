@@ -128,13 +128,29 @@ def prestart_writer() -> None:
                 _prestarted = None
 
 
-def _take_writer() -> _Writer:
+class _NoWriter:
+    """Stands for a writer process that could not be started: every batch is dropped (and counted)."""
+
+    broken = True
+
+    def send(self, obj: Any) -> bool:
+        return False
+
+    def finish(self, timeout_s: float = 0.0) -> int | None:
+        return None
+
+
+def _take_writer() -> _Writer | _NoWriter:
     global _prestarted
     with _prestart_lock:
         writer, _prestarted = _prestarted, None
     if writer is not None and writer.proc.poll() is None:
         return writer
-    return _Writer()
+    try:
+        return _Writer()
+    except OSError as exc:
+        print(f"emass: warning: the live view's writer cannot start ({exc}); no .rrd", file=sys.stderr)
+        return _NoWriter()
 
 
 class LiveView:
