@@ -119,6 +119,7 @@ void Device::reset_state(const DeviceConfig& config, uint32_t now) {
   memset(plan_, 0, sizeof plan_);
   memset(req_, 0, sizeof req_);
   plans_pending_ = 0;
+  ways_[0] = ways_[1] = 0;
   sc_start_us_ = sc_end_us_ = now;
   in_tol_ = false;
   in_tol_since_us_ = now;
@@ -458,6 +459,16 @@ uint8_t Device::cmd_set_estimate(const uint8_t* p, uint8_t len, uint32_t now) {
 
 // ---------------------------------------------------------------- scenarios
 
+void Device::plan_ways() {
+  // the way round for each magnet that does not run into the other (on its way to its own target)
+  int32_t froms[2], tos[2];
+  for (uint8_t mg = 0; mg < kMagnets; ++mg) {
+    froms[mg] = est_.magnet(mg).angle_e4;
+    tos[mg] = req_[mg].active ? wrap(req_[mg].target_e4) : froms[mg];
+  }
+  travel_dirs(froms, tos, ways_);
+}
+
 void Device::plan_magnet(uint8_t mg, uint32_t now) {
   const PlanRequest& rq = req_[mg];
   MagnetPlan& pl = plan_[mg];
@@ -466,19 +477,9 @@ void Device::plan_magnet(uint8_t mg, uint32_t now) {
   // magnet 1 is attracted by a positive current; magnet 2 only on an H-bridge (with a negative current)
   pl.attract = kPolarity[mg] > 0 || (caps_ & kCapBidirectional);
   int32_t from = est_.magnet(mg).angle_e4;
-  int32_t other = est_.magnet(static_cast<uint8_t>(1 - mg)).angle_e4;
   pl.start_e4 = from;
   pl.target_e4 = wrap(rq.target_e4);
-  // the way round that does not run into the other magnet (on its way to its own target)
-  const PlanRequest& ro = req_[1 - mg];
-  int32_t froms[2], tos[2];
-  int8_t dirs[2];
-  froms[mg] = from;
-  froms[1 - mg] = other;
-  tos[mg] = pl.target_e4;
-  tos[1 - mg] = ro.active ? wrap(ro.target_e4) : other;
-  travel_dirs(froms, tos, dirs);
-  int8_t way = dirs[mg] ? dirs[mg] : 1;
+  int8_t way = ways_[mg] ? ways_[mg] : 1;  // plan_ways()
   if (rq.table && way == (rq.last >= rq.first ? 1 : -1)) {
     pl.dir = way;
     for (uint8_t c = rq.first;; c = static_cast<uint8_t>(c + pl.dir)) {
@@ -532,7 +533,7 @@ uint8_t Device::start_scenario(uint8_t scenario, uint8_t law, const int32_t targ
     for (uint8_t j = 0; j < rq.n; ++j) rq.coils[j] = coils[mg][j];
     plan_[mg].active = false;  // no law runs until its plan is made (poll)
   }
-  plans_pending_ = 3;
+  plans_pending_ = 7;
   running_ = true;
   sc_id_ = scenario;
   sc_law_ = law;
@@ -910,6 +911,11 @@ void Device::poll(uint32_t now, bool light) {
   // law, magnet 2's law, the settle check and the supply limit, then (if they change) the outputs
   if (plans_pending_) {
     last_job_ = 4;
+    if (plans_pending_ & 4) {  // the ways round first, in a pass of their own (the loop budget)
+      plans_pending_ = static_cast<uint8_t>(plans_pending_ & ~4u);
+      if (running_) plan_ways();
+      return;
+    }
     uint8_t mg = (plans_pending_ & 1) ? 0 : 1;
     plans_pending_ = static_cast<uint8_t>(plans_pending_ & ~(1u << mg));
     if (running_) plan_magnet(mg, now);

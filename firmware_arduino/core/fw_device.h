@@ -157,6 +157,7 @@ class Device {
   // scenarios
   uint8_t start_scenario(uint8_t scenario, uint8_t law, const int32_t target_e4[2], const uint8_t* coils1,
                          uint8_t n1, const uint8_t* coils2, uint8_t n2, const bool active[2], uint32_t now);
+  void plan_ways();
   void plan_magnet(uint8_t m, uint32_t now);
   void control_tick(uint32_t now);
   void run_law(uint8_t magnet, uint32_t now);
@@ -278,7 +279,8 @@ class Device {
     uint8_t first, last;
   };
   PlanRequest req_[kMagnets];
-  uint8_t plans_pending_;  // bit m: plan_[m] still to be made from req_[m]
+  uint8_t plans_pending_;  // bit m: plan_[m] still to be made from req_[m]; bit 2: ways_ first
+  int8_t ways_[kMagnets];  // plan_ways(): each magnet's way round
   uint32_t want_[kMagnets];  // coils each magnet's law asks for in the current control tick
   uint32_t pct_recip_[kMagnets];  // progress_pct(): 100 * 2^16 / (total travel / 64), from the start
   int32_t pct_total64_[kMagnets];
