@@ -77,6 +77,7 @@ class _Writer:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", WRITER_MODULE],
             stdin=subprocess.PIPE,
+            stdout=subprocess.DEVNULL,  # it writes nothing there: a caller reading our stdout is not kept
             env=_writer_env(),
             close_fds=True,
         )
