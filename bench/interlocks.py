@@ -222,7 +222,7 @@ class Interlocks:
                     f"the device lost track of magnet {which} (MAGNET_STATE flags 0x{int(msg.flags):02x})",
                 )
         elif kind == "CoilRecord":
-            trip = trip or self._check_record(int(msg.index), int(len(msg.entries)), int(msg.lost))
+            self._check_record(int(msg.index), int(len(msg.entries)), int(msg.lost))
         elif kind == "GateEvent":
             trip = trip or self._check_gate(int(msg.gate), bool(msg.blocked), t_s, int(msg.device_time_us))
         return trip
@@ -270,9 +270,11 @@ class Interlocks:
             )
         return None
 
-    def _check_record(self, index: int, entries: int, lost: int) -> Trip | None:
+    def _check_record(self, index: int, entries: int, lost: int) -> None:
         """COIL_RECORD loss (SPEC §3.2.1): changes missing between records, and how many of them the device
-        could not record; more than ``max_stream_gap`` lost on the link at once trips ``stream_gap``."""
+        could not record. Counted, never tripped on: the record is the coils' history (for analysis), the
+        coils are watched through COIL_STATE; and on a lossy link a long record frame is lost far more often
+        than the short frames of the streams that ``stream_gap`` watches."""
         expected, last_lost = self._record_next, self._record_lost
         self._record_next, self._record_lost = (index + entries + 1) & 0xFFFF, lost
         if expected is None:
@@ -284,12 +286,6 @@ class Interlocks:
         not_recorded = min(gap, (lost - last_lost) & 0xFFFF) if last_lost is not None else 0
         acc.coil_changes_lost += gap
         acc.coil_changes_not_recorded += not_recorded
-        # the device's overflow is counted, not tripped on (the history is incomplete, the coils are not
-        # unwatched); what the link lost is a stream gap like any other
-        on_link = gap - not_recorded
-        if on_link > self.cfg.max_stream_gap and self.enabled("stream_gap"):
-            return Trip("stream_gap", f"the link lost {on_link} coil output changes of the coil record at "
-                        f"once (limit {self.cfg.max_stream_gap})")
         return None
 
     def _check_gap(self, kind: str, counter: int, t_s: float, seq_known: bool) -> Trip | None:
@@ -316,6 +312,10 @@ class Interlocks:
                 self.last_superseded = Superseded(superseded, lost, last, counter)
         else:
             lost, superseded = gap, 0
+        if kind == "CoilRecord":
+            # the coil record is the history (for analysis): counted, not tripped on; the coils are watched
+            # by COIL_STATE, and a long record frame is lost far more often than a short one on a lossy link
+            return None
         if lost > self.cfg.max_stream_gap and self.enabled("stream_gap"):
             also = f", {superseded} more superseded on the device" if superseded else ""
             return Trip(

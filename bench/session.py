@@ -136,7 +136,9 @@ from emass import __version__
 
 LATCHING_FAULTS = {1, 2, 3, 4, 6, 7}  # SPEC §3.6
 READ_TIMEOUT_S = 0.02
-HANDSHAKE_ATTEMPTS = 3
+HANDSHAKE_ATTEMPTS = 3  # PARAM_VALUE requests of a SET_PARAM
+HANDSHAKE_BUDGET = 5.0  # the handshake retries for up to this many handshake_timeout_s on a lossy link
+LOSSY_HOLD_S = 10.0  # a lossy link keeps the faster heartbeat this long after the last loss seen
 REPLY_DATA_TIMEOUT_S = 0.5  # data that follows an ACK (HELLO_REPLY, PARAM_VALUE) is due within this
 CATALOGUE_WAIT_S = 30.0  # a new run's catalogue row (SQLite may wait this long for another writer)
 FAULT_FRAME_WAIT_S = 0.5  # a status FAILED by a fault waits this long for the FAULT frame that names it
@@ -412,6 +414,10 @@ class Session:
         # a fault that ends the session while the link still works (the run log cannot be written): coils
         # are off already; every wait but those of the coils-off commands raises it
         self._failure: EmassError | None = None
+        self._last_requests: list[_Pending] = []
+        self._lossy_until_s = -1.0  # heartbeats go faster until then (the link was losing frames)
+        self._device_rx_errors: int | None = None
+        self._resyncs_seen = 0  # of _handshake_commands
         self._bad_params: dict[str, str] = {}  # device-reported values the SPEC does not allow: why
         self._failure_reported = False
         self._failure_handled = False
@@ -496,7 +502,10 @@ class Session:
         self._thread.start()
         try:
             self._wait(
-                lambda: self._ready.is_set(), cfg.handshake_timeout_s * 3, "the handshake", check_link=False
+                lambda: self._ready.is_set(),
+                cfg.handshake_timeout_s * (HANDSHAKE_BUDGET + 1),
+                "the handshake",
+                check_link=False,
             )
             for name, value in cfg.params.items():
                 self.set_param(name, value)
@@ -1571,6 +1580,7 @@ class Session:
                 p.attempts += 1
                 p.deadline_s = now + cfg.ack_timeout_s
                 self.counters["retransmit"] += 1
+                self._lossy_until_s = now + LOSSY_HOLD_S  # a command or its reply was lost
                 self._write_frame(p.wire, RecordFlag.RETRANSMIT)  # same seq: the device will not re-execute
         if now >= self._next_hb_s:
             self._next_hb_s = now + self._heartbeat_period()
@@ -1578,9 +1588,17 @@ class Session:
             self._write_frame(encode_message(hb, self._next_seq()), 0)
 
     def _heartbeat_period(self) -> float:
+        """WATCHDOG_TIMEOUT_S / 4; / 8 while the link loses frames (either direction, in the last
+        LOSSY_HOLD_S), so that a few heartbeats lost in a row do not let the device's watchdog trip."""
         if self.config.heartbeat_period_s:
             return self.config.heartbeat_period_s
-        return self.params.get("WATCHDOG_TIMEOUT_S", 0.5) / 4.0
+        base = self.params.get("WATCHDOG_TIMEOUT_S", 0.5) / 4.0
+        return base / 2.0 if self.clock.monotonic() < self._lossy_until_s else base
+
+    def _note_loss(self, errors_seen: int) -> None:
+        """The device's count of bad host frames, or ours of bad device frames, has grown."""
+        if errors_seen > 0:
+            self._lossy_until_s = self.clock.monotonic() + LOSSY_HOLD_S
 
     def _write_frame(self, wire: bytes, flags: int) -> None:
         now = self.clock.monotonic()
@@ -1692,6 +1710,13 @@ class Session:
             self.device_state = msg.state
             self.device_faults = int(msg.faults)
             self.counters["heartbeats"] += 1
+            rx_errors = int(msg.rx_errors)
+            if self._device_rx_errors is not None:
+                self._note_loss((rx_errors - self._device_rx_errors) & 0xFFFF)
+            self._device_rx_errors = rx_errors
+            resyncs = self.decoder.stats.resyncs
+            self._note_loss(resyncs - self._resyncs_seen)
+            self._resyncs_seen = resyncs
         elif t is ParamValue:
             self._on_param_value(msg)
         elif t is HelloReply:
@@ -1763,6 +1788,18 @@ class Session:
             self.device_state = DeviceState.ARMED  # as the next HEARTBEAT will say: no ARM before a new run
         self.angles_deg = (st.angle1_cdeg / 100.0, st.angle2_cdeg / 100.0)
         run = self._run
+        if (
+            run is not None
+            and not run.acked
+            and run.announced
+            and run.scenario is not None
+            and int(st.scenario) == run.scenario
+            and st.state == ScenarioState.RUNNING
+        ):
+            # the device runs the scenario this run sent (its ACK was lost on the way): a previous run's
+            # trailing statuses are terminal, never RUNNING, so from here its statuses are this run's
+            run.acked = True
+            self.counters["run_started_before_ack"] += 1
         if run is not None and run.scenario is not None and int(st.scenario) == run.scenario and run.acked:
             run.law_ran = int(st.law)
             if st.state == ScenarioState.RUNNING:
@@ -1845,6 +1882,8 @@ class Session:
         """Handshake on the I/O thread: HELLO, version check, GET_PARAM all. Raises on failure."""
         cfg = self.config
         self.decoder.reset()
+        self._resyncs_seen = 0
+        self._device_rx_errors = None
         self._rx_partial = b""
         self._tx_failure = None  # a new transport: a failure on the old one was handled already
         self.unwrapper.reset()
@@ -1858,19 +1897,29 @@ class Session:
         # CONNECTING until the handshake (and, on a reconnect, the safe stop) is done: callers' commands wait
         self.link_state = LinkState.CONNECTING
         # HELLO_REPLY and PARAM_VALUE are not acknowledged: on a lossy link one may be lost after its ACK,
-        # so the request is repeated (a new command, a new seq) until the data came
-        for attempt in range(HANDSHAKE_ATTEMPTS):
-            hello = self._inline_command(Hello(host_protocol=PROTOCOL_VERSION))
+        # so the request is repeated (a new command, a new seq) until the data came, waiting longer each
+        # time, for as long as the handshake's budget lasts once the device has shown any sign of life
+        budget_end = now + cfg.handshake_timeout_s * HANDSHAKE_BUDGET
+        attempt = 0
+        while True:
+            attempt += 1
+            hello = self._handshake_command(
+                Hello(host_protocol=PROTOCOL_VERSION), budget_end, lambda: self.device is not None
+            )
             if isinstance(hello, Nack):
                 raise VersionMismatch(
                     f"the device refused HELLO (protocol {PROTOCOL_VERSION}): {_name(hello.error)}"
                 )
             try:
-                self._inline_wait(lambda: self.device is not None, REPLY_DATA_TIMEOUT_S, "HELLO_REPLY")
+                self._inline_wait(lambda: self.device is not None, _backoff(attempt), "HELLO_REPLY")
                 break
             except DeviceTimeout:
-                if attempt == HANDSHAKE_ATTEMPTS - 1:
-                    raise
+                if self.clock.monotonic() >= budget_end or not self.decoder.stats.frames:
+                    raise DeviceTimeout(
+                        f"no HELLO_REPLY from {cfg.port} after {attempt} HELLOs "
+                        f"({self.clock.monotonic() - now:.1f} s): is a coil driver connected there, at the "
+                        f"right baud rate, on a link that delivers?"
+                    ) from None
         dev = self.device
         assert dev is not None
         self._check_device(dev)
@@ -1890,32 +1939,25 @@ class Session:
                 )
         self.params.clear()
         self._bad_params.clear()
-        self._inline_command(GetParam())
-        missing = list(PARAM_SPECS)
-        for attempt in range(HANDSHAKE_ATTEMPTS + 1):
-            try:
-                self._inline_wait(
-                    lambda m=missing: all(
-                        PARAM_SPECS[p].name in self.params or PARAM_SPECS[p].name in self._bad_params
-                        for p in m
-                    ),
-                    REPLY_DATA_TIMEOUT_S,
-                    "the parameter values (GET_PARAM)",
-                )
-                break
-            except DeviceTimeout:
-                missing = [
-                    p
-                    for p in PARAM_SPECS
-                    if PARAM_SPECS[p].name not in self.params and PARAM_SPECS[p].name not in self._bad_params
-                ]
-                if attempt == HANDSHAKE_ATTEMPTS:
-                    names = ", ".join(PARAM_SPECS[p].name for p in missing)
-                    raise DeviceTimeout(
-                        f"no PARAM_VALUE for {names} from {cfg.port} after {attempt + 1} requests"
-                    ) from None
-                for p in missing:
-                    self._inline_command(GetParam(param=int(p)))
+
+        def missing() -> list[Param]:
+            return [
+                p
+                for p in PARAM_SPECS
+                if PARAM_SPECS[p].name not in self.params and PARAM_SPECS[p].name not in self._bad_params
+            ]
+
+        def have(m: Message) -> bool:
+            if isinstance(m, GetParam) and m.param != 0xFF:
+                name = PARAM_SPECS[Param(m.param)].name
+                return name in self.params or name in self._bad_params
+            return not missing()
+
+        self._handshake_commands([GetParam()], budget_end, have)
+        try:
+            self._inline_wait(lambda: not missing(), REPLY_DATA_TIMEOUT_S, "the parameter values")
+        except DeviceTimeout:
+            self._request_missing(missing, budget_end)
         if self._bad_params:
             raise DeviceError(
                 f"the device on {cfg.port} reports impossible parameter values ("
@@ -1923,6 +1965,91 @@ class Session:
                 + "): refusing it (its safety limits cannot be trusted); check its firmware"
             )
         self._event("handshake", device=asdict(dev), params=dict(self.params), initial=initial)
+
+    def _request_missing(self, missing: Callable[[], list[Param]], budget_end: float) -> None:
+        """Ask for each missing parameter on its own, again (a new command) as soon as a request is
+        answered without its PARAM_VALUE (a retransmission would only repeat the ACK), until all came."""
+        cfg = self.config
+        grace_s = 0.2  # PARAM_VALUE follows its ACK at once; a little longer on a slow, busy link
+        open_: dict[Param, _Pending] = {}
+        answered_at: dict[Param, float] = {}
+        requests = 0
+        try:
+            while True:
+                left = missing()
+                now = self.clock.monotonic()
+                if not left:
+                    return
+                if now >= budget_end:
+                    names = ", ".join(PARAM_SPECS[p].name for p in left)
+                    raise DeviceTimeout(
+                        f"no PARAM_VALUE for {names} from {cfg.port} after {requests} requests"
+                    )
+                for p in left:
+                    pend = open_.get(p)
+                    if pend is not None and pend.done.is_set() and p not in answered_at:
+                        answered_at[p] = now
+                    if pend is None or (pend.done.is_set() and now - answered_at[p] >= grace_s):
+                        if pend is not None and isinstance(pend.error, LinkLost):
+                            raise pend.error
+                        open_[p] = self._submit(GetParam(param=int(p)), priority=False)
+                        answered_at.pop(p, None)
+                        requests += 1
+                n_left = len(left)
+                try:
+                    self._inline_wait(lambda n=n_left: len(missing()) < n, 0.05, "the parameter values")
+                except DeviceTimeout:
+                    pass
+        finally:  # what is still in flight is not waited for: its data came, or the handshake failed
+            with self._tx_lock, self._cond:
+                for pend in open_.values():
+                    if not pend.done.is_set():
+                        self._inflight.pop((pend.seq, int(pend.msg.TYPE)), None)
+                        if pend in self._outbox:
+                            self._outbox.remove(pend)
+                        pend.done.set()
+
+    def _handshake_command(
+        self, msg: Message, budget_end: float, have_data: Callable[[], bool] | None = None
+    ) -> Ack | Nack | None:
+        """A handshake request; None if its replies were lost (the caller asks again) or the data it asks
+        for came even though its ACK did not (``have_data``). A link on which nothing valid has arrived yet
+        fails at once; a device that has shown a sign of life is retried while the budget lasts."""
+        self._handshake_commands([msg], budget_end, lambda _m: have_data() if have_data else False)
+        p = self._last_requests[0]
+        return p.reply if p.error is None else None
+
+    def _handshake_commands(
+        self, msgs: list[Message], budget_end: float, have_data: Callable[[Message], bool]
+    ) -> None:
+        """Several handshake requests at once (pipelined: their round trips overlap); done when each is
+        answered or has brought its data; what is left unanswered is given up (the caller asks again
+        with new commands, which the device executes again: a retransmission would only repeat the ACK)."""
+        pend = [self._submit(m, priority=False) for m in msgs]
+        self._last_requests = pend
+        try:
+            self._inline_wait(
+                lambda: all(p.done.is_set() or have_data(p.msg) for p in pend),
+                self.config.ack_timeout_s * (self.config.retries + 2),
+                f"the replies to {msgs[0].NAME}",
+            )
+        except DeviceTimeout:
+            if self.clock.monotonic() >= budget_end or not self.decoder.stats.frames:
+                raise
+        open_ = [p for p in pend if not p.done.is_set()]
+        if open_:
+            with self._tx_lock, self._cond:
+                for p in open_:
+                    self._inflight.pop((p.seq, int(p.msg.TYPE)), None)
+                    if p in self._outbox:
+                        self._outbox.remove(p)
+            for p in open_:
+                p.error = DeviceTimeout(f"{p.msg.NAME} given up (its data came, or it is asked again)")
+                p.done.set()
+        failed = [p for p in pend if p.error is not None and not isinstance(p.error, DeviceTimeout)]
+        if failed:
+            raise failed[0].error  # type: ignore[misc]
+        self.counters["handshake_retries"] += sum(1 for p in pend if p.error is not None)
 
     def _inline_command(self, msg: Message) -> Ack | Nack:
         p = self._submit(msg, priority=False)
@@ -2118,6 +2245,11 @@ class Session:
         snap = self.scenario_state()
         for cb in self._status_cbs:
             _safe_cb(cb, snap)
+
+
+def _backoff(attempt: int) -> float:
+    """How long to wait for unacknowledged reply data on the ``attempt``-th request (1-based)."""
+    return min(REPLY_DATA_TIMEOUT_S * (1.0 + 0.25 * (attempt - 1)), 1.0)
 
 
 def _safe_cb(cb: Callable[..., None], *args: Any) -> None:

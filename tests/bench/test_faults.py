@@ -9,9 +9,11 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import sqlite3
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -22,8 +24,9 @@ from emass.bench.cli import main
 from emass.bench.errors import ConfigError, DeviceError, LogWriteError
 from emass.bench.log import LogReader, RecordKind, reserve_path_of, verify
 from emass.bench.session import Session, SessionConfig
+from emass.protocol.errors import EmassError
 from emass.protocol.frames import Decoder
-from emass.protocol.messages import TO_DEVICE, MsgType
+from emass.protocol.messages import PARAM_SPECS, TO_DEVICE, MsgType
 
 sys.path.insert(0, str(Path(__file__).parent))
 from fake_device import FakeConfig, FakeDevice  # noqa: E402
@@ -521,3 +524,43 @@ def test_disk_full_plans_under_load_end_by_themselves_and_answer_sigterm(
     finally:
         for b in burners:
             b.kill()
+
+
+# ------------------------------------------------------------------------------------------- link loss
+@pytest.mark.parametrize("loss", [0.02, 0.05])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_handshake_completes_on_a_lossy_link(loss: float, seed: int, data_dir: Path) -> None:
+    """HELLO_REPLY and PARAM_VALUE are asked for again (new commands) until they came."""
+    port = f"sim://?clock=virtual&seed={seed}&loss={loss}"
+    with Session(_cfg(port, data_dir)) as s:
+        assert s.device is not None and s.device.coil_count == 32
+        assert len(s.params) == len(PARAM_SPECS)
+
+
+def test_a_silent_peer_still_fails_the_handshake_quickly(data_dir: Path) -> None:
+    """Retrying on a lossy link must not make a wrong port slow: nothing valid ever came, so no retries."""
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    conns: list[socket.socket] = []
+    threading.Thread(target=lambda: conns.append(srv.accept()[0]), daemon=True).start()
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(EmassError, match="HELLO"):
+            Session(_cfg(f"socket://127.0.0.1:{srv.getsockname()[1]}", data_dir)).open()
+    finally:
+        srv.close()
+        for c in conns:
+            c.close()
+    assert time.monotonic() - t0 < 6.0
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_the_four_scenarios_complete_at_2_percent_byte_loss(seed: int, data_dir: Path) -> None:
+    """No spurious WATCHDOG (the heartbeat doubles its rate while the link loses frames), no stream_gap
+    trip on the coil record (history, not the coils' watch), a run whose RUN_SCENARIO ACK was lost still
+    ends when the device reports it."""
+    port = f"sim://?clock=virtual&seed={seed}&loss=0.02"
+    assert main(["plan", str(PLAN), "--port", port, "--no-rrd", "--json", "--data-dir", str(data_dir)]) == 0
+    rows = Catalogue(data_dir, readonly=True).list_runs()
+    assert len(rows) == 8 and {r.status for r in rows} == {"success"}
