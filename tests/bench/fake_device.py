@@ -84,6 +84,7 @@ class FakeDevice:
         self.received: list[tuple[int, int]] = []  # (type, seq) of every command frame received
         self.connections = 0
         self.sent = bytearray()  # every byte sent to the host, all connections
+        self.sent_at: list[tuple[float, int]] = []  # (time.monotonic(), len(sent)) after each write
         self._stop = threading.Event()
         self.accept_connections = threading.Event()
         self.accept_connections.set()
@@ -145,6 +146,7 @@ class FakeDevice:
         def put(data: bytes) -> None:
             conn.sendall(data)
             self.sent += data
+            self.sent_at.append((time.monotonic(), len(self.sent)))
 
         def status(st: ScenarioState, result: ScenarioResult) -> None:
             send(ScenarioStatus(device_time_us=dev_us(), scenario=scen, law=self.cfg.status_law, state=st,

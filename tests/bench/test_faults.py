@@ -17,6 +17,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from emass.bench.catalogue import Catalogue
@@ -564,3 +565,55 @@ def test_the_four_scenarios_complete_at_2_percent_byte_loss(seed: int, data_dir:
     assert main(["plan", str(PLAN), "--port", port, "--no-rrd", "--json", "--data-dir", str(data_dir)]) == 0
     rows = Catalogue(data_dir, readonly=True).list_runs()
     assert len(rows) == 8 and {r.status for r in rows} == {"success"}
+
+
+# ------------------------------------------------------------------------------------------- kill -9
+def _kill_and_check(data_dir: Path, rng: Any, margin_s: float) -> None:
+    """Start `emass monitor`, kill -9 it at a random moment, then: every byte the device had sent more than
+    ``margin_s`` before the kill is in the log's RX records, in order, and nothing else."""
+    device = FakeDevice(FakeConfig(noise_every_s=0.2))
+    env = {**os.environ, "EMASS_DATA_DIR": str(data_dir)}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "emass", "monitor", "--no-rrd", "--port", device.url],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while not _running_rows(data_dir) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert _running_rows(data_dir), "the monitor run never started"
+        time.sleep(rng.uniform(0.0, 1.0))
+        t_kill = time.monotonic()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        device.close()
+    logs = sorted((data_dir / "logs").glob("*.emlog"), key=lambda p: p.stat().st_mtime)
+    reader = LogReader(logs[-1])
+    rx = b"".join(r.data for r in reader if r.kind in (RecordKind.RX_FRAME, RecordKind.RX_BAD))
+    assert not reader.skipped  # at most a torn tail, never damage before it
+    sent = bytes(device.sent)
+    assert rx == sent[: len(rx)]
+    due = max((n for t, n in device.sent_at if t < t_kill - margin_s), default=0)
+    assert len(rx) >= due, (len(rx), due, t_kill)
+
+
+def test_kill_9_loses_no_record_that_reached_the_host_well_before(data_dir: Path) -> None:
+    import random
+
+    rng = random.Random(9)
+    for i in range(3):
+        _kill_and_check(data_dir / str(i), rng, margin_s=0.25)
+
+
+@pytest.mark.slow
+def test_kill_9_at_50_random_moments_loses_nothing_older_than_50_ms(data_dir: Path) -> None:
+    import random
+
+    rng = random.Random(50)
+    for i in range(50):
+        _kill_and_check(data_dir / str(i), rng, margin_s=0.05)
