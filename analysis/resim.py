@@ -8,14 +8,14 @@ force F = i f(z) of eq. 10 scaled by ``force_scale``) integrates each interval b
 those currents held. What differs between log and replay is then the model alone, which is what
 comparison and identification need.
 
-The sensors are computed from the replayed path as the plant defines them (``physics/sensors.py``):
+The sensors are computed from the replayed path as the plant defines them (``physics/plant.c``):
 
 * gates: 0-based gate g at g * 11.25 + 5.625 deg is blocked while a magnet body (30 mm = 8.594 deg) covers
   it; an edge is where a face crosses a beam, interpolated linearly between integrator steps, reported
   ``gate_latency_s`` later; edge pairs closer than the device's GATE_DEBOUNCE_US are dropped as the
   device's debounce does. Vectorised over the whole path (a face crossing is a change of
   ``floor((face - 5.625) / 11.25)``), so an hour of log is replayed in seconds.
-* tilt: the hanging prototype as the damped pendulum of ``sensors.TiltPendulum`` driven by the CoG offset
+* tilt: the hanging prototype as the damped pendulum of ``physics/plant.c`` driven by the CoG offset
   of eqs. 1-2 (with the hanging mass), linearised about its equilibrium tan(theta) = c / l and discretised
   exactly (zero-order hold over 1 ms), which is one linear filter over the whole run (scipy.signal.lfilter).
   At the 4 deg swings of the scenarios this differs from the plant's nonlinear pendulum by about 0.01 deg

@@ -74,7 +74,7 @@ class CoilEvent:
 
 
 def _edge_fields(edge: Any) -> tuple[float, int, bool]:
-    """(reported time t_s, gate, blocked) of a plant GateEdge (emass.sim_backend.physics.sensors)."""
+    """(reported time t_s, gate, blocked) of a plant GateEdge (emass.sim_backend.physics.plant)."""
     try:
         return float(edge.t_s), int(edge.gate), bool(edge.blocked)
     except AttributeError as exc:

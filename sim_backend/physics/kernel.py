@@ -1,4 +1,5 @@
-"""Build and load the C integrator (``kernel.c``) with ctypes, and mirror its structs.
+"""Build and load the C integrator (``kernel.c``) and the lockstep plant (``plant.c``) with ctypes, and mirror
+the integrator's structs (the plant's are in plant.py).
 
 The shared library is compiled on first use with the system C compiler (``cc -O2``; Debian's gcc, which
 ``make deps`` installs) into ``$EMASS_CACHE_DIR`` (default ``~/.cache/emass``), named by a hash of the
@@ -19,6 +20,8 @@ import numpy as np
 from emass.protocol.errors import EmassError
 
 SOURCE = Path(__file__).with_name("kernel.c")
+SOURCES = (SOURCE, Path(__file__).with_name("plant.c"))
+HEADERS = (Path(__file__).with_name("kernel.h"), Path(__file__).with_name("plant.h"))
 CFLAGS = ["-O3", "-fPIC", "-shared", "-std=c11", "-fno-fast-math"]
 MAX_COILS = 64
 MAX_SET = 64
@@ -83,24 +86,38 @@ def _cache_dir() -> Path:
     return Path(tempfile.gettempdir()) / f"emass-{os.getuid()}"
 
 
-def library_path() -> Path:
-    digest = hashlib.sha256(SOURCE.read_bytes() + " ".join(CFLAGS).encode()).hexdigest()[:16]
-    return _cache_dir() / f"emass_kernel_{digest}.so"
+def c_library_path(name: str, sources: tuple[Path, ...], headers: tuple[Path, ...],
+                   flags: list[str]) -> Path:
+    """Where the library built from these files and flags is (or will be): named by their hash."""
+    h = hashlib.sha256(" ".join(flags).encode())
+    for p in (*sources, *headers):
+        h.update(p.name.encode() + p.read_bytes())
+    return _cache_dir() / f"{name}_{h.hexdigest()[:16]}.so"
 
 
-def _build(target: Path) -> None:
+def build_c_library(name: str, sources: tuple[Path, ...], headers: tuple[Path, ...],
+                    flags: list[str]) -> Path:
+    """Compile C sources into a shared library in the cache (once per content; atomic rename, so
+    concurrent processes load either nothing or the whole file); returns its path."""
+    target = c_library_path(name, sources, headers, flags)
+    if target.exists():
+        return target
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
     if not cc:
-        raise KernelBuildError("no C compiler found (install gcc: apt-get install gcc) to build "
-                               f"{SOURCE.name}")
+        raise KernelBuildError(f"no C compiler found (install gcc: apt-get install gcc) to build {name}")
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
     os.close(fd)
-    proc = subprocess.run([cc, *CFLAGS, "-o", tmp, str(SOURCE), "-lm"], capture_output=True, text=True)
+    proc = subprocess.run([cc, *flags, "-o", tmp, *map(str, sources), "-lm"], capture_output=True, text=True)
     if proc.returncode != 0:
         os.unlink(tmp)
-        raise KernelBuildError(f"compiling {SOURCE} failed:\n{proc.stderr}")
+        raise KernelBuildError(f"compiling {', '.join(p.name for p in sources)} failed:\n{proc.stderr}")
     os.replace(tmp, target)
+    return target
+
+
+def library_path() -> Path:
+    return c_library_path("emass_kernel", SOURCES, HEADERS, CFLAGS)
 
 
 _LIB: C.CDLL | None = None
@@ -110,10 +127,7 @@ def lib() -> C.CDLL:
     """The loaded kernel (built on first call)."""
     global _LIB
     if _LIB is None:
-        path = library_path()
-        if not path.exists():
-            _build(path)
-        dll = C.CDLL(str(path))
+        dll = C.CDLL(str(build_c_library("emass_kernel", SOURCES, HEADERS, CFLAGS)))
         sizes = (("em_sizeof_run", Run), ("em_sizeof_state", State), ("em_sizeof_tables", Tables))
         for name, struct in sizes:
             fn = getattr(dll, name)

@@ -1,10 +1,12 @@
 """The mechanism in lockstep, for the simulated coil driver: set coil currents, advance time, read sensors.
 
-``Plant(config, seed)`` keeps the integrator state between calls; each :meth:`Plant.advance` runs the C kernel
-with the currents held (ideal current source, or the RL coil of eq. 9 when ``drive.electrical = "rl"``),
-on sub-steps of at most ``simulation.dt_s``, and derives from the sub-steps the gate edges, the tilt of the
-hanging prototype and the coil temperatures. Results depend only on the config, the seed and the sequence
-of calls, never on the wall clock.
+``Plant(config, seed)`` is the C plant of ``plant.c`` (built with the kernel, ``kernel.py``) in memory this
+object owns: each :meth:`Plant.advance` runs the integrator with the currents held (ideal current source, or
+the RL coil of eq. 9 when ``drive.electrical = "rl"``) on sub-steps of at most ``simulation.dt_s``, and
+derives on the sub-steps the gate edges, the tilt of the hanging prototype and the coil temperatures (the
+sensor models are described in plant.c). Results depend only on the config, the seed and the sequence of
+calls, never on the wall clock. The simulated driver's co-simulation loop (``sim_backend/cosim.c``) steps
+the same memory without Python in between.
 
 The 32 currents act on both magnets with their polarities (``drive.coupling = "machine"``, the machine as
 built). With ``"paper"`` coupling both magnets are attracted by a positive current (polarity ignored), the
@@ -16,25 +18,88 @@ from __future__ import annotations
 import ctypes as C
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from emass.protocol.errors import EmassError
 
 from . import kernel as K
-from .config import MechanismConfig, load_config
+from .config import MechanismConfig, gate_deg, load_config
 from .dynamics import LawSpec, Model
 from .forces import coil_heat_capacity_j_per_k
-from .sensors import GateEdge, TiltPendulum, gate_edges, gate_states, gate_states_rows, gates_blocked
 
-SCALAR_THERMAL_COILS = 6
-"""Up to this many energised coils the thermal update computes them as scalars (the others, which carry no
-current, decay in one array operation); beyond, everything runs on the whole array."""
-TILT_BATCH_ROWS = 4096
-"""Pending tilt sub-steps are integrated at the latest once this many have piled up (bounded memory)."""
+MAX_SUB = 64
+"""EM_PLANT_MAX_SUB of plant.h."""
+MAX_EDGES = 256
+"""EM_PLANT_EDGES of plant.h."""
 
 
 class PlantInputError(EmassError, ValueError):
     """A value handed to the plant is unusable (wrong count, not finite, negative time step)."""
+
+
+@dataclass(frozen=True, slots=True)
+class GateEdge:
+    """A change of one gate's state as the sensor reports it."""
+
+    gate: int          # 0-based gate index
+    blocked: bool      # True: the beam became blocked
+    t_s: float         # reported time (true crossing + latency + jitter)
+    true_t_s: float    # when the magnet body actually reached / left the beam
+    magnet: int        # 0-based magnet that caused it
+
+
+class Edge(C.Structure):
+    """em_gate_edge."""
+
+    _fields_ = [("t_s", C.c_double), ("true_t_s", C.c_double), ("gate", C.c_int32), ("blocked", C.c_int32),
+                ("magnet", C.c_int32), ("pad", C.c_int32)]
+
+
+class PlantStruct(C.Structure):
+    """em_plant (plant.h)."""
+
+    _fields_ = [
+        ("T", C.c_void_p), ("run", K.Run), ("h_max_s", C.c_double), ("ideal_source", C.c_int32),
+        ("unidirectional", C.c_int32), ("i_max_a", C.c_double), ("gate_deg", C.c_double * K.MAX_COILS),
+        ("half_arc_deg", C.c_double), ("gate_latency_s", C.c_double), ("gate_jitter_s", C.c_double),
+        ("imu_noise_deg", C.c_double), ("imu_bias_deg", C.c_double * 2), ("ambient_c", C.c_double),
+        ("rth_k_per_w", C.c_double), ("tau_s", C.c_double), ("coil_r0_ohm", C.c_double),
+        ("copper_coeff_per_k", C.c_double), ("pivot_l_m", C.c_double), ("g_m_s2", C.c_double),
+        ("tilt_zeta", C.c_double), ("mr_over_hanging_m", C.c_double), ("seed", C.c_uint64),
+        ("st", K.State), ("currents_a", C.c_double * K.MAX_COILS), ("temps_c", C.c_double * K.MAX_COILS),
+        ("theta", C.c_double * 2), ("omega", C.c_double * 2), ("cover", C.c_int32 * 2),
+        ("blocked_true", C.c_uint64), ("blocked_seen", C.c_uint64), ("rng", C.c_uint64),
+        ("n_pending", C.c_int32), ("hot", C.c_int32), ("pending", Edge * MAX_EDGES),
+        ("rec", C.c_double * (MAX_SUB * (K.REC_FIXED + K.MAX_COILS))),
+    ]
+
+
+_BOUND = False
+
+
+def plant_lib() -> C.CDLL:
+    """The kernel library with the plant's entry points typed (and its struct size checked)."""
+    global _BOUND
+    L = K.lib()
+    if not _BOUND:
+        P = C.POINTER(PlantStruct)
+        L.em_plant_sizeof.restype = C.c_int32
+        if L.em_plant_sizeof() != C.sizeof(PlantStruct):
+            raise K.KernelBuildError(f"em_plant: C struct has {L.em_plant_sizeof()} bytes, ctypes mirror "
+                                     f"{C.sizeof(PlantStruct)}")
+        L.em_plant_init.argtypes = [P]
+        L.em_plant_set_currents.argtypes = [P, C.POINTER(C.c_double)]
+        L.em_plant_set_currents.restype = C.c_int32
+        L.em_plant_set_outputs.argtypes = [P, C.c_uint32, C.c_uint32, C.c_double]
+        L.em_plant_advance.argtypes = [P, C.c_double, C.POINTER(Edge), C.c_int32]
+        L.em_plant_advance.restype = C.c_int32
+        L.em_plant_angles.argtypes = [P, C.POINTER(C.c_double), C.POINTER(C.c_double)]
+        L.em_plant_tilt.argtypes = [P, C.POINTER(C.c_double), C.c_int32]
+        L.em_plant_resting.argtypes = [P]
+        L.em_plant_resting.restype = C.c_int32
+        _BOUND = True
+    return L
 
 
 def radius_increase_m(cfg: MechanismConfig, velocity_m_s: np.ndarray | float) -> np.ndarray:
@@ -69,40 +134,45 @@ class Plant:
     def __init__(self, config: MechanismConfig | None = None, seed: int = 0) -> None:
         self.config = config or load_config()
         cfg = self.config
-        self._model = Model(cfg)
-        self._rng = np.random.default_rng(seed)
+        self._model = Model(cfg)  # owns the force tables the struct points into
         self._n = cfg.geometry.n_coils
-        self._run = self._model.run_struct(LawSpec("external"), duration_s=cfg.simulation.dt_s, n_magnets=2)
-        self._state = self._model.initial_state()
-        self._width = K.REC_FIXED + self._n
-        self._currents = np.zeros(self._n)
-        self._on: list[int] = []
-        self._ideal_source = cfg.drive.electrical == "ideal"
-        self._temps = np.full(self._n, cfg.thermal.ambient_c)
-        # What the kernel's run struct holds, so that an unchanged array is not copied again per call
-        # (None: not copied yet), and the resistances of the present temperatures (None: to recompute).
-        self._run_currents: np.ndarray | None = None
-        self._run_res: np.ndarray | None = None
-        self._res: np.ndarray | None = None
-        # coils whose temperature is not exactly ambient (the rest stay so while they carry no current)
-        self._hot: set[int] = set()
-        # tilt sub-steps not yet integrated: angle rows (each (n, 2)) at one sub-step length
-        self._tilt_rows: list[np.ndarray] = []
-        self._tilt_h: float | None = None
-        self._tilt_count = 0
-        # record buffer reused across calls (grown on demand) with its C pointer
-        self._rec_buf = np.empty((0, self._width))
-        self._rec_ptr = self._rec_buf.ctypes.data_as(C.POINTER(C.c_double))
-        self._lib_simulate = self._model.lib.em_simulate
-        self._tables_ref = C.byref(self._model.handle.struct)
-        self._run_ref = C.byref(self._run)
-        self._state_ref = C.byref(self._state)
-        self._heat_capacity = coil_heat_capacity_j_per_k(cfg.geometry)
-        self._tilt = TiltPendulum(cfg)
-        self._tilt.theta = np.arctan2(self._hanging_offsets(self.angles_deg[None, :])[0], self._tilt.l_m)
-        self._blocked_true = gates_blocked(self.angles_deg, cfg)
-        self._blocked_seen = self._blocked_true.copy()
-        self._pending: list[GateEdge] = []
+        self._lib = L = plant_lib()
+        p = PlantStruct()
+        p.T = C.addressof(self._model.handle.struct)
+        p.run = self._model.run_struct(LawSpec("external"), duration_s=cfg.simulation.dt_s, n_magnets=2)
+        p.st = self._model.initial_state()
+        p.h_max_s = cfg.simulation.dt_s
+        p.ideal_source = int(cfg.drive.electrical == "ideal")
+        p.unidirectional = int(cfg.drive.driver == "unidirectional")
+        p.i_max_a = cfg.drive.max_current_a
+        for k in range(self._n):
+            p.gate_deg[k] = gate_deg(k, self._n)
+        s = cfg.sensors
+        p.half_arc_deg = 0.5 * cfg.geometry.magnet_arc_deg
+        p.gate_latency_s, p.gate_jitter_s = s.gate_latency_s, s.gate_jitter_s
+        p.imu_noise_deg = s.imu_noise_deg
+        p.imu_bias_deg[0], p.imu_bias_deg[1] = s.imu_bias_deg
+        th = cfg.thermal
+        p.ambient_c, p.rth_k_per_w = th.ambient_c, th.thermal_resistance_k_per_w
+        p.tau_s = th.thermal_resistance_k_per_w * coil_heat_capacity_j_per_k(cfg.geometry)
+        p.coil_r0_ohm = self._model.coil_r_ohm
+        p.copper_coeff_per_k = cfg.drive.copper_temp_coeff_per_k
+        p.pivot_l_m, p.tilt_zeta = s.pivot_to_cog_m, s.tilt_damping_ratio
+        p.g_m_s2 = cfg.mechanics.gravity_m_s2
+        p.mr_over_hanging_m = cfg.masses.magnet_mass_kg * cfg.geometry.radius_m / s.hanging_mass_kg
+        p.seed = seed & 0xFFFF_FFFF_FFFF_FFFF
+        self._p = p
+        self._ref = C.byref(p)
+        L.em_plant_init(self._ref)
+        self._edges = (Edge * MAX_EDGES)()
+        self._a = (C.c_double * 2)()
+        self._v = (C.c_double * 2)()
+        self._cmd = (C.c_double * self._n)()
+
+    @property
+    def address(self) -> int:
+        """Address of the em_plant struct (for the C co-simulation loop)."""
+        return C.addressof(self._p)
 
     # ---------------------------------------------------------------- inputs
 
@@ -115,14 +185,16 @@ class Plant:
             self.de_energise()
             what = f"shape {arr.shape}" if arr.shape != (self._n,) else "a non-finite value"
             raise PlantInputError(f"set_coil_currents: need {self._n} finite currents (A), got {what}")
-        lo = 0.0 if self.config.drive.driver == "unidirectional" else -self.config.drive.max_current_a
-        self._currents = np.ascontiguousarray(np.clip(arr, lo, self.config.drive.max_current_a))
-        self._on = np.flatnonzero(self._currents).tolist()
+        C.memmove(self._cmd, np.ascontiguousarray(arr).ctypes.data, 8 * self._n)
+        self._lib.em_plant_set_currents(self._ref, self._cmd)
+
+    def set_outputs(self, energised: int, negative: int, on_a: float) -> None:
+        """Coil outputs as the driver's switches: energised coils carry +on_a (-on_a where negative)."""
+        self._lib.em_plant_set_outputs(self._ref, energised, negative, on_a)
 
     def de_energise(self) -> None:
         """All coils off (the fault path)."""
-        self._currents = np.zeros(self._n)
-        self._on = []
+        self._lib.em_plant_set_outputs(self._ref, 0, 0, 0.0)
 
     # ---------------------------------------------------------------- time
 
@@ -132,208 +204,77 @@ class Plant:
         if not (math.isfinite(dt_s) and dt_s >= 0):
             self.de_energise()
             raise PlantInputError(f"advance: dt_s must be a finite number >= 0, got {dt_s!r}")
-        t0 = self._state.t
-        if dt_s > 0:
-            self._integrate(dt_s)
-        if not self._pending:
-            return []
-        t1 = self._state.t if dt_s > 0 else t0
-        if self._pending[0].t_s > t1:  # sorted by time: nothing due yet
-            return []
-        out = [e for e in self._pending if e.t_s <= t1]
-        self._pending = [e for e in self._pending if e.t_s > t1]
-        for e in out:
-            self._blocked_seen[e.gate] = e.blocked
-        return out
-
-    def _integrate(self, dt_s: float) -> None:
-        # Called once per device loop (1 ms) or emulator step (~100 us), so the Python around the kernel
-        # is what costs. Every number is computed as before, by the same IEEE operations in the same order,
-        # so results are identical (tests/sim_backend/physics/test_physics_plant_cached.py):
-        # * arrays the kernel already holds are not copied again, the record buffer is reused;
-        # * the gate edge search runs only when a magnet's gate coverage changed in the interval;
-        # * the tilt pendulum integrates the sub-steps when the tilt is read (or many have piled up);
-        # * the thermal update touches only coils that carry current or are not at ambient.
-        cfg = self.config
-        h_max = cfg.simulation.dt_s
-        n = max(1, int(math.ceil(dt_s / h_max - 1e-9)))
-        h = dt_s / n
-        run = self._run
-        run.dt = h
-        run.n_steps = n
-        run.record_every = 1
-        # bulk copies into the struct's arrays (a Python loop over 2 x 32 fields costs more than the physics)
-        if self._run_currents is not self._currents:
-            C.memmove(C.addressof(run) + K.Run.ext_current.offset, self._currents.ctypes.data, 8 * self._n)
-            self._run_currents = self._currents
-        if not self._ideal_source:
-            # only the RL coil's step reads the resistances (kernel.c)
-            if self._res is None:
-                self._res = self._resistances()
-            if self._run_res is not self._res:
-                C.memmove(C.addressof(run) + K.Run.coil_r_ohm.offset, self._res.ctypes.data, 8 * self._n)
-                self._run_res = self._res
-        if self._rec_buf.shape[0] < n:
-            self._rec_buf = np.empty((max(n, 2 * self._rec_buf.shape[0]), self._width))
-            self._rec_ptr = self._rec_buf.ctypes.data_as(C.POINTER(C.c_double))
-        t_prev = self._state.t
-        angles_prev = self.angles_deg
-        rows = self._lib_simulate(self._tables_ref, self._run_ref, self._state_ref, self._rec_ptr, n)
-        rec = self._rec_buf[:rows]
-        r = cfg.geometry.radius_m
-        angles = np.degrees(rec[:, 1:3] / r) % 360.0
-        # gates: which gate (or none) each magnet covers, before and on every sub-step
-        if rows <= 16:
-            states = gate_states_rows([angles_prev.tolist(), *angles.tolist()], cfg)
-            changed = any(st != states[0] for st in states)
-            last = states[-1]
-        else:
-            arr = gate_states(np.vstack([angles_prev[None, :], angles]), cfg)
-            changed = bool((arr != arr[0]).any())
-            last = arr[-1].tolist()
-        if changed:
-            s = cfg.sensors
-            for t_true, gate, blocked, magnet in gate_edges(t_prev, angles_prev, rec[:, 0], angles, cfg):
-                jitter = self._rng.uniform(-s.gate_jitter_s, s.gate_jitter_s) if s.gate_jitter_s > 0 else 0.0
-                t_seen = t_true + s.gate_latency_s + jitter
-                self._pending.append(GateEdge(gate, blocked, t_seen, t_true, magnet))
-            self._pending.sort(key=lambda e: e.t_s)
-            # = gates_blocked(angles[-1], cfg): a gate is blocked iff a magnet covers it
-            blocked_true = np.zeros(self._n, dtype=bool)
-            for k in last:
-                if k >= 0:
-                    blocked_true[k] = True
-            self._blocked_true = blocked_true
-        # tilt: integrated lazily on the same sub-steps (_flush_tilt)
-        if self._tilt_h is not None and h != self._tilt_h:
-            self._flush_tilt()
-        self._tilt_h = h
-        self._tilt_rows.append(angles)
-        self._tilt_count += rows
-        if self._tilt_count >= TILT_BATCH_ROWS:
-            self._flush_tilt()
-        self._update_temperatures(rec, dt_s)
-
-    def _update_temperatures(self, rec: np.ndarray, dt_s: float) -> None:
-        """Coil temperature: exact exponential for the mean I^2 R of the interval (R at the start
-        temperature). A coil without current relaxes towards t_ss = ambient exactly, so with the ideal source
-        only the energised coils need their I^2 from the record, as scalars (the same IEEE operations as the
-        array form, which serves the RL coil and long intervals)."""
-        cfg = self.config
-        rth = cfg.thermal.thermal_resistance_k_per_w
-        tau = rth * self._heat_capacity
-        ambient = cfg.thermal.ambient_c
-        rows = rec.shape[0]
-        if self._ideal_source and not self._on and not self._hot:
-            return
-        if self._ideal_source and rows <= 16 and len(self._on) <= SCALAR_THERMAL_COILS:
-            decay = math.exp(-dt_s / tau)
-            old = self._temps
-            # every coil without current: t_ss = ambient exactly, one array operation
-            temps = ambient + (old - ambient) * decay
-            r0 = self._model.coil_r_ohm
-            coeff = self.config.drive.copper_temp_coeff_per_k
-            for c in self._on:
-                col = rec[:, K.REC_FIXED + c].tolist()
-                acc = col[0] * col[0]
-                for v in col[1:]:
-                    acc += v * v  # np.mean over rows: sequential sum, then / n
-                i2 = acc / rows
-                t_old = float(old[c])
-                res = r0 * (1.0 + coeff * (t_old - 25.0))
-                t_ss = ambient + i2 * res * rth
-                temps[c] = t_ss + (t_old - t_ss) * decay
-            self._temps = temps
-            self._hot = set(np.flatnonzero(temps != ambient).tolist())
-            self._res = None
-            return
-        res = self._resistances() if self._res is None else self._res
-        i2 = np.mean(rec[:, K.REC_FIXED:] ** 2, axis=0)
-        t_ss = ambient + i2 * res * rth
-        self._temps = t_ss + (self._temps - t_ss) * math.exp(-dt_s / tau)
-        self._hot = set(np.flatnonzero(self._temps != ambient).tolist())
-        self._res = None
-
-    def _flush_tilt(self) -> None:
-        """Integrate the pending tilt sub-steps (TiltPendulum.advance over their rows, in order)."""
-        if self._tilt_rows:
-            assert self._tilt_h is not None
-            rows = self._tilt_rows[0] if len(self._tilt_rows) == 1 else np.concatenate(self._tilt_rows)
-            self._tilt.advance(self._hanging_offsets(rows), self._tilt_h)
-        self._tilt_rows = []
-        self._tilt_count = 0
-
-    def _resistances(self) -> np.ndarray:
-        """Coil resistances at their present temperatures (copper's temperature coefficient)."""
-        d = self.config.drive
-        return np.ascontiguousarray(self._model.coil_r_ohm
-                                    * (1.0 + d.copper_temp_coeff_per_k * (self._temps - 25.0)), dtype=float)
-
-    def _hanging_offsets(self, angles_deg: np.ndarray) -> np.ndarray:
-        """(roll offset y_c, pitch offset x_c) per row: eqs. 1-2 with the hanging mass (as cog_xy_m)."""
-        cfg = self.config
-        a = np.radians(angles_deg)
-        mr = cfg.masses.magnet_mass_kg * cfg.geometry.radius_m
-        total = cfg.sensors.hanging_mass_kg
-        out = np.empty((a.shape[0], 2))
-        out[:, 0] = np.sum(mr * np.cos(a), axis=-1) / total  # roll <- y_c
-        out[:, 1] = np.sum(mr * np.sin(a), axis=-1) / total  # pitch <- x_c
-        return out
+        out: list[GateEdge] = []
+        while True:
+            n = self._lib.em_plant_advance(self._ref, dt_s, self._edges, MAX_EDGES)
+            for k in range(n):
+                e = self._edges[k]
+                out.append(GateEdge(e.gate, bool(e.blocked), e.t_s, e.true_t_s, e.magnet))
+            if n < MAX_EDGES:
+                return out
+            dt_s = 0.0
 
     # ---------------------------------------------------------------- state and sensors
 
     @property
     def time_s(self) -> float:
-        return float(self._state.t)
+        return float(self._p.st.t)
+
+    def _angles(self) -> None:
+        self._lib.em_plant_angles(self._ref, self._a, self._v)
 
     @property
     def angles_deg(self) -> np.ndarray:
         """True magnet angles (deg, in [0, 360)), magnet 1 then magnet 2."""
-        r = self.config.geometry.radius_m
-        return np.array([math.degrees(self._state.s[j] / r) % 360.0 for j in range(2)])
+        self._angles()
+        return np.array([self._a[0], self._a[1]])
 
     @property
     def velocities_deg_s(self) -> np.ndarray:
-        r = self.config.geometry.radius_m
-        return np.array([math.degrees(self._state.v[j] / r) for j in range(2)])
+        self._angles()
+        return np.array([self._v[0], self._v[1]])
+
+    @property
+    def resting(self) -> bool:
+        """Both magnets at rest (v = 0 exactly: the kernel's stick-slip holds them)."""
+        return bool(self._lib.em_plant_resting(self._ref))
 
     @property
     def coil_currents_a(self) -> np.ndarray:
         """Actual coil currents: the ideal source carries the (clipped) command from the instant it is
         set, which is what the kernel's next step starts with; with the RL coil (eq. 9) the present state."""
-        if self._ideal_source:
-            return self._currents.copy()
-        return np.array(self._state.i[: self._n])
+        if self._p.ideal_source:
+            return np.array(self._p.currents_a[: self._n])
+        return np.array(self._p.st.i[: self._n])
 
     @property
     def gate_blocked(self) -> tuple[bool, ...]:
         """The 32 gate states as the sensor reports them (edges applied after latency and jitter)."""
-        return tuple(bool(b) for b in self._blocked_seen)
+        m = self._p.blocked_seen
+        return tuple(bool(m >> g & 1) for g in range(self._n))
 
     @property
     def gate_blocked_true(self) -> tuple[bool, ...]:
-        return tuple(bool(b) for b in self._blocked_true)
+        m = self._p.blocked_true
+        return tuple(bool(m >> g & 1) for g in range(self._n))
 
     @property
     def coil_temperature_c(self) -> np.ndarray:
-        return self._temps.copy()
+        return np.array(self._p.temps_c[: self._n])
 
     def cog_m(self) -> tuple[float, float]:
         """(x_c, y_c) of eqs. 1-2 with the radius increase of eq. 7."""
-        v = np.array([self._state.v[0], self._state.v[1]])
+        v = np.array([self._p.st.v[0], self._p.st.v[1]])
         x, y = cog_xy_m(self.config, self.angles_deg, v)
         return float(x), float(y)
 
     def tilt_deg(self) -> tuple[float, float]:
         """(roll, pitch) of the hanging prototype as the IMU reads it: true + bias + seeded noise."""
-        s = self.config.sensors
-        self._flush_tilt()
-        true = np.degrees(self._tilt.theta)
-        noise = self._rng.normal(0.0, s.imu_noise_deg, 2) if s.imu_noise_deg > 0 else np.zeros(2)
-        val = true + np.asarray(s.imu_bias_deg) + noise
-        return float(val[0]), float(val[1])
+        out = (C.c_double * 2)()
+        self._lib.em_plant_tilt(self._ref, out, 1)
+        return float(out[0]), float(out[1])
 
     def tilt_true_deg(self) -> tuple[float, float]:
-        self._flush_tilt()
-        t = np.degrees(self._tilt.theta)
-        return float(t[0]), float(t[1])
+        out = (C.c_double * 2)()
+        self._lib.em_plant_tilt(self._ref, out, 0)
+        return float(out[0]), float(out[1])
