@@ -60,6 +60,7 @@ from emass.bench.mavlink_faults import (
     fault_names,
     health_change,
 )
+from emass.bench.mavlink_follow import AutopilotFollower, Followed
 from emass.bench.mavlink_link import (
     STATUSTEXT_MAX,
     TlogWriter,
@@ -266,8 +267,7 @@ class MavlinkTrigger:
                                                  self._set_watchers)
         self._watchers: WatcherSet = build_watchers(config.watchers, config.system_id,
                                                     config.autopilot_component)
-        # follow_autopilot: INJECT_FAILURE addressed to our autopilot, by sender, until the autopilot ACKs it
-        self._autopilot_pending: dict[tuple[int, int], tuple[str, Params4, int]] = {}
+        self._follower = AutopilotFollower(config.system_id, config.autopilot_component)
         # duplicate detection: per sender, the key of its last trigger, when, with what result, and the
         # generation (count of executed triggers) at that time
         self._last_trigger: dict[tuple[int, int], tuple[bytes, float, int, int]] = {}
@@ -540,19 +540,14 @@ class MavlinkTrigger:
 
     # ------------------------------------------------------------ commands
 
-    def _for_the_autopilot(self, msg: Any) -> bool:
-        """With follow_autopilot: an INJECT_FAILURE our autopilot executes and ACKs, addressed to it or to
-        every component of our vehicle (PX4 forwards those to its other links, ours included)."""
-        target = (msg.target_system, msg.target_component)
-        return (self.config.follow_autopilot and msg.command == MAV_CMD_INJECT_FAILURE
-                and target in ((self.config.system_id, self.config.autopilot_component),
-                               (self.config.system_id, 0), (0, 0)))
-
     def _handle_command(self, msg: Any, kind: str, rx_ns: int) -> None:
-        if self._for_the_autopilot(msg):
-            # remember it, act when the autopilot accepts it
-            self._autopilot_pending[(msg.get_srcSystem(), msg.get_srcComponent())] = (
-                kind, (msg.param1, msg.param2, msg.param3, msg.param4), rx_ns)
+        if self.config.follow_autopilot and self._follower.for_the_autopilot(
+                msg.command, (msg.target_system, msg.target_component)):
+            # the autopilot's (addressed to it or to every component of our vehicle): act once it accepts
+            followed = self._follower.command((msg.get_srcSystem(), msg.get_srcComponent()), kind,
+                                              (msg.param1, msg.param2, msg.param3, msg.param4), rx_ns)
+            if followed is not None:
+                self._follow(followed)
             return
         if not self._addressed_to_us(msg.target_system, msg.target_component):
             return  # another component's command: its addressee acks it
@@ -577,30 +572,27 @@ class MavlinkTrigger:
             self._send_statustext(MAV_SEVERITY_WARNING, f"EMASS: {text}")
 
     def _handle_autopilot_ack(self, ack: Any, rx_ns: int) -> None:
-        """``follow_autopilot``: our autopilot ACCEPTED an INJECT_FAILURE (its motor is now off): react to it
-        like to a request addressed to us, without acking (the autopilot did). Each ACKed copy goes through
-        the same duplicate filter, keyed by the original sender."""
-        if (ack.get_srcSystem(), ack.get_srcComponent()) != (self.config.system_id,
-                                                              self.config.autopilot_component):
+        """``follow_autopilot``: our autopilot ACCEPTED an INJECT_FAILURE (its motor is now off)."""
+        if not self._follower.is_autopilot((ack.get_srcSystem(), ack.get_srcComponent())):
             return
         if ack.command != MAV_CMD_INJECT_FAILURE or ack.result != MAV_RESULT_ACCEPTED:
             return
-        sender = (ack.target_system, ack.target_component)
-        if sender == (0, 0) and self._autopilot_pending:
-            # PX4's failure injector ACKs to nobody in particular (target 0/0): the latest pending command
-            sender = max(self._autopilot_pending, key=lambda s: self._autopilot_pending[s][2])
-        pending = self._autopilot_pending.pop(sender, None)
-        if pending is None:
-            self._log("rx", b"", "AUTOPILOT_FOLLOW", ack.get_srcSystem(), ack.get_srcComponent(),
-                      "autopilot ACCEPTED an INJECT_FAILURE we did not see: motor unknown, nothing done")
-            return  # the command itself never reached us: we cannot know which motor
-        kind, params, cmd_rx_ns = pending
+        followed = self._follower.ack((ack.target_system, ack.target_component), rx_ns)
+        if followed is not None:
+            self._follow(followed)
+
+    def _follow(self, followed: Followed) -> None:
+        """React to a command the autopilot accepted like to one addressed to us, without acking (the
+        autopilot did). Each ACKed copy goes through the same duplicate filter, keyed by the sender."""
+        kind, params, sender = followed.kind, followed.params, followed.sender
         self.stats.commands += 1
         key = b"AP" + struct.pack("<BH", 0 if kind == "COMMAND_LONG" else 1, MAV_CMD_INJECT_FAILURE) \
             + _param_bits(params)
+        rx_ns = max(followed.ack_rx_ns, followed.command_rx_ns)  # when we had both
+        gap_ms = (followed.ack_rx_ns - followed.command_rx_ns) / 1e6
         trigger = TriggerInfo(source=f"autopilot-ack:{kind}", sender_system=sender[0],
                               sender_component=sender[1], autopilot_motor=None, rx_monotonic_ns=rx_ns,
-                              detail=f"params {params}; command {(rx_ns - cmd_rx_ns) / 1e6:.1f} ms before")
+                              detail=f"params {params}; ACK {gap_ms:+.1f} ms after the command")
         result, text, duplicate = self._dedupe_execute(sender, key, params, trigger, bypass_gate=True)
         note = "duplicate copy: not executed again" if duplicate else text
         self._log("tx", b"", "AUTOPILOT_FOLLOW", self.config.system_id, self.config.component_id,

@@ -337,6 +337,7 @@ def test_follow_autopilot_px4_style_vehicle_command_and_broadcast_ack(endpoint_f
     fc = peer_factory(port, system=1, component=1)
     stranger = peer_factory(port, system=7, component=1)
     fc.mav.command_ack_send(420, MAV_RESULT_ACCEPTED, 0, 0, 0, 0)  # a command we never saw: motor unknown
+    gcs.pump(0.3)  # longer than an ACK waits for its command
     send_long(gcs, MOTOR, OFF, 4, target=(1, 0))
     stranger.mav.command_ack_send(420, MAV_RESULT_ACCEPTED, 0, 0, 0, 0)  # not our vehicle's autopilot
     gcs.pump(0.3)
@@ -345,8 +346,17 @@ def test_follow_autopilot_px4_style_vehicle_command_and_broadcast_ack(endpoint_f
     gcs.pump(0.3)
     assert [m for m, _ in target.started] == [2]  # motor 4 -> paper II
     assert (target.started[0][1].sender_system, target.started[0][1].sender_component) == (255, 190)
-    notes = [r.note for r in target.records if r.msg_type == "AUTOPILOT_FOLLOW"]
-    assert any("did not see" in n for n in notes)
+    assert endpoint._follower.unmatched_acks == 1
+    # PX4 may send its ACK before the forwarded command (same pass of its MAVLink loop): still paired
+    send_long(gcs, MOTOR, OK, 4, target=(1, 0))
+    time.sleep(0.02)
+    fc.mav.command_ack_send(420, MAV_RESULT_ACCEPTED, 0, 0, 0, 0)
+    gcs.pump(0.2)
+    target.finish()
+    fc.mav.command_ack_send(420, MAV_RESULT_ACCEPTED, 0, 0, 0, 0)
+    send_long(gcs, MOTOR, OFF, 3, target=(1, 0))  # after OK: motor 3 -> paper IV, ACK first
+    gcs.pump(0.3)
+    assert len(target.neutral) == 1 and [m for m, _ in target.started] == [2, 4], target.started
 
 
 def test_serial_link_over_a_pty_pair(tmp_path, target) -> None:
