@@ -28,7 +28,7 @@ ELF = Path(__file__).resolve().parents[1] / "firmware_arduino" / "build" / "emas
 
 
 def point_url(spec: SweepSpec, p: Point, config_path: str | None) -> str:
-    link = {k[5:]: v for k, v in p.params.items() if k.startswith("link.")}
+    link = {k[5:]: (int(v) if k == "link.baud" else v) for k, v in p.params.items() if k.startswith("link.")}
     q = {"clock": "virtual", "seed": p.seed, **link}
     if config_path:
         q["config"] = config_path

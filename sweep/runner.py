@@ -169,12 +169,15 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int | None = Non
         client = make_client(workers, scheduler)
     try:
         dash = client.dashboard_link if _has_dashboard(client) else None
-        n_workers = len(client.scheduler_info(n_workers=-1).get("workers", {}))
+        n_workers = _n_workers(client)
         address = client.scheduler.address
         print(f"sweep: {spec.n_points} points, {done} already in {out}, {sum(map(len, tasks))} to compute in "
               f"{len(tasks)} tasks on {n_workers} workers ({address})", file=log)
         if dash:
             print(f"sweep: Dask dashboard at {dash}", file=log)
+        if not n_workers:
+            print("sweep: no worker is connected yet: the tasks wait for one (dask worker "
+                  f"{address})", file=log)
         spec_dict = spec.as_dict()
         digest = spec.digest()
         t_submit = time.perf_counter()
@@ -219,6 +222,14 @@ def _remove_stale_temporaries(out: Path, age_s: float = 60.0) -> None:
                 f.unlink()
         except OSError:
             pass
+
+
+def _n_workers(client: Any) -> int:
+    try:
+        info = client.scheduler_info(n_workers=-1)  # newer distributed lists only some workers by default
+    except TypeError:
+        info = client.scheduler_info()
+    return len(info.get("workers", {}))
 
 
 def _has_dashboard(client: Any) -> bool:

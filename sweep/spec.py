@@ -5,7 +5,7 @@ A spec file::
     version = 1
     backend = "physics"          # physics | sim | emu
     scenarios = [1, 2, 3, 4]     # Table 2 malfunctions
-    laws = ["improved", "eq13"]  # physics: kernel laws; sim/emu: "default", "11", "12", "13", "improved"...
+    laws = ["improved", "eq13"]  # physics: kernel laws; sim/emu also "default" (the device's)
     seeds = 1                    # replicates per parameter combination (sim/emu: different noise)
     seed = 0                     # root of every random draw and of the per-point seeds
     duration_s = 3.0             # physics: simulated time of a run; sim/emu: the host's timeout
@@ -54,7 +54,7 @@ BACKENDS = ("physics", "sim", "emu")
 CONFIG_SECTIONS = ("geometry", "masses", "mechanics", "drive", "thermal", "sensors", "simulation")
 LAW_KEYS = tuple(f.name for f in dataclasses.fields(ImprovedParams)) + ("dwell_s",)
 LINK_KEYS = ("loss", "flip", "latency", "baud")
-DEVICE_LAWS = ("default", "11", "12", "13", "stepping", "improved")
+DEVICE_LAWS = ("default", "eq11", "eq12", "eq13", "stepping", "improved", "11", "12", "13")
 TOP_KEYS = ("version", "name", "backend", "scenarios", "laws", "seeds", "seed", "duration_s", "config",
             "points_per_task", "physics", "grid", "random")
 PHYSICS_KEYS = ("electrical",)
