@@ -14,7 +14,7 @@ import signal
 import sys
 import threading
 
-from emass.protocol.errors import EmassError
+from emass.protocol.errors import EmassError, UsageError
 
 from emass import __version__
 
@@ -71,8 +71,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-class CliError(Exception):
-    """A user-facing error: printed as ``emass: error: ...`` with exit status 2."""
+CliError = UsageError
+"""A user-facing error (emass.protocol.errors.UsageError): ``emass: error: ...``, exit status 2."""
 
 
 def build_parser(argv: list[str] | None = None, *, lazy: bool = False) -> argparse.ArgumentParser:

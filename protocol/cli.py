@@ -30,9 +30,9 @@ TO_DEVICE = "to_device"
 
 
 def _cli_error(message: str) -> Exception:
-    from emass.bench.cli import CliError  # imported late: protocol must not depend on bench at import time
+    from emass.protocol.errors import UsageError
 
-    return CliError(message)
+    return UsageError(message)
 
 
 def describe(msg: Message | None) -> str:

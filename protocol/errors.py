@@ -32,6 +32,10 @@ class EmassError(Exception):
 # ---------------------------------------------------------------- link
 
 
+class UsageError(EmassError, ValueError):
+    """A user-facing error of the command line: printed as ``emass: error: ...`` with exit status 2."""
+
+
 class TransportError(EmassError, OSError):
     """The byte link failed: a port cannot be opened, read or written, or the URL is unusable."""
 

@@ -16,10 +16,9 @@ URLs:
   (``file``, ``append``), so ``spy://sim://?clock=virtual?file=x.log`` works.
 * ``pty://[?link=PATH]``: a new pseudo-terminal pair in raw mode; this transport is the master side and
   ``transport.slave_path`` (and the symlink ``link``) is the port an external program opens.
-* anything added with :func:`register_scheme` (``sim://``, ``emu://``). A scheme can be registered by a
-  ``"module:function"`` string, imported on first use; an unregistered scheme ``x`` is looked up in the
-  modules ``emass.sim_backend.transport_x``, ``emass.sim_backend.x.transport`` and
-  ``emass.bench.transport_x`` (which either call ``register_scheme`` on import or define ``open_x``).
+* the schemes other parts and packages provide (``sim://``, ``emu://``), as python-can's backends: an entry
+  point of the group ``emass.transports`` (pyproject.toml) names the factory, ``"module:function"``,
+  imported on first use; or anything added with :func:`register_scheme`.
 
 Every transport has ``read(max_bytes=4096, timeout=0.1) -> bytes`` (waits up to ``timeout`` seconds of
 its clock for the first byte, then returns what is there; ``b""`` on timeout; ``timeout=None`` waits
@@ -481,11 +480,7 @@ def read_spy_log(path: str | Path) -> list[SpyRecord]:
 
 _SCHEMES: dict[str, TransportFactory | str] = {}
 _PYSERIAL_SCHEMES = ("loop", "socket", "rfc2217", "hwgrep", "alt", "cp2110")
-_DISCOVERY = (
-    "emass.sim_backend.transport_{s}",
-    "emass.sim_backend.{s}.transport",
-    "emass.bench.transport_{s}",
-)
+ENTRY_POINT_GROUP = "emass.transports"
 _registry_lock = threading.RLock()
 
 
@@ -506,9 +501,10 @@ def register_scheme(scheme: str, factory: TransportFactory | str, *, replace: bo
 
 
 def registered_schemes() -> list[str]:
-    """Schemes :func:`open_transport` knows now (discoverable ones not included)."""
+    """Schemes :func:`open_transport` knows: those registered, and those installed packages declare."""
     with _registry_lock:
-        return sorted(_SCHEMES)
+        names = set(_SCHEMES)
+    return sorted(names | set(_entry_point_names()))
 
 
 def _resolve(scheme: str) -> TransportFactory:
@@ -533,25 +529,23 @@ def _resolve(scheme: str) -> TransportFactory:
 
 
 def _discover(scheme: str) -> TransportFactory | str:
-    for pattern in _DISCOVERY:
-        name = pattern.format(s=scheme)
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name is not None and (name == exc.name or name.startswith(exc.name + ".")):
-                continue  # the module does not exist: try the next place
-            raise TransportError(f"{scheme}:// : importing {name} failed: {exc}") from None
-        with _registry_lock:
-            if scheme in _SCHEMES:  # the module registered itself on import
-                return _SCHEMES[scheme]
-        opener = getattr(module, f"open_{scheme}", None)
-        if callable(opener):
-            register_scheme(scheme, opener)
-            return opener
+    """The factory an installed package declares for ``scheme`` (entry point group ENTRY_POINT_GROUP)."""
+    from importlib.metadata import entry_points
+
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        if ep.name == scheme:
+            register_scheme(scheme, ep.value)
+            return ep.value
     known = ", ".join(f"{s}://" for s in registered_schemes())
     raise TransportError(
         f"unknown URL scheme {scheme}:// (known: {known}, or a device path like /dev/ttyUSB0)"
     )
+
+
+def _entry_point_names() -> list[str]:
+    from importlib.metadata import entry_points
+
+    return [ep.name for ep in entry_points(group=ENTRY_POINT_GROUP)]
 
 
 def open_transport(url: str, **options: Any) -> Transport:
@@ -572,5 +566,3 @@ for _s in _PYSERIAL_SCHEMES:
     register_scheme(_s, open_serial)
 register_scheme("spy", open_spy)
 register_scheme("pty", open_pty)
-register_scheme("sim", "emass.sim_backend.transport_sim:open_sim")
-register_scheme("emu", "emass.sim_backend.emu.transport:open_emu_transport")  # = emass.sim_backend.emu.OPENER

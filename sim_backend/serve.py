@@ -223,7 +223,7 @@ def serve(engine: SimEngine, endpoint: _Endpoint, duration_s: float = 0.0, perio
 
 
 def _serve_command(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
-    from emass.bench.cli import CliError
+    from emass.protocol.errors import UsageError as CliError
 
     try:
         engine = engine_from_args(args)
@@ -265,7 +265,7 @@ def register_sim_commands(sim_subparsers: argparse._SubParsersAction) -> None:
 def main(argv: list[str] | None = None) -> int:
     """``python -m emass.sim_backend.serve --pty``: the same as ``emass sim serve``, without the rest of the
     command line."""
-    from emass.bench.cli import CliError
+    from emass.protocol.errors import UsageError as CliError
 
     parser = argparse.ArgumentParser(prog="python -m emass.sim_backend.serve")
     sub = parser.add_subparsers(dest="cmd", required=True)

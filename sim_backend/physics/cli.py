@@ -12,9 +12,9 @@ from emass.protocol.errors import ConfigError
 
 
 def _cli_error(message: str) -> Exception:
-    from emass.bench.cli import CliError  # the CLI's own error type (bench/cli.py)
+    from emass.protocol.errors import UsageError
 
-    return CliError(message)
+    return UsageError(message)
 
 
 def _load(path: str | None):  # noqa: ANN202 - MechanismConfig, imported lazily to keep --help fast
