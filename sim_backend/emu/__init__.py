@@ -14,8 +14,8 @@ OPENER = "emass.sim_backend.emu.transport:open_emu_transport"
 def register() -> bool:
     """Add ``emu://`` to :mod:`emass.protocol.transport`'s scheme registry; False if that module is absent.
 
-    :mod:`emass.protocol.transport` registers the same opener by name itself, so importing this package
-    (e.g. for ``emass emu`` in ``emass --help``) loads neither the transport registry nor the emulator.
+    The package's ``emass.transports`` entry point (pyproject.toml) names the same opener, so nothing needs
+    to call this; importing this package loads neither the transport registry nor the emulator.
     """
     try:
         from emass.protocol.transport import register_scheme

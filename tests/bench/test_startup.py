@@ -9,6 +9,7 @@ import argparse
 import json
 import subprocess
 import sys
+from importlib.metadata import entry_points
 
 from emass.bench.cli import COMMANDS, build_parser
 
@@ -73,7 +74,8 @@ def test_help_defaults_agree_with_the_modules() -> None:
     from emass.sim_backend.emu import transport as emu_transport
 
     assert serve.HELP_DEFAULT_BAUD == device.DEFAULT_BAUD
-    assert transport._SCHEMES["emu"] in (emu.OPENER, emu_transport.open_emu_transport)
+    emu_entry = {ep.name: ep.value for ep in entry_points(group=transport.ENTRY_POINT_GROUP)}.get("emu")
+    assert emu_entry == emu.OPENER
     assert emu_transport.DEFAULT_ELF.relative_to(emu_transport.REPO_ROOT).as_posix() == (
         "firmware_arduino/build/emass_fw.elf"
     )
