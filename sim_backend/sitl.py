@@ -14,16 +14,13 @@ in; main-loop passes to a device time; bytes, coil outputs and status out. Times
 from __future__ import annotations
 
 import ctypes as C
-import hashlib
 import os
-import shutil
-import subprocess
-import tempfile
 import threading
 from dataclasses import dataclass
 from pathlib import Path
 
 from emass.protocol.errors import EmassError
+from emass.sim_backend.physics.kernel import build_c_library, c_library_path
 
 ABI = 3
 """EMASS_SITL_ABI of emass_sitl.h this module speaks."""
@@ -59,41 +56,14 @@ CXXFLAGS = ["-std=c++11", "-O2", "-fPIC", "-shared", "-fno-exceptions", "-fno-rt
             "-Werror", "-Wno-missing-field-initializers"]
 
 
-def _cache_dir() -> Path:
-    if "EMASS_CACHE_DIR" in os.environ:
-        return Path(os.environ["EMASS_CACHE_DIR"])
-    home = Path.home() / ".cache" / "emass"
-    try:
-        home.mkdir(parents=True, exist_ok=True)
-        return home
-    except OSError:
-        return Path(tempfile.gettempdir()) / f"emass-{os.getuid()}"
+def _flags() -> list[str]:
+    return [*CXXFLAGS, *(f"-I{d}" for d in _sources()[2])]
 
 
 def library_path() -> Path:
     """Where the library for the present sources is (or will be) built."""
     srcs, hdrs, _ = _sources()
-    h = hashlib.sha256(" ".join(CXXFLAGS).encode())
-    for p in (*srcs, *hdrs):
-        h.update(p.name.encode())
-        h.update(p.read_bytes())
-    return _cache_dir() / f"emass_fw_sitl_{h.hexdigest()[:16]}.so"
-
-
-def _build(target: Path) -> None:
-    cxx = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++") or shutil.which("clang++")
-    if not cxx:
-        raise FirmwareBuildError("no C++ compiler found (install g++: apt-get install g++) to build the "
-                                 "firmware library of sim://")
-    srcs, _, dirs = _sources()
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_suffix(f".{os.getpid()}.tmp")
-    cmd = [cxx, *CXXFLAGS, *(f"-I{d}" for d in dirs), *map(str, srcs), "-o", str(tmp)]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise FirmwareBuildError(f"building the firmware library failed ({' '.join(cmd[:3])} ...):\n"
-                                 f"{proc.stderr[-3000:]}")
-    os.replace(tmp, target)  # atomic: a concurrent process loads either nothing or the whole file
+    return c_library_path("emass_fw_sitl", tuple(srcs), tuple(hdrs), _flags())
 
 
 class Config(C.Structure):
@@ -126,9 +96,9 @@ def lib() -> C.CDLL:
     global _LIB
     with _LOCK:
         if _LIB is None:
-            path = library_path()
-            if not path.exists():
-                _build(path)
+            srcs, hdrs, _ = _sources()
+            path = build_c_library("emass_fw_sitl", tuple(srcs), tuple(hdrs), _flags(), cxx=True,
+                                   error=FirmwareBuildError)
             try:
                 L = C.CDLL(str(path))
             except OSError as exc:

@@ -36,6 +36,7 @@ import numpy as np
 from emass.protocol.errors import ConfigError
 
 from .config import MU0, Geometry, MechanismConfig
+from .kernel import cache_dir
 
 FORCE_TABLE_STEP_M = 0.00025
 REPULSION_TABLE_STEP_M = 0.0005
@@ -163,21 +164,6 @@ def _tables_key(g: Geometry) -> tuple[float, ...]:
             g.magnet_remanence_t, g.radius_m)
 
 
-def _cache_dir() -> Path:
-    """``$EMASS_CACHE_DIR``, else ``~/.cache/emass`` if it can be created, else the temp directory (the
-    C kernel's convention, kernel.py)."""
-    if os.environ.get("EMASS_CACHE_DIR"):
-        return Path(os.environ["EMASS_CACHE_DIR"])
-    home = Path.home() / ".cache" / "emass"
-    try:
-        home.mkdir(parents=True, exist_ok=True)
-        if os.access(home, os.W_OK):
-            return home
-    except OSError:
-        pass
-    return Path(tempfile.gettempdir()) / f"emass-{os.getuid()}"
-
-
 def _tables_cache_path(key: tuple[float, ...]) -> Path:
     """The cache file of the tables of ``key``: named by the key, the table steps, this source and scipy."""
     h = hashlib.sha256(repr((key, FORCE_TABLE_STEP_M, REPULSION_TABLE_STEP_M)).encode())
@@ -186,7 +172,7 @@ def _tables_cache_path(key: tuple[float, ...]) -> Path:
         h.update(importlib.metadata.version("scipy").encode())
     except importlib.metadata.PackageNotFoundError:
         pass
-    return _cache_dir() / f"force_tables_{h.hexdigest()[:16]}.npz"
+    return cache_dir() / f"force_tables_{h.hexdigest()[:16]}.npz"
 
 
 _TABLE_FIELDS = ("z0_m", "dz_m", "f_n_per_a", "d0_m", "dd_m", "repulsion_n", "support_m")

@@ -72,8 +72,9 @@ class State(C.Structure):
     ]
 
 
-def _cache_dir() -> Path:
-    """``$EMASS_CACHE_DIR``, else ``~/.cache/emass`` if it can be created, else the temp directory."""
+def cache_dir() -> Path:
+    """Where built libraries and tables are kept: ``$EMASS_CACHE_DIR``, else ``~/.cache/emass`` if it can
+    be created, else the temp directory."""
     if os.environ.get("EMASS_CACHE_DIR"):
         return Path(os.environ["EMASS_CACHE_DIR"])
     home = Path.home() / ".cache" / "emass"
@@ -92,26 +93,35 @@ def c_library_path(name: str, sources: tuple[Path, ...], headers: tuple[Path, ..
     h = hashlib.sha256(" ".join(flags).encode())
     for p in (*sources, *headers):
         h.update(p.name.encode() + p.read_bytes())
-    return _cache_dir() / f"{name}_{h.hexdigest()[:16]}.so"
+    return cache_dir() / f"{name}_{h.hexdigest()[:16]}.so"
 
 
-def build_c_library(name: str, sources: tuple[Path, ...], headers: tuple[Path, ...],
-                    flags: list[str]) -> Path:
-    """Compile C sources into a shared library in the cache (once per content; atomic rename, so
-    concurrent processes load either nothing or the whole file); returns its path."""
+def build_c_library(name: str, sources: tuple[Path, ...], headers: tuple[Path, ...], flags: list[str], *,
+                    cxx: bool = False, error: type[EmassError] = KernelBuildError) -> Path:
+    """Compile C (or with ``cxx`` C++) sources into a shared library in the cache, once per content (the
+    name carries a hash of the files and flags; an atomic rename, so concurrent processes load either
+    nothing or the whole file); returns its path. A missing compiler or a compile error raises ``error``."""
     target = c_library_path(name, sources, headers, flags)
     if target.exists():
         return target
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
-    if not cc:
-        raise KernelBuildError(f"no C compiler found (install gcc: apt-get install gcc) to build {name}")
+    if cxx:
+        compiler = (os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")
+                    or shutil.which("clang++"))
+        hint = "g++: apt-get install g++"
+    else:
+        compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+        hint = "gcc: apt-get install gcc"
+    if not compiler:
+        raise error(f"no {'C++' if cxx else 'C'} compiler found (install {hint}) to build {name}")
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
     os.close(fd)
-    proc = subprocess.run([cc, *flags, "-o", tmp, *map(str, sources), "-lm"], capture_output=True, text=True)
+    proc = subprocess.run([compiler, *flags, "-o", tmp, *map(str, sources), "-lm"], capture_output=True,
+                          text=True)
     if proc.returncode != 0:
         os.unlink(tmp)
-        raise KernelBuildError(f"compiling {', '.join(p.name for p in sources)} failed:\n{proc.stderr}")
+        raise error(f"compiling {', '.join(p.name for p in sources)} for {name} failed:\n"
+                    f"{proc.stderr[-3000:]}")
     os.replace(tmp, target)
     return target
 
