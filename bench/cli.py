@@ -29,6 +29,7 @@ SUBCOMMAND_MODULES: list[str] = [
     "emass.sim_backend.emu.cli",
     "emass.analysis.cli",
     "emass.sweep.cli",
+    "emass.flight.cli",
 ]
 
 
@@ -68,6 +69,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "summary": ("emass.analysis.cli", "summary table across runs from the catalogue"),
     "sweep": ("emass.sweep.cli", "run a parameter sweep / Monte Carlo on Dask (or: sweep report DIR)"),
     "design": ("emass.sweep.cli", "the lightest swept mechanism that reaches a CoG shift in time"),
+    "flight": ("emass.flight.cli", "the S500 on three rotors: trim against the CoG shift, flight model"),
 }
 
 
