@@ -87,6 +87,7 @@ from emass.bench.interlocks import InterlockConfig, Interlocks, Trip
 from emass.bench.log import LogWriter, RecordFlag, RecordKind
 from emass.bench.mechanism import cog_m
 from emass.protocol.clock import WALL_CLOCK, Clock, VirtualClock
+from emass.protocol.errors import MessageError
 from emass.protocol.frames import DELIMITER, Decoder, LinkTracker, encode_message
 from emass.protocol.messages import (
     COIL_COUNT,
@@ -145,7 +146,9 @@ FAULT_FRAME_WAIT_S = 0.5  # a status FAILED by a fault waits this long for the F
 # free space the log writer keeps in a file next to the log: released when the disk fills, it holds the
 # records of an orderly end (coils-off commands and their replies, the run's stop, the catalogue's update)
 LOG_RESERVE_BYTES = 64 * 1024
-_SAFETY_COMMANDS = (Estop, Disarm, StopScenario)  # sent even after the session failed
+_SAFETY_COMMANDS = (Estop, Disarm, StopScenario)
+# device messages range-checked before the host acts on them (the streams at high rates are not: cost)
+_CHECKED_MESSAGES = frozenset({ScenarioStatus, DeviceHeartbeat, Fault})  # sent even after the session failed
 _TERMINAL = {ScenarioState.SETTLED, ScenarioState.ABORTED, ScenarioState.FAILED}
 # a scenario that ended like this leaves the device ARMED (SPEC §3.2: RUNNING = "armed, scenario active")
 _ENDED_ARMED = {ScenarioState.SETTLED, ScenarioState.ABORTED}
@@ -1685,6 +1688,8 @@ class Session:
 
     def _dispatch(self, msg: Any, now: float, seq: int | None = None) -> None:
         t = type(msg)
+        if t in _CHECKED_MESSAGES and not self._valid(msg):
+            return
         if t is Ack or t is Nack:
             with self._tx_lock:  # the in-flight table is shared with callers' direct writes
                 p = self._inflight.pop((int(msg.acked_seq), int(msg.acked_type)), None)
@@ -1743,6 +1748,18 @@ class Session:
             self._on_trip(trip)
         if self._view is not None:
             self._view.submit_message(now, msg)
+
+    def _valid(self, msg: Message) -> bool:
+        """A device message the host acts on (state, faults, a run's end) must hold values the SPEC allows;
+        one that does not is dropped, counted and logged (the first few), not believed."""
+        try:
+            msg.validate()
+        except MessageError as exc:
+            self.counters["invalid_device_messages"] += 1
+            if self.counters["invalid_device_messages"] <= 10:
+                self._event("invalid_device_message", False, message=msg.NAME, error=str(exc))
+            return False
+        return True
 
     def _on_param_value(self, msg: ParamValue) -> None:
         """Keep a device-reported value only if the SPEC allows it; an impossible one (inf, NaN, out of range)
@@ -1901,25 +1918,33 @@ class Session:
         # time, for as long as the handshake's budget lasts once the device has shown any sign of life
         budget_end = now + cfg.handshake_timeout_s * HANDSHAKE_BUDGET
         attempt = 0
-        while True:
+        while self.device is None:
             attempt += 1
-            hello = self._handshake_command(
-                Hello(host_protocol=PROTOCOL_VERSION), budget_end, lambda: self.device is not None
-            )
-            if isinstance(hello, Nack):
-                raise VersionMismatch(
-                    f"the device refused HELLO (protocol {PROTOCOL_VERSION}): {_name(hello.error)}"
+            if attempt == 1:  # with its retransmissions: a port where nothing answers fails here
+                reply = self._handshake_command(
+                    Hello(host_protocol=PROTOCOL_VERSION), budget_end, lambda: self.device is not None
                 )
-            try:
-                self._inline_wait(lambda: self.device is not None, _backoff(attempt), "HELLO_REPLY")
-                break
-            except DeviceTimeout:
-                if self.clock.monotonic() >= budget_end or not self.decoder.stats.frames:
-                    raise DeviceTimeout(
-                        f"no HELLO_REPLY from {cfg.port} after {attempt} HELLOs "
-                        f"({self.clock.monotonic() - now:.1f} s): is a coil driver connected there, at the "
-                        f"right baud rate, on a link that delivers?"
-                    ) from None
+            else:
+                reply = self._request_round(
+                    Hello(host_protocol=PROTOCOL_VERSION), lambda: self.device is not None
+                )
+            if isinstance(reply, Nack):
+                raise VersionMismatch(
+                    f"the device refused HELLO (protocol {PROTOCOL_VERSION}): {_name(reply.error)}"
+                )
+            if self.device is None and attempt == 1:
+                try:
+                    self._inline_wait(lambda: self.device is not None, REPLY_DATA_TIMEOUT_S, "HELLO_REPLY")
+                except DeviceTimeout:
+                    pass
+            if self.device is None and (
+                self.clock.monotonic() >= budget_end or not self.decoder.stats.frames
+            ):
+                raise DeviceTimeout(
+                    f"no HELLO_REPLY from {cfg.port} after {attempt} HELLOs "
+                    f"({self.clock.monotonic() - now:.1f} s): is a coil driver connected there, at the "
+                    f"right baud rate, on a link that delivers?"
+                )
         dev = self.device
         assert dev is not None
         self._check_device(dev)
@@ -1966,48 +1991,41 @@ class Session:
             )
         self._event("handshake", device=asdict(dev), params=dict(self.params), initial=initial)
 
-    def _request_missing(self, missing: Callable[[], list[Param]], budget_end: float) -> None:
-        """Ask for each missing parameter on its own, again (a new command) as soon as a request is
-        answered without its PARAM_VALUE (a retransmission would only repeat the ACK), until all came."""
-        cfg = self.config
-        grace_s = 0.2  # PARAM_VALUE follows its ACK at once; a little longer on a slow, busy link
-        open_: dict[Param, _Pending] = {}
-        answered_at: dict[Param, float] = {}
-        requests = 0
+    def _request_round(self, msg: Message, have_data: Callable[[], bool]) -> Ack | Nack | None:
+        """A handshake request for one round (an ACK timeout and a grace for the data behind the ACK), not
+        retransmitted: the next round is a new command, which the device executes again (a retransmission
+        would only repeat the ACK)."""
+        pend = self._submit(msg, priority=False)
         try:
-            while True:
-                left = missing()
-                now = self.clock.monotonic()
-                if not left:
-                    return
-                if now >= budget_end:
-                    names = ", ".join(PARAM_SPECS[p].name for p in left)
-                    raise DeviceTimeout(
-                        f"no PARAM_VALUE for {names} from {cfg.port} after {requests} requests"
-                    )
-                for p in left:
-                    pend = open_.get(p)
-                    if pend is not None and pend.done.is_set() and p not in answered_at:
-                        answered_at[p] = now
-                    if pend is None or (pend.done.is_set() and now - answered_at[p] >= grace_s):
-                        if pend is not None and isinstance(pend.error, LinkLost):
-                            raise pend.error
-                        open_[p] = self._submit(GetParam(param=int(p)), priority=False)
-                        answered_at.pop(p, None)
-                        requests += 1
-                n_left = len(left)
-                try:
-                    self._inline_wait(lambda n=n_left: len(missing()) < n, 0.05, "the parameter values")
-                except DeviceTimeout:
-                    pass
-        finally:  # what is still in flight is not waited for: its data came, or the handshake failed
+            self._inline_wait(
+                lambda: have_data() or isinstance(pend.reply, Nack),
+                self.config.ack_timeout_s + 0.2,
+                f"the reply to {msg.NAME}",
+            )
+        except DeviceTimeout:
+            pass
+        finally:
             with self._tx_lock, self._cond:
-                for pend in open_.values():
-                    if not pend.done.is_set():
-                        self._inflight.pop((pend.seq, int(pend.msg.TYPE)), None)
-                        if pend in self._outbox:
-                            self._outbox.remove(pend)
-                        pend.done.set()
+                self._inflight.pop((pend.seq, int(pend.msg.TYPE)), None)
+                if pend in self._outbox:
+                    self._outbox.remove(pend)
+            pend.done.set()
+        if isinstance(pend.error, LinkLost):
+            raise pend.error
+        return pend.reply
+
+    def _request_missing(self, missing: Callable[[], list[Param]], budget_end: float) -> None:
+        """Ask for the parameters again (GET_PARAM all, one round each) until every PARAM_VALUE came: one
+        request brings every value, which on a lossy link beats asking for each."""
+        requests = 1
+        while missing():
+            if self.clock.monotonic() >= budget_end:
+                names = ", ".join(PARAM_SPECS[p].name for p in missing())
+                raise DeviceTimeout(
+                    f"no PARAM_VALUE for {names} from {self.config.port} after {requests} requests"
+                )
+            self._request_round(GetParam(), lambda: not missing())
+            requests += 1
 
     def _handshake_command(
         self, msg: Message, budget_end: float, have_data: Callable[[], bool] | None = None

@@ -67,6 +67,7 @@ class FakeConfig:
     gate_count: int = 32
     report_params: dict[int, float] = field(default_factory=dict)  # PARAM_VALUE as sent (inf, NaN too)
     report_after_set: dict[int, float] = field(default_factory=dict)  # PARAM_VALUE replying to SET_PARAM
+    status_angle1_cdeg: int | None = None  # SCENARIO_STATUS.angle1_cdeg as sent (any u16)
 
 
 class FakeDevice:
@@ -149,12 +150,19 @@ class FakeDevice:
             self.sent_at.append((time.monotonic(), len(self.sent)))
 
         def status(st: ScenarioState, result: ScenarioResult) -> None:
-            send(ScenarioStatus(device_time_us=dev_us(), scenario=scen, law=self.cfg.status_law, state=st,
-                                result=result,
-                                progress_pct=100 if st == ScenarioState.SETTLED else 50,
-                                elapsed_us=int((time.monotonic() - run_started) * 1e6) & 0xFFFFFFFF,
-                                angle1_cdeg=int(round(angles[0] * 100)) % 36000,
-                                angle2_cdeg=int(round(angles[1] * 100)) % 36000))
+            nonlocal seq
+            fields = dict(device_time_us=dev_us(), scenario=scen, law=self.cfg.status_law, state=st,
+                          result=result, progress_pct=100 if st == ScenarioState.SETTLED else 50,
+                          elapsed_us=int((time.monotonic() - run_started) * 1e6) & 0xFFFFFFFF,
+                          angle1_cdeg=int(round(angles[0] * 100)) % 36000,
+                          angle2_cdeg=int(round(angles[1] * 100)) % 36000)
+            if self.cfg.status_angle1_cdeg is None:
+                send(ScenarioStatus(**fields))
+            else:  # an impossible angle, as a broken device would send it (no validation)
+                fields["angle1_cdeg"] = self.cfg.status_angle1_cdeg
+                payload = ScenarioStatus.unchecked(**fields).to_payload()
+                put(encode_frame(int(MsgType.SCENARIO_STATUS), seq, payload))
+                seq = (seq + 1) & 0xFFFF
 
         while not self._stop.is_set():
             now = time.monotonic()
