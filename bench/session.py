@@ -146,9 +146,9 @@ FAULT_FRAME_WAIT_S = 0.5  # a status FAILED by a fault waits this long for the F
 # free space the log writer keeps in a file next to the log: released when the disk fills, it holds the
 # records of an orderly end (coils-off commands and their replies, the run's stop, the catalogue's update)
 LOG_RESERVE_BYTES = 64 * 1024
-_SAFETY_COMMANDS = (Estop, Disarm, StopScenario)
+_SAFETY_COMMANDS = (Estop, Disarm, StopScenario)  # sent even after the session failed
 # device messages range-checked before the host acts on them (the streams at high rates are not: cost)
-_CHECKED_MESSAGES = frozenset({ScenarioStatus, DeviceHeartbeat, Fault})  # sent even after the session failed
+_CHECKED_MESSAGES = frozenset({ScenarioStatus, DeviceHeartbeat, Fault})
 _TERMINAL = {ScenarioState.SETTLED, ScenarioState.ABORTED, ScenarioState.FAILED}
 # a scenario that ended like this leaves the device ARMED (SPEC §3.2: RUNNING = "armed, scenario active")
 _ENDED_ARMED = {ScenarioState.SETTLED, ScenarioState.ABORTED}
@@ -417,10 +417,10 @@ class Session:
         # a fault that ends the session while the link still works (the run log cannot be written): coils
         # are off already; every wait but those of the coils-off commands raises it
         self._failure: EmassError | None = None
-        self._last_requests: list[_Pending] = []
+        self._last_requests: list[_Pending] = []  # of _handshake_commands
         self._lossy_until_s = -1.0  # heartbeats go faster until then (the link was losing frames)
-        self._device_rx_errors: int | None = None
-        self._resyncs_seen = 0  # of _handshake_commands
+        self._device_rx_errors: int | None = None  # the device's count of bad host frames (its HEARTBEAT)
+        self._resyncs_seen = 0  # our decoder's count of bad device frames, when last looked at
         self._bad_params: dict[str, str] = {}  # device-reported values the SPEC does not allow: why
         self._failure_reported = False
         self._failure_handled = False
@@ -1972,13 +1972,7 @@ class Session:
                 if PARAM_SPECS[p].name not in self.params and PARAM_SPECS[p].name not in self._bad_params
             ]
 
-        def have(m: Message) -> bool:
-            if isinstance(m, GetParam) and m.param != 0xFF:
-                name = PARAM_SPECS[Param(m.param)].name
-                return name in self.params or name in self._bad_params
-            return not missing()
-
-        self._handshake_commands([GetParam()], budget_end, have)
+        self._handshake_commands([GetParam()], budget_end, lambda _m: not missing())
         try:
             self._inline_wait(lambda: not missing(), REPLY_DATA_TIMEOUT_S, "the parameter values")
         except DeviceTimeout:
@@ -2263,11 +2257,6 @@ class Session:
         snap = self.scenario_state()
         for cb in self._status_cbs:
             _safe_cb(cb, snap)
-
-
-def _backoff(attempt: int) -> float:
-    """How long to wait for unacknowledged reply data on the ``attempt``-th request (1-based)."""
-    return min(REPLY_DATA_TIMEOUT_S * (1.0 + 0.25 * (attempt - 1)), 1.0)
 
 
 def _safe_cb(cb: Callable[..., None], *args: Any) -> None:
