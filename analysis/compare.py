@@ -27,8 +27,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from emass.sim_backend.physics.geometry import cog_xy
 
-from .resim import ANCHOR_TOL_DEG, SimTrace, cog_xy
+from .resim import ANCHOR_TOL_DEG, SimTrace
 from .runlog import RunLog
 
 DEVICE_LOOP_S = 0.001

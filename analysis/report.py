@@ -20,9 +20,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from emass.sim_backend.physics.geometry import cog_xy
 
 from .compare import RunComparison
-from .resim import cog_xy
 
 MAGNET_COLORS = ("#d62728", "#1f77b4")
 MAX_PLOT_POINTS = 20000

@@ -66,6 +66,7 @@ import numpy as np
 from emass.sim_backend.physics import kernel as K
 from emass.sim_backend.physics.config import MechanismConfig, load_config
 from emass.sim_backend.physics.dynamics import LawSpec, Model
+from emass.sim_backend.physics.geometry import cog_xy
 from scipy import linalg, signal
 
 from .errors import ConfigError, RunDataError
@@ -184,15 +185,6 @@ class SimTrace:
     def cog_at(self, t_s: np.ndarray, total_mass_kg: float) -> np.ndarray:
         """(n, 2) CoG (x_c, y_c) in metres, eqs. 1-2 (without the small eq. 7 radius increase)."""
         return cog_xy(self.angles_at(t_s), self.magnet_mass_kg, self.radius_m, total_mass_kg)
-
-
-def cog_xy(
-    angles_deg: np.ndarray, magnet_mass_kg: float, radius_m: float, total_mass_kg: float
-) -> np.ndarray:
-    """CoG (x_c, y_c) of eqs. 1-2 for angles (..., 2): x = sum(m r sin a) / M_total, y likewise with cos."""
-    a = np.radians(np.asarray(angles_deg, float))
-    k = magnet_mass_kg * radius_m / total_mass_kg
-    return np.stack([k * np.sin(a).sum(axis=-1), k * np.cos(a).sum(axis=-1)], axis=-1)
 
 
 def run_ref(run: K.Run, n_steps: int) -> Any:

@@ -1,36 +1,29 @@
-"""The mechanism's geometry and masses as the host needs them (paper Table 1, eqs. 1-2, ARCHITECTURE.md)."""
+"""The mechanism's geometry and masses as the host needs them: Table 1's values (the physics config's
+defaults, sim_backend/physics/config.py) and the CoG of eqs. 1-2 (sim_backend/physics/geometry.py)."""
 
 from __future__ import annotations
 
-import math
+from emass.protocol.messages import COIL_COUNT
+from emass.sim_backend.physics import geometry
+from emass.sim_backend.physics.config import Geometry, Masses
+from emass.sim_backend.physics.geometry import MOTOR_ANGLES_DEG, cog_xy
 
-RADIUS_M = 0.2  # radius of the magnets' circle (ARCHITECTURE.md: Table 1's "2 cm" is 0.2 m)
-MAGNET_MASS_KG = 0.040  # m1 = m2 (Table 1)
-NON_MOVING_MASS_KG = 2.5  # M, drone + stationary parts of the mechanism (Table 1)
-COIL_COUNT = 32
-COIL_PITCH_DEG = 360.0 / COIL_COUNT  # 11.25
-MOTOR_ANGLES_DEG = {1: 0.0, 2: 90.0, 3: 180.0, 4: 270.0}  # motors I..IV
+RADIUS_M = Geometry().radius_m
+MAGNET_MASS_KG = Masses().magnet_mass_kg  # m1 = m2
+NON_MOVING_MASS_KG = Masses().non_moving_mass_kg  # M, drone + stationary parts of the mechanism
+COIL_PITCH_DEG = 360.0 / COIL_COUNT
+
+__all__ = ["COIL_COUNT", "COIL_PITCH_DEG", "MAGNET_MASS_KG", "MOTOR_ANGLES_DEG", "NON_MOVING_MASS_KG",
+           "RADIUS_M", "cog_m", "magnet_xy_m"]
 
 
-def cog_m(
-    angle1_deg: float,
-    angle2_deg: float,
-    *,
-    m1_kg: float = MAGNET_MASS_KG,
-    m2_kg: float = MAGNET_MASS_KG,
-    mass_kg: float = NON_MOVING_MASS_KG,
-    radius_m: float = RADIUS_M,
-) -> tuple[float, float]:
-    """Centre of gravity (x_c, y_c) in metres, eqs. (1)-(2); angles from the y axis towards the x axis."""
-    a = math.radians(angle1_deg)
-    b = math.radians(angle2_deg)
-    total = m1_kg + m2_kg + mass_kg
-    x = (m1_kg * radius_m * math.sin(a) + m2_kg * radius_m * math.sin(b)) / total
-    y = (m1_kg * radius_m * math.cos(a) + m2_kg * radius_m * math.cos(b)) / total
-    return x, y
+def cog_m(angle1_deg: float, angle2_deg: float, *, mass_kg: float = NON_MOVING_MASS_KG,
+          radius_m: float = RADIUS_M, magnet_mass_kg: float = MAGNET_MASS_KG) -> tuple[float, float]:
+    """Centre of gravity (x_c, y_c) in metres of eqs. 1-2 for two equal magnets."""
+    x, y = cog_xy((angle1_deg, angle2_deg), magnet_mass_kg, radius_m, 2.0 * magnet_mass_kg + mass_kg)
+    return float(x), float(y)
 
 
 def magnet_xy_m(angle_deg: float, radius_m: float = RADIUS_M) -> tuple[float, float]:
-    """Position of a magnet on the circle (x = r sin φ, y = r cos φ, the paper's convention)."""
-    a = math.radians(angle_deg)
-    return radius_m * math.sin(a), radius_m * math.cos(a)
+    """Position of a magnet on the circle (x = r sin phi, y = r cos phi)."""
+    return geometry.magnet_xy_m(angle_deg, radius_m)

@@ -113,7 +113,7 @@ def run_one(url: str, scenario: int, law: str, ideal: bool, timeout_s: float) ->
         if out.cog_mm is None and out.reported_deg is not None:
             # a real link: the CoG (eqs. 1-2) of the reported angles
             from emass.sim_backend.physics.config import load_config
-            from emass.sim_backend.physics.plant import cog_xy_m
+            from emass.sim_backend.physics.geometry import cog_xy_m
 
             x, y = cog_xy_m(load_config(None), out.reported_deg)
             out.cog_mm = (float(x) * 1000.0, float(y) * 1000.0)

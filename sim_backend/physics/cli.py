@@ -48,7 +48,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from .config import SCENARIOS
     from .dynamics import LawSpec, Model
-    from .plant import cog_xy_m
+    from .geometry import cog_xy_m
 
     cfg = _load(args.config)
     changes = {}

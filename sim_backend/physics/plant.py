@@ -27,6 +27,7 @@ from . import kernel as K
 from .config import MechanismConfig, gate_deg, load_config
 from .dynamics import LawSpec, Model
 from .forces import coil_heat_capacity_j_per_k
+from .geometry import cog_xy_m
 
 MAX_SUB = 64
 """EM_PLANT_MAX_SUB of plant.h."""
@@ -100,32 +101,6 @@ def plant_lib() -> C.CDLL:
         L.em_plant_resting.restype = C.c_int32
         _BOUND = True
     return L
-
-
-def radius_increase_m(cfg: MechanismConfig, velocity_m_s: np.ndarray | float) -> np.ndarray:
-    """r' of eq. 7: (r_p - r_m) sin(gamma), gamma = atan(F_c / F_g), F_c = m v^2 / r (eqs. 4-5)."""
-    g = cfg.geometry
-    m = cfg.masses.magnet_mass_kg
-    v = np.asarray(velocity_m_s, float)
-    fc = m * v * v / g.radius_m
-    fg = m * cfg.mechanics.gravity_m_s2
-    return 0.5 * (g.tube_inner_diameter_m - g.magnet_diameter_m) * np.sin(np.arctan2(fc, fg))
-
-
-def cog_xy_m(cfg: MechanismConfig, angles_deg: Sequence[float] | np.ndarray,
-             velocities_m_s: Sequence[float] | np.ndarray | None = None,
-             total_mass_kg: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """CoG (x_c, y_c) of eqs. 1-2, with each magnet on radius r + r' (eq. 7). Broadcasts over leading axes
-    of ``angles_deg`` (..., 2)."""
-    a = np.radians(np.asarray(angles_deg, float))
-    r = cfg.geometry.radius_m
-    if velocities_m_s is not None:
-        r = r + radius_increase_m(cfg, velocities_m_s)
-    m = cfg.masses.magnet_mass_kg
-    total = cfg.total_mass_kg if total_mass_kg is None else total_mass_kg
-    x = np.sum(m * r * np.sin(a), axis=-1) / total
-    y = np.sum(m * r * np.cos(a), axis=-1) / total
-    return x, y
 
 
 class Plant:

@@ -14,7 +14,7 @@ import numpy as np  # noqa: E402
 
 from .config import SCENARIOS, MechanismConfig  # noqa: E402
 from .dynamics import Model, RunResult  # noqa: E402
-from .plant import cog_xy_m  # noqa: E402
+from .geometry import cog_xy_m  # noqa: E402
 
 DPI = 90
 MAX_POINTS = 1500  # per line: the records hold up to 20000 rows, more than a figure can show

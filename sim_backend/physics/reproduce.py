@@ -25,7 +25,7 @@ import numpy as np
 from .config import SCENARIOS, MechanismConfig, load_config, to_dict
 from .dynamics import SETTLE_WINDOW_S, ImprovedParams, LawSpec, Model, RunResult
 from .forces import coil_heat_capacity_j_per_k, coil_resistance_ohm, coil_self_inductance_h
-from .plant import cog_xy_m
+from .geometry import cog_xy_m
 
 PAPER = {
     "single_coil_drive_t_reach_s": 0.15,

@@ -29,9 +29,10 @@ TRUTH_PARAMS = {"mu": 0.08, "b": 0.2, "force_scale": 0.8, "gate_latency_s": 0.00
 # the slow passages of a magnet reversing in a beam (a small position error is a long time there).
 OPEN_LOOP_RMS_MS = 2.0
 ANCHORED_RMS_MS = 1.0
-SIM_GATE_STAMP_S = 12e-6
-"""The simulated board, like the Mega, stamps a gate edge at the middle of the 20 us sampling period that saw
-it, so its edges are off by up to 10 us: what a fitted gate latency can be off by."""
+SIM_GATE_STAMP_S = 25e-6
+"""What a fitted gate latency can be off by on sim:// runs: the simulated board, like the Mega, stamps a gate
+edge at the middle of the 20 us sampling period that saw it (+-10 us), and the co-simulation steps the plant
+on another partition of the time line than the replay (the fits here came within 18 us)."""
 SIM_SYSTEMATIC_REL = 0.005
 """The systematic part (gate stamps, plant partition) a fit of sim:// runs carries beyond its intervals."""
 

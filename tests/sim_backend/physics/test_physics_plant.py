@@ -9,7 +9,8 @@ import pytest
 from emass.protocol.errors import EmassError
 from emass.sim_backend.physics.config import SCENARIOS, gate_deg, load_config
 from emass.sim_backend.physics.forces import coil_heat_capacity_j_per_k
-from emass.sim_backend.physics.plant import Plant, PlantInputError, cog_xy_m, radius_increase_m
+from emass.sim_backend.physics.geometry import cog_xy_m, radius_increase_m
+from emass.sim_backend.physics.plant import Plant, PlantInputError
 from kernel_laws import scenario_law
 from sensor_oracle import gates_blocked
 
