@@ -1,4 +1,4 @@
-"""Fixtures of the sweep tests: one LocalCluster of 2 worker processes for the module."""
+"""Fixtures of the sweep tests: one LocalCluster of 2 worker processes for the whole session."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import os
 import pytest
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def local_client():
     from distributed import Client, LocalCluster
 

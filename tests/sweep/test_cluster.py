@@ -3,6 +3,7 @@ as separate ``dask`` processes over TCP; a worker killed mid-sweep; resuming; ev
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import threading
@@ -116,37 +117,58 @@ def test_local_cluster_worker_killed_mid_sweep(local_client, tmp_path: Path) -> 
     assert res.computed == 600
 
 
-def test_tcp_scheduler_and_worker_processes_one_killed(tmp_path: Path) -> None:
-    from distributed import Client
+def test_tcp_scheduler_and_worker_processes_one_killed(tmp_path: Path, capsys) -> None:
+    """``emass sweep SPEC --scheduler tcp://...`` against `dask scheduler` and 2 `dask worker` processes; one
+    worker process is killed while it runs a task."""
+    import tomllib
+
+    from emass.sweep.__main__ import main
 
     cluster = TcpCluster(2, tmp_path)
     try:
         cluster.wait_workers(2)
-        spec = parse_spec(heavy_spec())
+        raw = heavy_spec()
+        spec_path = tmp_path / "spec.toml"
+        spec_path.write_text(_toml(raw))
+        assert tomllib.loads(spec_path.read_text()) == raw
+        spec = parse_spec(raw)
         out = tmp_path / "sw"
-        with Client(cluster.address, timeout="30s") as client:
-            names = {addr: w["name"] for addr, w in client.scheduler_info(n_workers=-1)["workers"].items()}
-            killed: list[str] = []
+        # (no second Client in this process: its futures would share state with the sweep's client)
+        killed: list[int] = []
 
-            def busy() -> str | None:
-                for addr, keys in client.processing().items():
-                    if keys and addr in names:
-                        return addr
-                return None
+        def busy() -> int | None:
+            return 0  # both workers are busy throughout: 12 tasks of 50 recorded points each
 
-            def kill(addr: str) -> None:
-                killed.append(addr)
-                cluster.kill_worker(int(names[addr][1:]))
+        def kill(k: int) -> None:
+            killed.append(k)
+            cluster.kill_worker(k)
 
-            th = _kill_busy_worker_when_started(out, kill, busy)
-            res = run_sweep(spec, out, client=client, progress=False)
-            th.join(5)
+        th = _kill_busy_worker_when_started(out, kill, busy)
+        rc = main([str(spec_path), "--out", str(out), "--scheduler", cluster.address, "--json"])
+        th.join(5)
+        assert rc == 0
+        res = json.loads(capsys.readouterr().out)
         assert killed, "no worker was killed"
         assert [p.poll() is not None for p in cluster.workers].count(True) == 1
         ids = dataset_ids(out)
-        assert Counter(ids) == Counter(range(spec.n_points)) and res.computed == spec.n_points
-        # the same sweep through --scheduler resumes with nothing to do
+        assert Counter(ids) == Counter(range(spec.n_points)) and res["computed"] == spec.n_points
+        assert res["scheduler"] == cluster.address and res["workers"] == 2
+        # the same sweep again resumes with nothing to do
         again = run_sweep(spec, out, scheduler=cluster.address, progress=False)
         assert again.computed == 0 and again.already_done == spec.n_points
     finally:
         cluster.close()
+
+
+def _toml(raw: dict, prefix: str = "") -> str:
+    """A spec dict as TOML (scalars and lists first, then tables)."""
+    lines, tables = [], []
+    for k, v in raw.items():
+        if isinstance(v, dict):
+            tables.append((k, v))
+        else:
+            lines.append(f"{k} = {json.dumps(v)}")
+    text = "\n".join(lines) + "\n"
+    for k, v in tables:
+        text += f"[{prefix}{k}]\n" + _toml(v, f"{prefix}{k}.")
+    return text
