@@ -1,4 +1,5 @@
-"""``emass flight trim``: the three-rotor trim of the S500 against the CoG shift.
+"""``emass flight trim``: the three-rotor trim of the S500 against the CoG shift; ``emass flight sim``: the
+RotorPy flight model with a motor failing.
 
 Nothing heavy is imported at registration (the command line's start stays fast)."""
 
@@ -27,6 +28,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--json", action="store_true", help="one JSON document on stdout")
     t.set_defaults(func=cmd_trim)
 
+    s = fsub.add_parser("sim", help="fly the S500 on RotorPy: a motor fails, E-MASS shifts the CoG")
+    s.add_argument("--config", metavar="FILE", help="mechanism config TOML")
+    s.add_argument("--motor", choices=("I", "II", "III", "IV"), default="I", help="the motor that fails")
+    s.add_argument("--fail-at", type=float, default=1.0, metavar="S", help="failure time (s)")
+    s.add_argument("--duration", type=float, default=6.0, metavar="S", help="simulated time (s)")
+    s.add_argument("--controller", choices=("se3", "relaxed"), default="relaxed",
+                   help="after the failure: RotorPy's SE(3) controller (no fault tolerance) or Mueller & "
+                   "D'Andrea's relaxed-hover controller")
+    s.add_argument("--emass", choices=("off", "paper", "ideal"), default="paper",
+                   help="the magnets after the failure: stay (off), move by the physics with the paper's "
+                   "eq. 13 law (paper), or jump to Table 2's targets (ideal)")
+    s.add_argument("--detect-delay", type=float, default=0.0, metavar="S",
+                   help="time from the failure to the controller switch and the magnets' start")
+    s.add_argument("--max-thrust-n", type=float, metavar="N", help="largest thrust of one rotor")
+    s.add_argument("--json", action="store_true", help="one JSON document on stdout")
+    s.set_defaults(func=cmd_sim)
     p.set_defaults(func=lambda args: _usage(p))
 
 
@@ -63,3 +80,22 @@ def cmd_trim(args: argparse.Namespace) -> int:
     else:
         print(format_report(result))
     return 0
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from emass.sim_backend.physics.config import load_config
+
+    from .model import FlightSpec, fly
+
+    cfg = load_config(args.config)
+    spec = FlightSpec(motor=args.motor, fail_at_s=args.fail_at, duration_s=args.duration,
+                      controller=args.controller, emass=args.emass, detect_delay_s=args.detect_delay)
+    out = fly(cfg, spec, _vehicle(args))
+    summary = out.summary()
+    if args.json:
+        json.dump(summary, sys.stdout, default=float)
+        sys.stdout.write("\n")
+    else:
+        for k, v in summary.items():
+            print(f"{k:>28}: {v}")
+    return 0 if summary.get("held_altitude") else 1

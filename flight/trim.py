@@ -110,7 +110,7 @@ def _pack(kind: str, vehicle: S500, mp: MassProperties, working: tuple[str, ...]
     sign = 1.0 if float(omega @ n) >= 0 else -1.0
     return Trim(kind, bool(ok), [full[k] for k in MOTORS], [float(x) for x in omega], [float(x) for x in n],
                 resid, float(f.max()) / fmax, math.degrees(math.acos(max(-1.0, min(1.0, float(n[2]))))),
-                sign * w, note)
+                sign * w, note=note)
 
 
 def hover_static(vehicle: S500, mp: MassProperties, failed: str | None) -> Trim:
@@ -156,9 +156,11 @@ def _up(omega: np.ndarray) -> np.ndarray:
     return -n if n[2] < 0 else n
 
 
-def hover_relaxed(vehicle: S500, mp: MassProperties, failed: str, start: Trim | None = None) -> Trim:
+def hover_relaxed(vehicle: S500, mp: MassProperties, failed: str, start: Trim | None = None,
+                  warm_only: bool = False) -> Trim:
     """Mueller & D'Andrea's relaxed hover with the up direction free: the solution whose largest thrust is
-    smallest (SLSQP over thrusts and body rates, from the axial solution)."""
+    smallest (SLSQP over thrusts and body rates, from ``start`` -- default the axial solution -- and, unless
+    ``warm_only`` (follow one branch as the CoG moves), from four tilted starts)."""
     from scipy.optimize import minimize
 
     working = tuple(k for k in MOTORS if k != failed)
@@ -186,7 +188,7 @@ def hover_relaxed(vehicle: S500, mp: MassProperties, failed: str, start: Trim | 
     # (at zero shift the axial solution sits on the bound f_o = 0, where SLSQP does not leave it)
     starts = [np.concatenate([f0 / scale_f, w0])]
     w_abs = max(abs(float(w0[2])), 5.0)
-    for ang in (0.0, 0.5 * math.pi, math.pi, 1.5 * math.pi):
+    for ang in () if warm_only else (0.0, 0.5 * math.pi, math.pi, 1.5 * math.pi):
         tilt = math.radians(15.0)
         om = w_abs * math.copysign(1.0, float(w0[2])) * np.array(
             [math.sin(tilt) * math.cos(ang), math.sin(tilt) * math.sin(ang), math.cos(tilt)])
