@@ -18,19 +18,9 @@ namespace fw {
 
 namespace {
 
-// SPEC section 3.4, index = parameter id - 1. Kept in flash on the AVR (SRAM is the scarce resource).
-const float kDefault[kParamCount] FW_PROGMEM = {
-    10.0f, 0.1125f, 1.0f, 2.0f, 0.5f, 0.5f, 5.0f, 4.0f, 200.0f, 100.0f, 20.0f,
-    90.0f, 270.0f, 0.573f, 0.3f, 10.0f, 10.0f, 10.0f, 10.0f, 30.0f, 0.0f};
-const float kMin[kParamCount] FW_PROGMEM = {
-    0.0f, 0.0f, 0.01f, 1.0f, 0.05f, 0.01f, 0.01f, 1.0f, 0.0f, 0.0f, 0.0f,
-    0.0f, 0.0f, 0.01f, 0.0f, 1.0f, 0.5f, 0.0f, 1.0f, 1.0f, 0.0f};
-const float kMax[kParamCount] FW_PROGMEM = {
-    10.0f, 5.625f, 10.0f, 13.0f, 10.0f, 1.0f, 60.0f, 32.0f, 10000.0f, 200.0f, 200.0f,
-    360.0f, 360.0f, 11.25f, 10.0f, 100.0f, 120.0f, 100.0f, 600.0f, 90.0f, 10.0f};
-// Integer-valued parameters (rounded to nearest): CONTROL_LAW, MAX_COILS_ON, GATE_DEBOUNCE_US, the rates.
-const uint8_t kInteger[kParamCount] FW_PROGMEM = {0, 0, 0, 1, 0, 0, 0, 1, 1, 1, 1,
-                                                  0, 0, 0, 0, 1, 0, 1, 0, 0, 0};
+// SPEC section 3.4, generated from the host's declaration; kept in flash on the AVR (SRAM is scarce).
+#include "fw_param_table.h"
+static_assert(kParamTableCount == kParamCount, "fw_param_table.h and emass_messages.h disagree");
 
 uint32_t seconds_to_us(float s) { return static_cast<uint32_t>(s * 1e6f + 0.5f); }
 uint32_t rate_to_period_us(float hz) { return hz < 0.5f ? 0 : static_cast<uint32_t>(1e6f / hz + 0.5f); }

@@ -1,10 +1,10 @@
 """Generate fw_force_tables.h: the estimator's motion model tables from the physics model.
 
-The firmware's estimator predicts the magnets between gate edges with eq. 3 of the paper, as
-``sim_backend/estimator.py``'s ``PhysicsMotionModel`` does: coil force f(z) (eq. 10) of every energised coil,
-the magnets' repulsion F_r(d), Coulomb friction mu N (eqs. 4-6) and damping b v. This script samples the
-physics engineer's force tables (``emass.sim_backend.physics.forces``, nominal ``default.toml``) into integer
-tables in the firmware's units (angles 1e-4 deg, speeds mdeg/s, 1 ms prediction steps).
+The firmware's estimator predicts the magnets between gate edges with eq. 3 of the paper (its float oracle:
+``tests/firmware/motion_oracle.py``): coil force f(z) (eq. 10) of every energised coil, the magnets'
+repulsion F_r(d), Coulomb friction mu N (eqs. 4-6) and damping b v. This script samples the physics' force
+tables (``emass.sim_backend.physics.forces``, nominal ``default.toml``) into integer tables in the
+firmware's units (angles 1e-4 deg, speeds mdeg/s, 1 ms prediction steps).
 
 Run: ``.venv/bin/python firmware_arduino/core/gen_force_tables.py`` (``--check`` exits 1 if the header is
 stale; ``tests/firmware/test_force_tables.py`` runs that).
