@@ -12,7 +12,7 @@ JOBS ?= 2
 APT_PACKAGES := gcc-avr avr-libc arduino-core-avr simavr libsimavr-dev libelf-dev \
                 clang libclang-rt-14-dev libgtest-dev cmake g++ make socat avrdude python3-venv
 
-.PHONY: all help deps apt venv demo test test-py test-cpp test-slow lint firmware emulator cpp \
+.PHONY: all help deps apt venv demo test test-py test-cpp test-slow test-sitl lint firmware emulator cpp \
         fuzz fuzz-short bench clean
 
 all: test
@@ -23,6 +23,7 @@ help:
 	@echo "make bench     run every benchmark; figures in build/bench/*.json (or make bench-NAME)"
 	@echo "make fuzz      long libFuzzer run of the C++ frame decoder"
 	@echo "make test-slow long soak / full emulator runs"
+	@echo "make test-sitl PX4 SITL (SIH) in the loop of emass mavlink (builds PX4 once into build/px4)"
 	@echo "make firmware  build firmware_arduino/build/emass_fw.{elf,hex}"
 
 # ---------------------------------------------------------------- dependencies
@@ -78,6 +79,12 @@ test: deps cpp firmware emulator
 
 test-slow: deps cpp firmware emulator
 	$(VENV)/bin/pytest -q -m slow -p no:cacheprovider
+
+# A real autopilot in the loop (not part of make test): PX4 SITL in SIH mode, built once (cached) by
+# tests/mavlink/sitl/build_px4.sh, against emass mavlink --follow-autopilot and the simulated coil driver.
+test-sitl: venv
+	tests/mavlink/sitl/build_px4.sh
+	$(VENV)/bin/pytest -v -s -p no:cacheprovider tests/mavlink/sitl_px4.py
 
 lint: venv
 	$(VENV)/bin/ruff check .

@@ -19,7 +19,10 @@ from dataclasses import dataclass
 MAV_CMD_INJECT_FAILURE = 420
 MAV_RESULT_ACCEPTED = 0
 ACK_FIRST_WINDOW_NS = 100_000_000  # an ACK waits this long for the command it acknowledges (PX4: ms)
-PENDING_MAX_AGE_NS = 30_000_000_000  # a command waits this long for its ACK
+# a command waits this long for its ACK. The autopilot ACKs in milliseconds, and a refusal (DENIED) goes
+# to the sender's link only, so a command still unacknowledged after this was refused: it must not pair
+# with the ACK of a later command
+PENDING_MAX_AGE_NS = 2_000_000_000
 
 Params4 = tuple[float, float, float, float]
 Address = tuple[int, int]

@@ -108,10 +108,14 @@ class GroundStation:
         return None
 
     def set_int_param(self, name: str, value: int) -> None:
-        with self._lock:
-            self.conn.mav.param_set_send(1, 1, name.encode(), bytewise(value), 6)
-        echo = self.recv(["PARAM_VALUE"], 5, lambda m: m.param_id == name)
-        assert echo is not None and struct.unpack("<i", struct.pack("<f", echo.param_value))[0] == value, name
+        """PARAM_SET, repeated (as ground stations do) until PX4 echoes the value."""
+        for _ in range(4):
+            with self._lock:
+                self.conn.mav.param_set_send(1, 1, name.encode(), bytewise(value), 6)
+            echo = self.recv(["PARAM_VALUE"], 1.5, lambda m: m.param_id == name)
+            if echo is not None and struct.unpack("<i", struct.pack("<f", echo.param_value))[0] == value:
+                return
+        raise AssertionError(f"PX4 did not confirm {name}={value}")
 
     def command(self, command: int, *params: float, target: tuple[int, int] = (1, 1)) -> tuple[Any, int]:
         """(COMMAND_ACK or None, monotonic_ns just before the first copy); up to 4 copies 1 s apart, as
@@ -141,6 +145,17 @@ def run_scenario_wall_ns(log_path: str) -> list[tuple[int, int]]:
         if rec.kind == RecordKind.TX_FRAME:
             out.extend((rec.wall_ns, int(f.message.scenario)) for f in dec.feed(rec.data)
                        if f.type == MsgType.RUN_SCENARIO)
+    return out
+
+
+def tlog_commands(path: str) -> list[str]:
+    """The INJECT_FAILURE commands and ACKs in the bridge's .tlog (for failure messages)."""
+    tlog = mavutil.mavlink_connection(path)
+    out = []
+    while (m := tlog.recv_match(type=["COMMAND_LONG", "COMMAND_ACK"])) is not None:
+        if m.command == 420:
+            out.append(f"{m._timestamp:.3f} {m.get_type()} {m.get_srcSystem()}/{m.get_srcComponent()} "
+                       f"{m.to_dict()}")
     return out
 
 
@@ -198,7 +213,9 @@ def test_px4_sih_hovers_a_motor_fails_through_the_autopilot_and_the_scenario_run
                              f"run log: {diagnosis(summary.get('log'))}")
     sent, _, _, events = scenarios_on_the_link(summary["log"])
     decisions = [e["text"] for e in app.events if e.get("event") == "decision"]
-    assert sent == [1, 5], (sent, decisions, diagnosis(summary["log"]))
+    if sent != [1, 5]:
+        print("\n".join(tlog_commands(summary["tlog"])))
+    assert sent == [1, 5], (sent, decisions)
     start = next(e for e in events if e.get("event") == "run_start" and e.get("trigger"))
     assert start["trigger"]["source"] == "autopilot-ack:COMMAND_LONG"
     figures["send_to_trigger_ms"] = (start["trigger"]["rx_monotonic_ns"] - mono_sent) / 1e6

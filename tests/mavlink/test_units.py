@@ -145,3 +145,27 @@ def test_mav_url_forms() -> None:
                        ("udpin:127.0.0.1", "not understood"), ("", "no MAVLink connection")):
         with pytest.raises(ConfigError, match=match):
             check_mav_url(bad)
+
+
+def test_follower_pairs_commands_and_acks_in_either_order_and_drops_refused_ones() -> None:
+    """What PX4 SITL showed: the ACK may come before the forwarded command; a refused command (its DENIED
+    goes to the sender's link only) must not pair with the ACK of a later one."""
+    from emass.bench.mavlink_follow import AutopilotFollower
+
+    ms = 1_000_000
+    f = AutopilotFollower(system_id=1, autopilot_component=1)
+    off1, ok1 = (101.0, 1.0, 1.0, 0.0), (101.0, 0.0, 1.0, 0.0)
+    gcs = (255, 190)
+    assert f.for_the_autopilot(420, (1, 0)) and f.for_the_autopilot(420, (1, 1))
+    assert not f.for_the_autopilot(420, (1, 191)) and not f.for_the_autopilot(400, (1, 1))
+    assert f.command(gcs, "COMMAND_LONG", off1, 0) is None  # refused by the autopilot: no ACK for us
+    t = 9_000 * ms
+    assert f.ack((0, 0), t) is None  # ACK first (the stale refused command is not its command) ...
+    got = f.command(gcs, "COMMAND_LONG", off1, t + 5 * ms)  # ... then its command
+    assert got is not None and got.params == off1 and got.ack_rx_ns == t
+    assert f.command(gcs, "COMMAND_LONG", ok1, t + 20 * ms) is None  # command first, then the ACK
+    got = f.ack((0, 0), t + 22 * ms)
+    assert got is not None and got.params == ok1
+    assert f.ack((0, 0), t + 30 * ms) is None  # an ACK whose command never comes ...
+    assert f.command(gcs, "COMMAND_LONG", off1, t + 500 * ms) is None  # ... does not pair 470 ms later
+    assert f.unmatched_acks == 1
