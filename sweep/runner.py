@@ -152,8 +152,9 @@ def make_client(workers: int | None = None, scheduler: str | None = None, dashbo
 def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int | None = None,
               scheduler: str | None = None,
               client: Any = None, progress: bool = True, points_per_task: int | None = None,
-              log: TextIO | None = None) -> SweepOutcome:
-    """Run (or resume) a sweep into ``out_dir``; returns counts and rates."""
+              log: TextIO | None = None, only_workers: list[str] | None = None) -> SweepOutcome:
+    """Run (or resume) a sweep into ``out_dir``; returns counts and rates. ``only_workers``: run the tasks
+    on these workers (addresses) of the cluster only (benchmarks)."""
     from distributed import as_completed
 
     log = log or sys.stderr
@@ -169,7 +170,7 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int | None = Non
         client = make_client(workers, scheduler)
     try:
         dash = client.dashboard_link if _has_dashboard(client) else None
-        n_workers = _n_workers(client)
+        n_workers = len(only_workers) if only_workers else _n_workers(client)
         address = client.scheduler.address
         print(f"sweep: {spec.n_points} points, {done} already in {out}, {sum(map(len, tasks))} to compute in "
               f"{len(tasks)} tasks on {n_workers} workers ({address})", file=log)
@@ -181,8 +182,9 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int | None = Non
         spec_dict = spec.as_dict()
         digest = spec.digest()
         t_submit = time.perf_counter()
+        placement = {"workers": only_workers, "allow_other_workers": False} if only_workers else {}
         futures = [client.submit(run_task, spec_dict, t, str(out), pure=False, retries=2,
-                                 key=f"sweep-{digest}-{t[0]}-{t[-1]}-{len(t)}")
+                                 key=f"sweep-{digest}-{t[0]}-{t[-1]}-{len(t)}", **placement)
                    for t in tasks]
         bar = Progress(sum(map(len, tasks)), log, progress)
         statuses: dict[str, int] = {}

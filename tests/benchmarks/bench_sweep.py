@@ -9,7 +9,7 @@ Figures (printed and written to --out as JSON):
   physics_points_per_s_per_worker_{1,2}w  points / wall s / workers of ``emass sweep``'s runner on a
                           LocalCluster of 1 and 2 worker processes (the same kind of points, 2000 a task,
                           results written to Parquet), the workers warmed beforehand (imports, kernel,
-                          force tables), best of --repeats sweeps
+                          force tables), best of --repeats sweeps; the two clusters' sweeps alternate
   physics_per_worker_vs_batch_per_cpu_s  the same ratio per CPU second (the tasks' threads; the batch's)
   physics_per_worker_vs_batch  physics_points_per_s_per_worker_1w / batch_runs_per_s      (target >= 0.8)
   scaling_efficiency_1_to_2    rate with 2 workers / (2 x rate with 1 worker)            (target >= 0.8)
@@ -86,8 +86,8 @@ def cluster(n_workers: int) -> Iterator[object]:
         yield client
 
 
-def sweep_rates(client, raw: dict, tmp: Path, repeats: int, tag: str,
-                batch: Batch) -> tuple[float, float, object]:
+def sweep_rates(client, raw: dict, tmp: Path, repeats: int, tag: str, batch: Batch,
+                only: list[str] | None = None) -> tuple[float, float, object]:
     """Best points/s (wall, and per CPU s of the tasks) over ``repeats`` fresh sweeps (a new seed each:
     nothing cached), each sweep followed by a measurement of the single-process batch on the same number
     of points, so both see the same load of the shared machine."""
@@ -96,8 +96,8 @@ def sweep_rates(client, raw: dict, tmp: Path, repeats: int, tag: str,
 
     best, best_cpu, best_out = 0.0, 0.0, None
     for k in range(repeats):
-        out = run_sweep(parse_spec({**raw, "seed": 1000 + k}), tmp / f"{tag}-{k}", client=client,
-                        progress=False, log=open(os.devnull, "w"))
+        out = run_sweep(parse_spec({**raw, "seed": raw.get("seed", 0) + 1000 + k}), tmp / f"{tag}-{k}",
+                        client=client, progress=False, log=open(os.devnull, "w"), only_workers=only)
         batch.measure()
         rate = out.computed / out.submit_s
         best_cpu = max(best_cpu, out.computed / out.task_cpu_s_sum)
@@ -107,12 +107,13 @@ def sweep_rates(client, raw: dict, tmp: Path, repeats: int, tag: str,
 
 
 def warm(client, tmp: Path) -> None:
+    """Each worker once through a small sweep of its own (imports, the kernel, the force tables)."""
     from emass.sweep.runner import run_sweep
     from emass.sweep.spec import parse_spec
 
-    n = len(client.scheduler_info(n_workers=-1)["workers"])
-    run_sweep(parse_spec(physics_raw(50 * n, seed=7, per_task=50)), tmp / "warm", client=client,
-              progress=False, log=open(os.devnull, "w"))
+    for k, addr in enumerate(sorted(client.scheduler_info(n_workers=-1)["workers"])):
+        run_sweep(parse_spec(physics_raw(100, seed=7 + k, per_task=50)), tmp / f"warm-{k}", client=client,
+                  progress=False, log=open(os.devnull, "w"), only_workers=[addr])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -134,38 +135,45 @@ def main(argv: list[str] | None = None) -> int:
         batch = Batch(args.points)
         rates: dict[int, float] = {}
         cpu_rates: dict[int, float] = {}
-        for n in (1, 2):
-            with cluster(n) as client:
-                warm(client, tmp / f"w{n}")
-                raw = physics_raw(args.points * n)
-                rate, cpu_rate, out = sweep_rates(client, raw, tmp, args.repeats, f"p{n}", batch)
-                rates[n] = rate / n
-                fig[f"physics_points_per_s_per_worker_{n}w"] = rate / n
+        best: dict[int, object] = {}
+        # one cluster of 2 workers; the 1-worker sweeps run on one of them only, alternating with the
+        # 2-worker sweeps (1, 2, 1, 2, ...): both see the same drift of the machine's load
+        with cluster(2) as client:
+            warm(client, tmp / "warm")
+            first = sorted(client.scheduler_info(n_workers=-1)["workers"])[:1]
+            for k in range(args.repeats):
+                for n, only in ((1, first), (2, None)):
+                    rate, cpu_rate, out = sweep_rates(client, physics_raw(args.points * n, seed=100 * k),
+                                                      tmp, 1, f"p{n}-{k}", batch, only)
+                    if rate / n > rates.get(n, 0.0):
+                        rates[n], best[n] = rate / n, out
+                    cpu_rates[n] = max(cpu_rates.get(n, 0.0), cpu_rate)
+            for n in (1, 2):
+                out = best[n]
+                fig[f"physics_points_per_s_per_worker_{n}w"] = rates[n]
                 fig[f"physics_sweep_{n}w"] = {"points": out.computed, "tasks": out.tasks,
                                               "wall_s": out.submit_s, "task_wall_s_sum": out.task_wall_s_sum,
                                               "task_cpu_s_sum": out.task_cpu_s_sum}
                 fig[f"physics_task_cpu_share_{n}w"] = out.task_cpu_s_sum / out.task_wall_s_sum
-                cpu_rates[n] = cpu_rate
-                if n == 2:
-                    o = run_sweep(parse_spec(physics_raw(400, seed=5, per_task=1)), tmp / "overhead",
-                                  client=client, progress=False, log=open(os.devnull, "w"))
-                    fig["task_overhead_ms"] = (2 * o.submit_s - o.task_wall_s_sum) / o.tasks * 1e3
-                    fig["overhead_sweep_tasks"] = o.tasks
-                    sim = run_sweep(parse_spec({"version": 1, "backend": "sim", "scenarios": [1, 2, 3, 4],
-                                                "seeds": max(1, args.sim_points // 4)}), tmp / "sim",
-                                    client=client, progress=False, log=open(os.devnull, "w"))
-                    fig["sim_points_per_s_per_worker"] = sim.computed / sim.submit_s / 2
-                    fig["sim_statuses"] = sim.statuses
-                    if ELF.exists() and args.emu_points > 0:
-                        emu_raw = {"version": 1, "backend": "emu", "duration_s": 20.0,
-                                   "scenarios": [1, 2, 3, 4][:min(4, args.emu_points)],
-                                   "seeds": max(1, args.emu_points // 4)}
-                        emu = run_sweep(parse_spec(emu_raw), tmp / "emu", client=client, progress=False,
-                                        log=open(os.devnull, "w"))
-                        fig["emu_points_per_s_per_worker"] = emu.computed / emu.submit_s / 2
-                        fig["emu_statuses"] = emu.statuses
-                    else:
-                        fig["emu_points_per_s_per_worker"] = None
+            o = run_sweep(parse_spec(physics_raw(400, seed=5, per_task=1)), tmp / "overhead",
+                          client=client, progress=False, log=open(os.devnull, "w"))
+            fig["task_overhead_ms"] = (2 * o.submit_s - o.task_wall_s_sum) / o.tasks * 1e3
+            fig["overhead_sweep_tasks"] = o.tasks
+            sim = run_sweep(parse_spec({"version": 1, "backend": "sim", "scenarios": [1, 2, 3, 4],
+                                        "seeds": max(1, args.sim_points // 4)}), tmp / "sim",
+                            client=client, progress=False, log=open(os.devnull, "w"))
+            fig["sim_points_per_s_per_worker"] = sim.computed / sim.submit_s / 2
+            fig["sim_statuses"] = sim.statuses
+            if ELF.exists() and args.emu_points > 0:
+                emu_raw = {"version": 1, "backend": "emu", "duration_s": 20.0,
+                           "scenarios": [1, 2, 3, 4][:min(4, args.emu_points)],
+                           "seeds": max(1, args.emu_points // 4)}
+                emu = run_sweep(parse_spec(emu_raw), tmp / "emu", client=client, progress=False,
+                                log=open(os.devnull, "w"))
+                fig["emu_points_per_s_per_worker"] = emu.computed / emu.submit_s / 2
+                fig["emu_statuses"] = emu.statuses
+            else:
+                fig["emu_points_per_s_per_worker"] = None
     fig["batch_runs_per_s"] = max(batch.rates)
     fig["batch_runs_per_s_all"] = batch.rates
     fig["batch_runs_per_cpu_s"] = max(batch.cpu_rates)
