@@ -35,6 +35,9 @@ examples:
   emass mavlink --mav udpin:0.0.0.0:14550 --port /dev/ttyUSB0 --enable-injection
   emass mavlink --mav udpout:127.0.0.1:14540 --port 'sim://?clock=wall' --compid 1 --autopilot generic
   mavproxy.py --master=udpout:127.0.0.1:14550 --cmd="long INJECT_FAILURE 101 1 1"   # motor 1 off
+  emass mavlink --mav udpin:127.0.0.1:14540 --port /dev/ttyUSB0 --follow-autopilot   # PX4's onboard link
+    (PX4 forwards INJECT_FAILURE addressed to the whole vehicle, target 1/0, to this link; one addressed
+    to its component 1 alone it keeps, and the bridge cannot know the motor: make test-sitl)
 
 MAV_CMD_INJECT_FAILURE (420), FAILURE_UNIT_SYSTEM_MOTOR (101): FAILURE_TYPE_OFF (1) of autopilot motor N
 starts the scenario of paper motor MAP[N]; FAILURE_TYPE_OK (0) returns the magnets to neutral. Injection
