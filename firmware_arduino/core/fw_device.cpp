@@ -854,29 +854,29 @@ void Device::poll(uint32_t now, bool light) {
     raise_fault(kFaultWatchdog, 0, now);
     return;
   }
-  last_job_ = 1;
+  last_job_ = kJobChecks;
   if (light) return;
   // 0. the coil record being framed: it has its seq, so no other frame goes out before it
   if (rec_framing_) {
-    last_job_ = 31;
+    last_job_ = kJobRecordFrame;
     record_frame_job();
     return;
   }
   // 0a. the output changes of the previous pass into the coil record
   if (rec_queued_) {
-    last_job_ = 32;
+    last_job_ = kJobRecordChanges;
     record_changes();
     return;
   }
   // 0b. a frame built in the previous pass
   if (out_valid_) {
-    last_job_ = 2;
+    last_job_ = kJobFlush;
     flush_outbox();
     return;
   }
   // 0b. a received command (its reply is built here and framed in the next pass)
   if (rx_pending_) {
-    last_job_ = 7;
+    last_job_ = kJobCommand;
     uint8_t link = (rx_pending_ & 1) ? 0 : 1;
     rx_pending_ = static_cast<uint8_t>(rx_pending_ & ~(1u << link));
     handle_frame(link, rx_[link], rx_pending_us_[link]);
@@ -884,7 +884,7 @@ void Device::poll(uint32_t now, bool light) {
   }
   // 1. the 1 ms tick: safety limits in one poll, estimator and control law in the next
   if (dt_us(now, last_tick_us_) >= static_cast<int32_t>(kTickUs)) {
-    last_job_ = 3;
+    last_job_ = kJobTick;
     last_tick_us_ = now;
     safety_tick(now);
     // a tick whose passes have not all run yet (a slow stretch of passes) finishes first: restarting it
@@ -895,14 +895,14 @@ void Device::poll(uint32_t now, bool light) {
   // 1a. the estimator's motion model takes the outputs set in the previous pass (~500 cycles: with the
   // output change in one pass, the worst pass of the improved law was 4,450 cycles)
   if (drive_due_) {
-    last_job_ = 10;
+    last_job_ = kJobDrive;
     drive_due_ = false;
     est_.set_drive(energised_, (caps_ & kCapBidirectional) ? 0x03 : 0x01, negative_);
     guard_due_ = true;
     return;
   }
   if (guard_due_) {
-    last_job_ = 33;
+    last_job_ = kJobGuard;
     guard_due_ = false;
     guard_.set_energised(energised_, coils_changed_us_, max_on_us_, params_);  // on-time from the switching
     return;
@@ -910,8 +910,9 @@ void Device::poll(uint32_t now, bool light) {
   // the control tick in six job passes, each a bounded job: predict magnet 1, predict magnet 2, magnet 1's
   // law, magnet 2's law, the settle check and the supply limit, then (if they change) the outputs
   if (plans_pending_) {
-    last_job_ = 4;
+    last_job_ = kJobPlan;
     if (plans_pending_ & 4) {  // the ways round first, in a pass of their own (the loop budget)
+      last_job_ = kJobPlanWays;
       plans_pending_ = static_cast<uint8_t>(plans_pending_ & ~4u);
       if (running_) plan_ways();
       return;
@@ -926,7 +927,7 @@ void Device::poll(uint32_t now, bool light) {
     return;
   }
   if (outputs_due_) {
-    last_job_ = 5;
+    last_job_ = kJobOutputs;
     outputs_due_ = false;
     if (running_) {
       // (only energised coils' set-points are ever read; set_outputs zeroes the ones it switches off)
@@ -940,7 +941,7 @@ void Device::poll(uint32_t now, bool light) {
   // The GATE_EVENT is built in one pass, the estimator takes the edge in the next (each is a job of its
   // own); no further edge is taken before the estimator has this one (edges reach it in time order).
   if (edge_pending_) {
-    last_job_ = 8;
+    last_job_ = kJobEstimatorEdge;
     edge_pending_ = false;
     int8_t lost = est_.on_edge(edge_.gate, edge_.blocked != 0, edge_.time_us);
     // an ideal-sensing run does not use the estimate
@@ -950,7 +951,7 @@ void Device::poll(uint32_t now, bool light) {
     return;
   }
   if (gates_.poll(now, params_.gate_debounce_us, &edge_, 1)) {
-    last_job_ = 6;
+    last_job_ = kJobGateEvent;
     edge_pending_ = true;
     GateEvent g;
     g.counter = gate_counter_++;
@@ -962,7 +963,7 @@ void Device::poll(uint32_t now, bool light) {
   }
   if (control_phase_) {
     uint8_t phase = control_phase_;
-    last_job_ = static_cast<uint8_t>(10 + phase);
+    last_job_ = static_cast<uint8_t>(kJobPredict1 - 1 + phase);
     control_phase_ = static_cast<uint8_t>(phase == 5 ? 0 : phase + 1);
     if (phase < 3) {
       est_.predict_one(static_cast<uint8_t>(phase - 1), now);
@@ -976,7 +977,7 @@ void Device::poll(uint32_t now, bool light) {
   // 3. one step of the tilt computation (the tilt interlock does not wait for the transmitter); the roll
   // step is a whole job too (an atan2 is ~2,000 cycles: nothing else may follow it in the same pass)
   if (tilt_.pending()) {
-    last_job_ = 20;
+    last_job_ = kJobTilt;
     if (!tilt_.work()) return;
     tilt_new_ = true;
     int32_t r = tilt_.roll_cdeg(), pt = tilt_.pitch_cdeg();
@@ -988,6 +989,7 @@ void Device::poll(uint32_t now, bool light) {
   }
   // 4. the data a command produced, after its ACK (when the transmit buffer is nearly empty)
   if ((post_ != kPostNone || post_params_) && !quiet(kPostQuietBytes)) return;
+  if (post_ != kPostNone || post_params_) last_job_ = kJobPost;
   if (post_ == kPostHelloReply) {
     if (send_hello_reply(now)) post_ = kPostNone;
     return;
@@ -1007,7 +1009,7 @@ void Device::poll(uint32_t now, bool light) {
     return;
   }
   // 5. one periodic stream frame
-  last_job_ = 30;
+  last_job_ = kJobStream;
   stream_job(now);
 }
 

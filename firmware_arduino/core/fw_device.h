@@ -89,7 +89,31 @@ class Device {
   // Runs at most one job; call as often as possible. With light = true only the cheap checks (the heartbeat
   // watchdog) run: the main loop passes it on the passes that read the links, the gates and the IMU.
   void poll(uint32_t now_us, bool light = false);
-  // Which job the last poll() ran (Job), for the loop's worst-pass diagnostics (emass_fw.ino).
+  // The jobs of poll(), one per call; the values are what emass_loop_worst_job reports (DESIGN.md).
+  enum Job : uint8_t {
+    kJobChecks = 1,          // the cheap checks only (an input pass, or nothing to do)
+    kJobFlush = 2,           // the frame built in the previous pass out to the UART
+    kJobTick = 3,            // the 1 ms safety tick
+    kJobPlan = 4,            // a magnet's scenario plan
+    kJobOutputs = 5,         // the coil outputs the control tick decided
+    kJobGateEvent = 6,       // a debounced gate edge into a GATE_EVENT
+    kJobCommand = 7,         // a received command executed, its reply built
+    kJobEstimatorEdge = 8,   // the estimator takes the gate edge
+    kJobPlanWays = 9,        // both magnets' ways round, before their plans
+    kJobDrive = 10,          // the estimator's motion model takes the new outputs
+    kJobPredict1 = 11,       // the control tick's passes: predict magnet 1, magnet 2,
+    kJobPredict2 = 12,
+    kJobLaw1 = 13,           //   magnet 1's law, magnet 2's law,
+    kJobLaw2 = 14,
+    kJobSettle = 15,         //   the settle check and the supply limit
+    kJobTilt = 20,           // one step of the tilt computation
+    kJobPost = 21,           // the data a command produced (HELLO_REPLY, status, parameters)
+    kJobStream = 30,         // one periodic stream frame
+    kJobRecordFrame = 31,    // the coil record framed
+    kJobRecordChanges = 32,  // the output changes into the coil record
+    kJobGuard = 33,          // the coil guard takes the new outputs
+  };
+  // Which job the last poll() ran, for the loop's worst-pass diagnostics (emass_fw.ino).
   uint8_t last_job() const { return last_job_; }
 
   // ---- state, for the Arduino layer and the tests
