@@ -24,11 +24,13 @@ import subprocess
 import sys
 import threading
 from collections import deque
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
-from emass.bench.mechanism import cog_m
+from emass.bench.mechanism import COIL_COUNT, COIL_PITCH_DEG, MOTOR_ANGLES_DEG, RADIUS_M, cog_m, magnet_xy_m
+from emass.bench.view_writer import RenderBatch, Scene, ViewConfig
+
+__all__ = ["LiveView", "RenderBatch", "Scene", "ViewConfig", "prestart_writer", "scene"]
 
 QUEUE_SIZE = 4096
 # Per-stream maximal view rates (Hz): a human cannot follow more, and it bounds the view thread's CPU
@@ -41,26 +43,12 @@ WRITER_MODULE = "emass.bench.view_writer"
 WRITER_EXIT_TIMEOUT_S = 60.0  # the writer renders what is queued and flushes the .rrd before it exits
 
 
-@dataclass(slots=True)
-class ViewConfig:
-    """What the writer process records: the .rrd file, a spawned viewer, the recording's identity."""
-
-    rrd_path: str | None
-    spawn: bool = False
-    recording_id: str | None = None
-    app_id: str = "emass_bench"
-
-
-@dataclass(slots=True)
-class RenderBatch:
-    """One batch of view updates as plain numbers, in the order the writer logs them: texts, series, then
-    the latest mechanism picture and coil currents."""
-
-    texts: list[tuple[float, str, str, str | None]] = field(default_factory=list)  # t, path, text, level
-    series: dict[str, tuple[list[float], list[float]]] = field(default_factory=dict)  # path: (times, values)
-    # t, angle 1 and 2 (deg), CoG x and y (m), the CoG trail ×20 (m)
-    mechanism: tuple[float, float, float, float, float, list[tuple[float, float]]] | None = None
-    coils: tuple[float, list[float]] | None = None  # t, the 32 coil currents (A)
+def scene() -> Scene:
+    """The mechanism's fixed picture: the tube, the coils' centres and the motors (outside the tube)."""
+    tube = [magnet_xy_m(a) for a in range(0, 361, 3)]
+    coils = [magnet_xy_m(i * COIL_PITCH_DEG) for i in range(COIL_COUNT)]
+    motors = [magnet_xy_m(a, RADIUS_M * 1.25) for a in MOTOR_ANGLES_DEG.values()]
+    return Scene(tube, coils, motors)
 
 
 def _writer_env() -> dict[str, str]:
@@ -170,7 +158,7 @@ class LiveView:
             self.rrd_path.parent.mkdir(parents=True, exist_ok=True)
         self._writer = _take_writer()
         path = str(self.rrd_path) if self.rrd_path else None
-        self._writer.send(ViewConfig(path, spawn, recording_id, app_id))
+        self._writer.send(ViewConfig(path, spawn, recording_id, app_id, scene()))
         self._q: queue.Queue[tuple[str, float, Any]] = queue.Queue(QUEUE_SIZE)
         self.dropped = 0
         self.submitted = 0
@@ -236,7 +224,7 @@ class LiveView:
             ts.append(t)
             vs.append(v)
 
-        last_magnets: tuple[float, float, float, float, float] | None = None
+        last_magnets: tuple[float, list[tuple[float, float]]] | None = None
         last_coils: tuple[float, Any] | None = None
         for kind, t_s, m in items:
             self.rendered += 1
@@ -251,7 +239,7 @@ class LiveView:
                 add("cog/x_mm", t_s, x * 1000)
                 add("cog/y_mm", t_s, y * 1000)
                 self._trail.append((x * 20, y * 20))
-                last_magnets = (t_s, a1, a2, x, y)
+                last_magnets = (t_s, [magnet_xy_m(a1), magnet_xy_m(a2), (x * 20, y * 20)])
             elif kind == "GateEvent":
                 add(f"gates/{int(m.gate)}", t_s, 1.0 if m.blocked else 0.0)
             elif kind == "CoilState":

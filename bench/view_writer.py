@@ -21,13 +21,48 @@ ask whether the data are pandas objects, which here they never are (a quarter of
 
 from __future__ import annotations
 
-import math
 import os
 import pickle
 import signal
 import sys
 import uuid
+from dataclasses import dataclass, field
 from typing import Any
+
+
+@dataclass(slots=True)
+class Scene:
+    """The mechanism's fixed picture, computed by the session's process (bench/mechanism.py): the tube's
+    circle, the 32 coils and the four motors (m), so that this process needs none of the project's
+    modules."""
+
+    tube: list[tuple[float, float]]
+    coils: list[tuple[float, float]]
+    motors: list[tuple[float, float]]
+
+
+@dataclass(slots=True)
+class ViewConfig:
+    """What the writer process records: the .rrd file, a spawned viewer, the recording's identity."""
+
+    rrd_path: str | None
+    spawn: bool = False
+    recording_id: str | None = None
+    app_id: str = "emass_bench"
+    scene: Scene | None = None
+
+
+@dataclass(slots=True)
+class RenderBatch:
+    """One batch of view updates as plain numbers, in the order the writer logs them: texts, series, then
+    the latest mechanism picture and coil currents."""
+
+    texts: list[tuple[float, str, str, str | None]] = field(default_factory=list)  # t, path, text, level
+    series: dict[str, tuple[list[float], list[float]]] = field(default_factory=dict)  # path: (times, values)
+    # t, the positions of magnet 1, magnet 2 and of the CoG ×20 (m), the CoG trail ×20 (m)
+    mechanism: tuple[float, list[tuple[float, float]], list[tuple[float, float]]] | None = None
+    coils: tuple[float, list[float]] | None = None  # t, the 32 coil currents (A)
+
 
 _STATE_COLORS = [(230, 60, 60), (60, 60, 230), (20, 180, 20)]
 _STATE_LABELS = ["magnet 1", "magnet 2", "CoG ×20"]
@@ -76,6 +111,7 @@ class ArrowRenderer:
         if config.rrd_path is not None:
             rb.set_sinks([rb.FileSink(str(config.rrd_path))], default_blueprint=None, recording=self._rec)
         self._descriptors: dict[tuple[str, str, str], Any] = {}
+        self._scene = config.scene
         self._static_done = False
         self._vec2 = pa.list_(pa.field("item", pa.float32(), nullable=False), 2)
         self._strip = pa.list_(pa.field("item", self._vec2, nullable=False))
@@ -169,12 +205,9 @@ class ArrowRenderer:
             self._rb.send_arrow_chunk(path, timelines={"t": times}, components={scalars: column},
                                       recording=self._rec)  # fmt: skip
         if b.mechanism is not None:
-            from emass.bench.mechanism import magnet_xy_m
-
-            t_s, a1, a2, x, y, trail = b.mechanism
+            t_s, points, trail = b.mechanism
             self._set_time(t_s)
-            self._points2d("mechanism/state", [magnet_xy_m(a1), magnet_xy_m(a2), (x * 20, y * 20)],
-                           [0.008, 0.008, 0.006], _STATE_COLORS, _STATE_LABELS)  # fmt: skip
+            self._points2d("mechanism/state", points, [0.008, 0.008, 0.006], _STATE_COLORS, _STATE_LABELS)
             self._strips2d("mechanism/cog_trail", trail, (20, 180, 20))
         if b.coils is not None:
             t_s, currents = b.coils
@@ -182,18 +215,14 @@ class ArrowRenderer:
             self._bar_chart("coils/current_a", currents)
 
     def _static(self) -> None:
-        from emass.bench.mechanism import RADIUS_M, magnet_xy_m
-
         pa = self._pa
-        circle = [
-            (RADIUS_M * math.sin(math.radians(a)), RADIUS_M * math.cos(math.radians(a)))
-            for a in range(0, 361, 3)
-        ]
-        self._strips2d("mechanism/tube", circle, (120, 120, 120), static=True)
-        coils = [magnet_xy_m(i * 11.25) for i in range(32)]
-        self._points2d("mechanism/coils", coils, [0.004], [(90, 90, 160)], [str(i) for i in range(32)], True)
-        motors = [magnet_xy_m(a, RADIUS_M * 1.25) for a in (0, 90, 180, 270)]
-        self._points2d("mechanism/motors", motors, [0.01], [(200, 200, 200)], ["I", "II", "III", "IV"], True)
+        if self._scene is not None:
+            sc = self._scene
+            self._strips2d("mechanism/tube", sc.tube, (120, 120, 120), static=True)
+            labels = [str(i) for i in range(len(sc.coils))]
+            self._points2d("mechanism/coils", sc.coils, [0.004], [(90, 90, 160)], labels, True)
+            self._points2d("mechanism/motors", sc.motors, [0.01], [(200, 200, 200)], ["I", "II", "III", "IV"],
+                           True)  # fmt: skip
         for path, name, color in _SERIES_STYLE:
             self._log(path, {
                 self._d("SeriesLines", "colors", "Color"): self._colors([color]),
@@ -238,6 +267,7 @@ class Renderer:
             sinks.append(rr.FileSink(str(config.rrd_path)))
         if sinks:
             self.rec.set_sinks(*sinks)
+        self._scene = config.scene
         self._static_done = False
 
     def render(self, b: Any) -> None:
@@ -260,14 +290,12 @@ class Renderer:
                 columns=rr.Scalars.columns(scalars=np.asarray(vs)),
             )
         if b.mechanism is not None:
-            from emass.bench.mechanism import magnet_xy_m
-
-            t_s, a1, a2, x, y, trail = b.mechanism
+            t_s, points, trail = b.mechanism
             rec.set_time("t", duration=t_s)
             rec.log(
                 "mechanism/state",
                 rr.Points2D(
-                    [magnet_xy_m(a1), magnet_xy_m(a2), (x * 20, y * 20)],
+                    points,
                     radii=[0.008, 0.008, 0.006],
                     colors=_STATE_COLORS,
                     labels=_STATE_LABELS,
@@ -280,26 +308,21 @@ class Renderer:
             rec.log("coils/current_a", rr.BarChart(currents))
 
     def _static(self) -> None:
-        from emass.bench.mechanism import RADIUS_M, magnet_xy_m
-
         rr = self._rr
-        circle = [
-            (RADIUS_M * math.sin(math.radians(a)), RADIUS_M * math.cos(math.radians(a)))
-            for a in range(0, 361, 3)
-        ]
-        self.rec.log("mechanism/tube", rr.LineStrips2D([circle], colors=[(120, 120, 120)]), static=True)
-        coils = [magnet_xy_m(i * 11.25) for i in range(32)]
-        self.rec.log(
-            "mechanism/coils",
-            rr.Points2D(coils, radii=0.004, colors=[(90, 90, 160)], labels=[str(i) for i in range(32)]),
-            static=True,
-        )
-        motors = [magnet_xy_m(a, RADIUS_M * 1.25) for a in (0, 90, 180, 270)]
-        self.rec.log(
-            "mechanism/motors",
-            rr.Points2D(motors, radii=0.01, colors=[(200, 200, 200)], labels=["I", "II", "III", "IV"]),
-            static=True,
-        )
+        if self._scene is not None:
+            sc = self._scene
+            self.rec.log("mechanism/tube", rr.LineStrips2D([sc.tube], colors=[(120, 120, 120)]), static=True)
+            self.rec.log(
+                "mechanism/coils",
+                rr.Points2D(sc.coils, radii=0.004, colors=[(90, 90, 160)],
+                            labels=[str(i) for i in range(len(sc.coils))]),
+                static=True,
+            )  # fmt: skip
+            self.rec.log(
+                "mechanism/motors",
+                rr.Points2D(sc.motors, radii=0.01, colors=[(200, 200, 200)], labels=["I", "II", "III", "IV"]),
+                static=True,
+            )
         for path, name, color in _SERIES_STYLE:
             self.rec.log(path, rr.SeriesLines(names=[name], colors=[color]), static=True)
         self._static_done = True

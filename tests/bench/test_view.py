@@ -87,13 +87,13 @@ def test_the_writer_process_writes_what_the_sdk_writes(tmp_path: Path) -> None:
     lv = view.LiveView(None)  # only for its digest of the messages; it writes nothing
     batch = lv._digest([(type(m).__name__, t, m) for t, m in _messages()])
     lv.close()
-    config = view.ViewConfig(str(tmp_path / "here.rrd"), recording_id="same")
+    config = view.ViewConfig(str(tmp_path / "here.rrd"), recording_id="same", scene=view.scene())
     here = Renderer(rr, config)
     here.render(batch)
     here.close()
 
     writer = view._Writer()
-    assert writer.send(view.ViewConfig(str(tmp_path / "there.rrd"), recording_id="same"))
+    assert writer.send(view.ViewConfig(str(tmp_path / "there.rrd"), recording_id="same", scene=view.scene()))
     assert writer.send(batch)
     assert writer.finish() == 0
     assert _rows(tmp_path / "there.rrd") == _rows(tmp_path / "here.rrd")
@@ -103,3 +103,29 @@ def test_an_unused_prestarted_writer_writes_nothing(tmp_path: Path) -> None:
     writer = view._Writer()
     assert writer.finish() == 0
     assert list(tmp_path.glob("*.rrd")) == []
+
+
+_UNPICKLE_PROBE = """
+import json, pickle, sys
+import pyarrow, rerun_bindings
+config, batch = pickle.loads(sys.stdin.buffer.read())
+print(json.dumps(sorted(m for m in sys.modules if m.startswith(("emass", "rerun", "pandas", "matplotlib")))))
+"""
+
+
+def test_the_writer_needs_no_project_module_nor_the_rerun_package() -> None:
+    """What the writer receives unpickles with emass.bench.view_writer alone (the geometry is computed by the
+    session's process), and its .rrd path loads rerun's native module only."""
+    import json
+    import pickle
+    import subprocess
+    import sys
+
+    lv = view.LiveView(None)
+    batch = lv._digest([(type(m).__name__, t, m) for t, m in _messages()])
+    lv.close()
+    data = pickle.dumps((view.ViewConfig(None, scene=view.scene()), batch))
+    out = subprocess.run([sys.executable, "-c", _UNPICKLE_PROBE], input=data, capture_output=True, check=True)
+    loaded = json.loads(out.stdout)
+    assert [m for m in loaded if m.startswith("emass")] == ["emass", "emass.bench", "emass.bench.view_writer"]
+    assert "rerun" not in loaded and not any(m.startswith(("pandas", "matplotlib")) for m in loaded)
