@@ -351,28 +351,44 @@ def point_seed(root: int, point_id: int) -> int:
     return (z ^ (z >> 31)) >> 32
 
 
-def random_draws(spec: SweepSpec) -> list[dict[str, float]]:
-    """The ``[random]`` draws (the same for a spec, every time)."""
-    if not spec.random:
-        return [{}]
-    names = list(spec.random)
-    rng = np.random.default_rng(np.random.SeedSequence(entropy=spec.seed, spawn_key=(2**31 - 1,)))
-    if spec.random_method == "lhs":
-        from scipy.stats import qmc
+class Draws:
+    """The ``[random]`` draws of a spec as one array (n x parameters; the same for a spec, every time), a
+    draw's parameters built when asked (a million draws stay a few MB)."""
 
-        u = qmc.LatinHypercube(d=len(names), rng=rng).random(spec.random_n)
-    else:
-        u = rng.random((spec.random_n, len(names)))
-    draws = []
-    for row in u:
-        d: dict[str, float] = {}
-        for name, x in zip(names, row, strict=True):
+    def __init__(self, spec: SweepSpec) -> None:
+        self.names = list(spec.random)
+        self.integer = [spec.random[n].integer for n in self.names]
+        if not self.names:
+            self.values = np.zeros((1, 0))
+            return
+        rng = np.random.default_rng(np.random.SeedSequence(entropy=spec.seed, spawn_key=(2**31 - 1,)))
+        if spec.random_method == "lhs":
+            from scipy.stats import qmc
+
+            u = qmc.LatinHypercube(d=len(self.names), rng=rng).random(spec.random_n)
+        else:
+            u = rng.random((spec.random_n, len(self.names)))
+        cols = []
+        for k, name in enumerate(self.names):
             r = spec.random[name]
-            v = math.exp(math.log(r.lo) + x * (math.log(r.hi) - math.log(r.lo))) if r.log else r.lo + x * (
-                r.hi - r.lo)
-            d[name] = int(round(v)) if r.integer else float(v)
-        draws.append(d)
-    return draws
+            if r.log:
+                col = np.exp(math.log(r.lo) + u[:, k] * (math.log(r.hi) - math.log(r.lo)))
+            else:
+                col = r.lo + u[:, k] * (r.hi - r.lo)
+            cols.append(np.round(col) if r.integer else col)
+        self.values = np.column_stack(cols)
+
+    def __len__(self) -> int:
+        return len(self.values)
+
+    def __getitem__(self, k: int) -> dict[str, float | int]:
+        row = self.values[k].tolist()
+        return {n: int(v) if i else v for n, v, i in zip(self.names, row, self.integer, strict=True)}
+
+
+def random_draws(spec: SweepSpec) -> Draws:
+    """The ``[random]`` draws (one empty draw without ranges)."""
+    return Draws(spec)
 
 
 @dataclass(frozen=True, slots=True)
@@ -387,10 +403,10 @@ class Point:
     params: dict[str, Any]
 
 
-_LAYOUTS: dict[str, tuple[list[str], list[tuple[Any, ...]], list[dict[str, float]]]] = {}
+_LAYOUTS: dict[str, tuple[list[str], list[tuple[Any, ...]], Draws]] = {}
 
 
-def _layout(spec: SweepSpec) -> tuple[list[str], list[tuple[Any, ...]], list[dict[str, float]]]:
+def _layout(spec: SweepSpec) -> tuple[list[str], list[tuple[Any, ...]], Draws]:
     """The grid's names and combinations and the random draws (cached per spec: a worker draws them once,
     then builds any task's points from their ids)."""
     key = spec.digest()
