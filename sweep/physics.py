@@ -99,11 +99,29 @@ def _apply_run_fields(run: K.Run, params: dict[str, Any]) -> None:
         run.hold_current_a = min(hold, i_max)
 
 
-def law_for(kind: str, scenario: int, params: dict[str, Any]) -> LawSpec:
+def coil_sets(scenario: int, n_coils: int = 32) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """The Section 3.4 coil sets of a scenario on a ring of ``n_coils``: each coil of the 32-coil set maps
+    to the coil nearest its centre angle (repeats dropped); the identity for 32 coils."""
+    sc = SCENARIOS[scenario]
+    if n_coils == 32:
+        return sc.coils
+    out = []
+    for s in sc.coils:
+        mapped: list[int] = []
+        for c in s:
+            j = int(round(c * 11.25 * n_coils / 360.0)) % n_coils
+            if j not in mapped:
+                mapped.append(j)
+        out.append(tuple(mapped))
+    return out[0], out[1]
+
+
+def law_for(kind: str, scenario: int, params: dict[str, Any], n_coils: int = 32) -> LawSpec:
     sc = SCENARIOS[scenario]
     tuning = {k[4:]: v for k, v in params.items() if k.startswith("law.")}
     dwell = tuning.pop("dwell_s", 1.0)
-    return LawSpec(kind, sc.coils, sc.targets_deg, dwell_s=dwell, improved=ImprovedParams(**tuning))
+    return LawSpec(kind, coil_sets(scenario, n_coils), sc.targets_deg, dwell_s=dwell,
+                   improved=ImprovedParams(**tuning))
 
 
 _BASES: dict[str, MechanismConfig] = {}
@@ -145,13 +163,15 @@ def run_points(spec: SweepSpec, pts: list[Point]) -> list[dict[str, Any]]:
                 if fast:
                     if base_run is None:
                         view = copy.copy(model)
-                        base_run = view.run_struct(law_for(law_kind, scenario, {}), spec.duration_s)
+                        law0 = law_for(law_kind, scenario, {}, model.cfg.geometry.n_coils)
+                        base_run = view.run_struct(law0, spec.duration_s)
                     run = K.Run.from_buffer_copy(base_run)
                     _apply_run_fields(run, p.params)
                 else:
                     view = copy.copy(model)
                     view.cfg = _fast_config(model.cfg, p.params)
-                    run = view.run_struct(law_for(law_kind, scenario, p.params), spec.duration_s)
+                    run = view.run_struct(law_for(law_kind, scenario, p.params, model.cfg.geometry.n_coils),
+                                          spec.duration_s)
             except (ConfigError, ValueError, TypeError) as exc:
                 rows[k] = _error_row(spec, p, model.cfg, f"invalid: {exc}")
                 continue

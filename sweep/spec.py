@@ -178,8 +178,8 @@ def check_parameter(name: str, value: Any, backend: str, base: MechanismConfig, 
     if name not in known:
         sections = ", ".join((*CONFIG_SECTIONS, "law", "link"))
         raise ConfigError(f"{where}: unknown key {name} (keys are section.key with sections {sections})")
-    if name == "geometry.n_coils":
-        raise ConfigError(f"{where}: {name}: the scenarios' coil sets are defined for the base coil count")
+    if name == "geometry.n_coils" and backend != "physics":
+        raise ConfigError(f"{where}: {name}: the firmware drives 32 coils (a physics-backend sweep only)")
     try:
         cfg = base.replace(**{name: value})
     except ConfigError as exc:

@@ -135,3 +135,20 @@ def test_fast_run_fields_equal_run_struct() -> None:
             ref = view.run_struct(law_for(kind, 2, params), 2.0)
             assert ctypes.string_at(ctypes.addressof(fast), ctypes.sizeof(fast)) == \
                 ctypes.string_at(ctypes.addressof(ref), ctypes.sizeof(ref)), (kind, extra)
+
+
+def test_coil_count_sweep_maps_the_coil_sets() -> None:
+    from emass.sweep.physics import coil_sets
+
+    assert coil_sets(1, 32) == SCENARIOS[1].coils
+    s16 = coil_sets(1, 16)
+    assert all(0 <= c < 16 for s in s16 for c in s) and len(set(s16[0])) == len(s16[0])
+    # coil 9 (0-based) sits at 101.25 deg, between coils 4 and 5 of a 16-coil ring
+    assert coil_sets(1, 16)[0][0] in (4, 5)
+    raw = small_spec(scenarios=[1], random={}, grid={"geometry": {"n_coils": [24, 32]}})
+    spec = parse_spec(raw)
+    rows = run_points(spec, points(spec))
+    assert [r["geometry.n_coils"] for r in rows] == [24, 32] and all(r["status"] != "invalid" for r in rows)
+    sc = SCENARIOS[1]
+    ref = Model(load_config()).simulate(LawSpec("improved", sc.coils, sc.targets_deg), 2.0)
+    assert (rows[1]["final_deg_1"], rows[1]["final_deg_2"]) == ref.final_deg

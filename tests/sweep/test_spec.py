@@ -57,7 +57,7 @@ def test_unknown_keys_named_in_one_line() -> None:
     ({"random": {"n": 5, "drive": {"max_current_a": [6, 5]}}}, "min 6 must be < max 5"),
     ({"random": {"n": 0, "drive": {"max_current_a": [4, 5]}}}, "random.n = 0"),
     ({"grid": {"link": {"loss": [0.01]}}}, "link impairments are swept on backend sim only"),
-    ({"grid": {"geometry": {"n_coils": [16]}}}, "coil sets are defined"),
+    ({"backend": "sim", "grid": {"geometry": {"n_coils": [16]}}}, "the firmware drives 32 coils"),
     ({"physics": {"electric": True}}, r"\[physics\]: unknown key electric"),
 ])
 def test_bad_specs_name_the_problem(over: dict, match: str) -> None:
