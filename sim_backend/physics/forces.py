@@ -31,6 +31,7 @@ import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from emass.protocol.errors import ConfigError
@@ -101,7 +102,25 @@ def repulsion_force(g: Geometry, d_m: np.ndarray, magnet_filaments: int = 40) ->
 
 
 def coil_self_inductance_h(g: Geometry) -> float:
-    """Self-inductance of one coil: sum of the loops' mutual inductances plus each loop's own (thin wire)."""
+    """Self-inductance of one coil: sum of the loops' mutual inductances plus each loop's own (thin wire).
+    Cached like the force tables (in-process and on disk), the value computed bit for bit."""
+    return _self_inductance((g.coil_winding_radius_m, g.coil_turns, g.wire_diameter_m), g)
+
+
+@functools.lru_cache(maxsize=8)
+def _self_inductance(key: tuple[float, ...], g: Geometry) -> float:
+    path = _cache_path("coil_inductance", key)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return float(data["inductance_h"])
+    except (OSError, KeyError, ValueError):
+        pass
+    value = _compute_self_inductance(g)
+    _save_npz(path, {"inductance_h": np.float64(value)})
+    return value
+
+
+def _compute_self_inductance(g: Geometry) -> float:
     zc = _coil_filaments(g)
     a = g.coil_winding_radius_m
     rho = 0.5 * g.wire_diameter_m
@@ -164,15 +183,19 @@ def _tables_key(g: Geometry) -> tuple[float, ...]:
             g.magnet_remanence_t, g.radius_m)
 
 
-def _tables_cache_path(key: tuple[float, ...]) -> Path:
-    """The cache file of the tables of ``key``: named by the key, the table steps, this source and scipy."""
-    h = hashlib.sha256(repr((key, FORCE_TABLE_STEP_M, REPULSION_TABLE_STEP_M)).encode())
+def _cache_path(kind: str, key: tuple[float, ...]) -> Path:
+    """The cache file of ``kind`` for ``key``: named by the key, the table steps, this source and scipy."""
+    h = hashlib.sha256(repr((kind, key, FORCE_TABLE_STEP_M, REPULSION_TABLE_STEP_M)).encode())
     h.update(Path(__file__).read_bytes())
     try:
         h.update(importlib.metadata.version("scipy").encode())
     except importlib.metadata.PackageNotFoundError:
         pass
-    return cache_dir() / f"force_tables_{h.hexdigest()[:16]}.npz"
+    return cache_dir() / f"{kind}_{h.hexdigest()[:16]}.npz"
+
+
+def _tables_cache_path(key: tuple[float, ...]) -> Path:
+    return _cache_path("force_tables", key)
 
 
 _TABLE_FIELDS = ("z0_m", "dz_m", "f_n_per_a", "d0_m", "dd_m", "repulsion_n", "support_m")
@@ -189,12 +212,16 @@ def _load_tables(path: Path) -> ForceTables | None:
 
 
 def _save_tables(path: Path, t: ForceTables) -> None:
+    _save_npz(path, {name: getattr(t, name) for name in _TABLE_FIELDS})
+
+
+def _save_npz(path: Path, arrays: dict[str, Any]) -> None:
     """Write atomically (a temporary file renamed), so that concurrent processes never read half a file."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp.npz")
         with os.fdopen(fd, "wb") as f:
-            np.savez(f, **{name: getattr(t, name) for name in _TABLE_FIELDS})
+            np.savez(f, **arrays)
         os.replace(tmp, path)
     except OSError:
         pass  # a read-only cache only costs the next process the computation

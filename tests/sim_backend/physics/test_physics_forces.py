@@ -154,3 +154,17 @@ def test_an_unreadable_cache_file_is_computed_again(tmp_path: Path) -> None:
     bad.write_bytes(b"not a zip")
     assert forces._load_tables(bad) is None
     assert forces._load_tables(tmp_path / "absent.npz") is None
+
+
+def test_the_cached_self_inductance_is_the_computed_one(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from emass.sim_backend.physics import forces
+
+    monkeypatch.setenv("EMASS_CACHE_DIR", str(tmp_path))
+    computed = forces._compute_self_inductance(G)
+    forces._self_inductance.cache_clear()
+    assert forces.coil_self_inductance_h(G) == computed  # computed, then written
+    forces._self_inductance.cache_clear()
+    assert list(tmp_path.glob("coil_inductance_*.npz"))
+    assert forces.coil_self_inductance_h(G) == computed  # read back
