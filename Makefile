@@ -126,7 +126,8 @@ demo: deps
 	@echo; echo "== a small sweep on Dask (physics batch, 2 workers) and its report"
 	@$(VENV)/bin/emass sweep tests/data/sweeps/demo.toml --out $(DEMO_DIR)/sweep --workers 2 --no-progress
 	@$(VENV)/bin/emass sweep report $(DEMO_DIR)/sweep
-	@$(VENV)/bin/emass design $(DEMO_DIR)/sweep --total-mass 2.6 --arm-m 0.25 --shift-mm 5 --time-s 0.5 --top 3 || true
+	@$(VENV)/bin/emass design $(DEMO_DIR)/sweep --total-mass 2.6 --arm-m 0.25 --shift-mm 5 --time-s 0.5 --top 3 \
+	  --worst-over mechanics.friction_coefficient || true
 	@echo; echo "demo done: logs, catalogue and rerun files in $(DEMO_DIR); report in $(DEMO_DIR)/analysis/report.html;" \
 	  "sweep report in $(DEMO_DIR)/sweep/report.html"
 
