@@ -36,9 +36,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--controller", choices=("se3", "relaxed"), default="relaxed",
                    help="after the failure: RotorPy's SE(3) controller (no fault tolerance) or Mueller & "
                    "D'Andrea's relaxed-hover controller")
-    s.add_argument("--emass", choices=("off", "paper", "ideal"), default="paper",
-                   help="the magnets after the failure: stay (off), move by the physics with the paper's "
-                   "eq. 13 law (paper), or jump to Table 2's targets (ideal)")
+    s.add_argument("--emass", choices=("off", "physics", "ideal"), default="physics",
+                   help="the magnets after the failure: stay (off), move as the physics model moves them "
+                   "(physics), or jump to Table 2's targets (ideal)")
+    s.add_argument("--law", choices=("improved", "eq13"), default="improved",
+                   help="the coil law of --emass physics: the project's improved law or the paper's eq. 13")
     s.add_argument("--detect-delay", type=float, default=0.0, metavar="S",
                    help="time from the failure to the controller switch and the magnets' start")
     s.add_argument("--max-thrust-n", type=float, metavar="N", help="largest thrust of one rotor")
@@ -89,7 +91,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config)
     spec = FlightSpec(motor=args.motor, fail_at_s=args.fail_at, duration_s=args.duration,
-                      controller=args.controller, emass=args.emass, detect_delay_s=args.detect_delay)
+                      controller=args.controller, emass=args.emass, detect_delay_s=args.detect_delay,
+                      law=args.law)
     out = fly(cfg, spec, _vehicle(args))
     summary = out.summary()
     if args.json:

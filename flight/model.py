@@ -83,9 +83,11 @@ class MagnetSchedule:
 
 
 def magnet_schedule(cfg: MechanismConfig, motor: str, mode: str, start_s: float,
-                    law: str = "eq13", duration_s: float = 4.0) -> MagnetSchedule:
-    """``off``: magnets stay; ``ideal``: they jump to Table 2's targets at ``start_s``; ``paper``: they move
-    as the physics model (``Model.simulate``) moves them under ``law`` (eq. 13: the paper's Section 3.4)."""
+                    law: str = "improved", duration_s: float = 4.0) -> MagnetSchedule:
+    """``off``: magnets stay; ``ideal``: they jump to Table 2's targets at ``start_s``; ``physics``: they move
+    as the physics model (``Model.simulate``) moves them under ``law``: ``eq13`` (the paper's Section 3.4 law
+    with its coil sets; motors I and III settle in ~1.5 s as in the paper, for II and IV the magnets do not
+    reach Table 2 in this model) or ``improved`` (the project's law: all four in 0.25-0.4 s)."""
     init = tuple(float(a) for a in cfg.mechanics.initial_deg)
     sc = next(s for s in SCENARIOS.values() if s.failed_motor == motor)
     if mode == "off":
@@ -226,10 +228,10 @@ class FlightSpec:
     fail_at_s: float = 1.0
     duration_s: float = 6.0
     controller: str = "relaxed"     # "se3" (no fault tolerance) or "relaxed"
-    emass: str = "paper"            # "off", "paper" (physics, eq. 13), "ideal" (jump to Table 2)
+    emass: str = "physics"          # "off", "physics" (the physics model under ``law``), "ideal" (jump)
     detect_delay_s: float = 0.0
     dt_s: float = 0.002
-    law: str = "eq13"
+    law: str = "improved"           # or "eq13" (the paper's law)
 
 
 @dataclass

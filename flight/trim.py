@@ -216,6 +216,16 @@ def limiting_shift_m(vehicle: S500) -> float:
     return vehicle.arm_m / 2.0
 
 
+def magnet_mass_for_shift_kg(cfg: MechanismConfig, shift_m: float) -> float:
+    """Mass of each magnet that Table 2's pattern (both 22.5 deg either side of the opposite motor) needs for
+    a CoG shift ``shift_m``: d = 2 m r cos(22.5 deg) / (2 m + M) (eqs. 1-2) solved for m, with r and M kept;
+    infinite when d >= r cos(22.5 deg)."""
+    reach = cfg.geometry.radius_m * math.cos(math.radians(22.5))
+    if shift_m >= reach:
+        return math.inf
+    return shift_m * cfg.masses.non_moving_mass_kg / (2.0 * (reach - shift_m))
+
+
 def direction_to_opposite(vehicle: S500, failed: str) -> np.ndarray:
     """Unit vector (paper axes) from the centre towards the motor opposite ``failed``."""
     p = vehicle.rotor_xy_m(OPPOSITE[failed])
@@ -280,7 +290,11 @@ def analyse(cfg: MechanismConfig, vehicle: S500 | None = None, shifts_m: tuple[f
         "mass_kg": neutral.mass_kg, "inertia_kg_m2": neutral.inertia_kg_m2.round(6).tolist(),
         "weight_n": neutral.mass_kg * v.gravity_m_s2,
         "emass_max_shift_m": 2 * cfg.masses.magnet_mass_kg * cfg.geometry.radius_m / cfg.total_mass_kg,
-        "four_rotor": hover_static(v, neutral, None).as_dict(), "motors": []}
+        "four_rotor": hover_static(v, neutral, None).as_dict(),
+        "magnet_mass_for_shift_kg": {
+            "60 mm (the paper's claim)": magnet_mass_for_shift_kg(cfg, 0.06),
+            f"{1000 * d_star:.0f} mm (d* = L/2)": magnet_mass_for_shift_kg(cfg, d_star)},
+        "motors": []}
     for k in motors:
         angles = magnet_angles_for_shift(cfg, k)
         emp = mass_properties(cfg, angles, v)
@@ -310,6 +324,8 @@ def format_report(result: dict[str, Any]) -> str:
         f"(m g / 4 = {result['weight_n'] / 4:.3f} N)",
         f"E-MASS largest possible shift (both magnets at one point, eqs. 1-2): "
         f"{1000 * result['emass_max_shift_m']:.2f} mm",
+        "magnets needed (each, Table 2's pattern on r, M kept): " + ", ".join(
+            f"{k}: {m:.3f} kg" for k, m in result["magnet_mass_for_shift_kg"].items()),
     ]
     for m in result["motors"]:
         lines += [

@@ -77,14 +77,14 @@ def test_the_relaxed_hover_is_an_equilibrium_of_rotorpy() -> None:
 
 
 def test_it_hovers_trimmed_on_four_motors() -> None:
-    r = fly(CFG, FlightSpec(motor="I", fail_at_s=99.0, duration_s=1.5, controller="se3", emass="off"))
+    r = fly(CFG, FlightSpec(motor="I", fail_at_s=99.0, duration_s=1.0, controller="se3", emass="off"))
     assert np.max(np.abs(r.pos_m - r.pos_m[0])) < 1e-3
     assert float(r.tilt_deg.max()) < 0.05
     assert not r.saturated.any()
 
 
 def test_one_motor_off_loses_it_without_fault_tolerance() -> None:
-    r = fly(CFG, FlightSpec(motor="II", fail_at_s=0.3, duration_s=2.0, controller="se3", emass="off"), STRONG)
+    r = fly(CFG, FlightSpec(motor="II", fail_at_s=0.2, duration_s=1.6, controller="se3", emass="off"), STRONG)
     s = r.summary()
     assert not s["held_altitude"]
     assert s["max_tilt_deg"] > 90.0 or s["altitude_loss_m"] > 5.0
@@ -100,8 +100,8 @@ def test_the_controller_stabilises_about_the_trim() -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("motor", ["I", "II"])
 def test_the_relaxed_hover_controller_holds_altitude(motor: str) -> None:
-    r = fly(CFG, FlightSpec(motor=motor, fail_at_s=0.5, duration_s=9.0, controller="relaxed", emass="paper"),
-            STRONG)
+    spec = FlightSpec(motor=motor, fail_at_s=0.5, duration_s=9.0, controller="relaxed", emass="physics")
+    r = fly(CFG, spec, STRONG)
     s = r.summary()
     assert s["held_altitude"], s
     assert abs(s["final_yaw_rate_rad_s"]) == pytest.approx(abs(s["trim"]["yaw_rate_rad_s"]), rel=0.1)
@@ -111,7 +111,7 @@ def test_the_relaxed_hover_controller_holds_altitude(motor: str) -> None:
 def test_the_magnets_move_the_cog_as_the_physics_does() -> None:
     """E-MASS paper Section 3.4 / Fig. 18: motor I off, eq. 13 moves the magnets to 157.5/202.5 deg in about
     1.5 s and the CoG towards motor III (-y); the flight model takes the CoG from those angles."""
-    sched = magnet_schedule(CFG, "I", "paper", start_s=1.0)
+    sched = magnet_schedule(CFG, "I", "physics", start_s=1.0, law="eq13")
     assert sched.at(0.5) == tuple(CFG.mechanics.initial_deg)
     end = sched.at(1.0 + 4.0)
     assert end == pytest.approx((157.5, 202.5), abs=0.5)
@@ -124,3 +124,15 @@ def test_the_magnets_move_the_cog_as_the_physics_does() -> None:
     settle = float(ts[np.nonzero(off > 0.5)[0][-1] + 1])
     assert 1.0 < settle < 2.0
     assert math.isclose(mass_properties(CFG, end).cog_m[1], float(y))
+
+
+@pytest.mark.slow
+def test_the_shift_reduces_the_altitude_lost_while_the_spin_builds_up() -> None:
+    """What the 5.7 mm buy in this model: with the CoG at the centre the opposite rotor's static share is 0,
+    so until the spin builds up the moment about the failed motor's axis can be corrected one way only;
+    shifted towards it, that rotor carries m g d / L and the controller has both signs. Motor I, 12 N."""
+    loss = {}
+    for em in ("off", "ideal"):
+        spec = FlightSpec(motor="I", fail_at_s=0.5, duration_s=6.0, controller="relaxed", emass=em)
+        loss[em] = fly(CFG, spec, STRONG).summary()["altitude_loss_m"]
+    assert loss["ideal"] < 0.5 * loss["off"], loss

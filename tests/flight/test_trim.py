@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -101,6 +102,12 @@ def test_the_emass_shift_from_table_2() -> None:
         assert m["emass_shift_m"] == pytest.approx(hand, rel=1e-5)  # 5.73 mm
         assert m["limiting_shift_m"] / m["emass_shift_m"] > 20
     assert out["emass_max_shift_m"] == pytest.approx(2 * 0.040 * 0.2 / 2.58)  # 6.2 mm
+    # the magnets for 60 mm and for d*: m = d M / (2 (r cos 22.5 - d)); checked back through eqs. 1-2
+    for d, m in zip((0.06, 0.12), out["magnet_mass_for_shift_kg"].values(), strict=True):
+        assert m == pytest.approx(d * 2.5 / (2 * (0.2 * math.cos(math.radians(22.5)) - d)))
+        # (past the config's 1 kg bound for a magnet: replaced directly, not through the validated path)
+        big = dataclasses.replace(CFG, masses=dataclasses.replace(CFG.masses, magnet_mass_kg=m))
+        assert float(-mass_properties(big, (157.5, 202.5), V).cog_m[1]) == pytest.approx(d)
 
 
 def test_the_relaxed_hover_tilts_load_onto_the_opposite_rotor() -> None:
