@@ -129,3 +129,34 @@ def test_the_writer_needs_no_project_module_nor_the_rerun_package() -> None:
     loaded = json.loads(out.stdout)
     assert [m for m in loaded if m.startswith("emass")] == ["emass", "emass.bench", "emass.bench.view_writer"]
     assert "rerun" not in loaded and not any(m.startswith(("pandas", "matplotlib")) for m in loaded)
+
+
+_SDK_WITHOUT_PANDAS = """
+import pickle, sys
+import emass.bench.view_writer as w
+sys.meta_path.insert(0, w._NoPandas())
+import rerun as rr
+config, batch = pickle.loads(sys.stdin.buffer.read())
+r = w.Renderer(rr, config)
+r.render(batch)
+r.close()
+assert "pandas" not in sys.modules
+"""
+
+
+def test_the_sdk_renderer_of_view_writes_the_same_without_pandas(tmp_path: Path) -> None:
+    """With --view the writer uses the public SDK, pandas kept out as always: the file is the same."""
+    import pickle
+    import subprocess
+    import sys
+
+    lv = view.LiveView(None)
+    batch = lv._digest([(type(m).__name__, t, m) for t, m in _messages()])
+    lv.close()
+    here = Renderer(rr, view.ViewConfig(str(tmp_path / "here.rrd"), recording_id="same", scene=view.scene()))
+    here.render(batch)
+    here.close()
+    config = view.ViewConfig(str(tmp_path / "there.rrd"), recording_id="same", scene=view.scene())
+    cmd = [sys.executable, "-W", "error", "-c", _SDK_WITHOUT_PANDAS]
+    subprocess.run(cmd, input=pickle.dumps((config, batch)), check=True)
+    assert _rows(tmp_path / "there.rrd") == _rows(tmp_path / "here.rrd")
