@@ -44,6 +44,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--detect-delay", type=float, default=0.0, metavar="S",
                    help="time from the failure to the controller switch and the magnets' start")
     s.add_argument("--max-thrust-n", type=float, metavar="N", help="largest thrust of one rotor")
+    s.add_argument("--port", metavar="URL",
+                   help="take the magnets' angles from this coil driver (sim://?clock=virtual, emu://, a "
+                   "serial port): its scenario for --motor starts at the switch (overrides --emass)")
+    s.add_argument("--data-dir", metavar="DIR", help="where the coil driver's run log goes (with --port)")
     s.add_argument("--json", action="store_true", help="one JSON document on stdout")
     s.set_defaults(func=cmd_sim)
     p.set_defaults(func=lambda args: _usage(p))
@@ -93,8 +97,19 @@ def cmd_sim(args: argparse.Namespace) -> int:
     spec = FlightSpec(motor=args.motor, fail_at_s=args.fail_at, duration_s=args.duration,
                       controller=args.controller, emass=args.emass, detect_delay_s=args.detect_delay,
                       law=args.law)
-    out = fly(cfg, spec, _vehicle(args))
-    summary = out.summary()
+    if args.port:
+        from .device import DeviceMagnets
+
+        start = args.fail_at + args.detect_delay
+        with DeviceMagnets(args.port, args.motor, start, args.data_dir,
+                           initial_deg=tuple(cfg.mechanics.initial_deg)) as dev:
+            out = fly(cfg, spec, _vehicle(args), magnets=dev)
+        summary = out.summary()
+        summary["emass"] = f"device {args.port}"
+        summary["device_run_id"] = dev.run_id
+    else:
+        out = fly(cfg, spec, _vehicle(args))
+        summary = out.summary()
     if args.json:
         json.dump(summary, sys.stdout, default=float)
         sys.stdout.write("\n")

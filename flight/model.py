@@ -255,8 +255,11 @@ class FlightResult:
         drift = float(np.linalg.norm(self.pos_m[-1, :2] - self.pos_m[0, :2]))
         # held: back within 0.5 m of the altitude over the last second, upright within 60 deg (a relaxed hover
         # tilts ~20 deg); the loss on the way and the horizontal drift are reported beside it
-        held = bool(abs(float(self.pos_m[end, 2].mean()) - z0) < 0.5
-                    and float(self.tilt_deg[end].max()) < 60.0)
+        # (None when the flight ends less than 3 s after the failure: too short to tell)
+        held: bool | None = bool(abs(float(self.pos_m[end, 2].mean()) - z0) < 0.5
+                                 and float(self.tilt_deg[end].max()) < 60.0)
+        if self.t_s[-1] - self.spec.fail_at_s < 3.0:
+            held = None
         return {
             "motor": self.spec.motor, "fail_at_s": self.spec.fail_at_s, "controller": self.spec.controller,
             "emass": self.spec.emass, "held_altitude": held,
@@ -272,9 +275,12 @@ class FlightResult:
         }
 
 
-def fly(cfg: MechanismConfig, spec: FlightSpec, vehicle: S500 | None = None) -> FlightResult:
+def fly(cfg: MechanismConfig, spec: FlightSpec, vehicle: S500 | None = None,
+        magnets: Any | None = None) -> FlightResult:
     """Fly ``spec`` on RotorPy: SE(3) hover, the motor off at ``fail_at_s``, then ``spec.controller``, with
-    the CoG and inertia from the magnets' angles written into the vehicle every step."""
+    the CoG and inertia from the magnets' angles written into the vehicle every step. ``magnets``: any
+    object with ``at(t) -> (deg, deg)`` (e.g. :class:`emass.flight.device.DeviceMagnets`, a coil driver)
+    instead of ``spec.emass``'s schedule."""
     from rotorpy.controllers.quadrotor_control import SE3Control
     from rotorpy.vehicles.multirotor import Multirotor
     from scipy.spatial.transform import Rotation
@@ -282,8 +288,8 @@ def fly(cfg: MechanismConfig, spec: FlightSpec, vehicle: S500 | None = None) -> 
     v = vehicle or S500()
     failed_i = MOTORS.index(spec.motor)
     switch_s = spec.fail_at_s + spec.detect_delay_s
-    sched = magnet_schedule(cfg, spec.motor, spec.emass, switch_s, spec.law)
-    mp0 = mass_properties(cfg, sched.initial_deg, v)
+    sched = magnets or magnet_schedule(cfg, spec.motor, spec.emass, switch_s, spec.law)
+    mp0 = mass_properties(cfg, sched.at(0.0), v)
     params = quad_params(v, mp0)
     w_hover = math.sqrt(mp0.mass_kg * v.gravity_m_s2 / 4 / v.k_eta_n_per_rad2_s2)
     x_ref = np.array([0.0, 0.0, 10.0])
