@@ -15,6 +15,7 @@ import json
 import math
 import multiprocessing as mp
 import os
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from types import SimpleNamespace
@@ -345,22 +346,29 @@ def plot_jobs(out: Path, model: Any, singles: dict[str, RunResult], paper_runs: 
 
 
 def _import_plots() -> None:
-    from . import plots  # noqa: F401 - a plot worker's first act: matplotlib, while the runs are computed
+    from . import plots  # noqa: F401 - matplotlib
 
 
-def _plot_job(name: str, args: tuple[Any, ...]) -> list[str]:
+_jobs: list[tuple[str, tuple[Any, ...]]] = []  # what the forked plot workers inherit
+
+
+def _inherited_job(i: int) -> list[str]:
     from . import plots
 
-    return plots.run_job(name, args)
+    return plots.run_job(*_jobs[i])
 
 
 class PlotWorkers:
-    """Processes that draw the plots in parallel, one per CPU (at most :data:`MAX_PLOT_WORKERS`). Forked
-    before the runs are computed, so that their import of matplotlib (half a second of CPU) overlaps the
-    runs; each reuses its figures from plot to plot. None where the platform cannot fork or has one CPU."""
+    """Processes that draw the plots in parallel, one per CPU (at most :data:`MAX_PLOT_WORKERS`), each
+    reusing its figures from plot to plot. matplotlib (half a second of CPU) is imported by a thread of this
+    process while the runs are computed (the C kernel releases the interpreter); the workers are forked when
+    the plots are drawn and inherit it and the runs: one import in all, no copies. None where the platform
+    cannot fork or has one CPU."""
 
     def __init__(self, n: int) -> None:
-        self._pool = mp.get_context("fork").Pool(n, initializer=_import_plots)
+        self.n = n
+        self._import = threading.Thread(target=_import_plots, name="emass-import-matplotlib", daemon=True)
+        self._import.start()
 
     @classmethod
     def start(cls, n: int | None = None) -> PlotWorkers | None:
@@ -371,12 +379,18 @@ class PlotWorkers:
 
     def draw(self, jobs: list[tuple[str, tuple[Any, ...]]]) -> list[str]:
         """Draw every job; the names written, in the jobs' order."""
-        parts = self._pool.starmap(_plot_job, jobs, chunksize=1)
+        self._import.join()  # no thread of ours is left when the workers are forked
+        _import_plots()  # raises here if the thread's import failed
+        _jobs[:] = jobs
+        try:
+            with mp.get_context("fork").Pool(self.n) as pool:
+                parts = pool.map(_inherited_job, range(len(jobs)), chunksize=1)
+        finally:
+            _jobs.clear()
         return [name for part in parts for name in part]
 
     def close(self) -> None:
-        self._pool.terminate()
-        self._pool.join()
+        self._import.join()
 
 
 def _fmt(x: float | None, unit: str = "s", nd: int = 3) -> str:
