@@ -143,9 +143,14 @@ def make_client(workers: int | None = None, scheduler: str | None = None, dashbo
         addr: str | None = "127.0.0.1:0" if dashboard else None
     except ImportError:
         addr = None
+    import dask
+
     n = workers or max(1, (os.cpu_count() or 1))
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=addr,
-                           host="127.0.0.1")
+    # the workers' statistical profiler samples every thread's stack 100 times a second: CPU the kernel's
+    # batch needs more than the dashboard's profile page (the nanny keeps this setting across restarts)
+    with dask.config.set({"distributed.worker.profile.enabled": False}):
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=addr,
+                               host="127.0.0.1")
     return Client(cluster)
 
 

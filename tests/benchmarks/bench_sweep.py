@@ -79,11 +79,16 @@ class Batch:
 
 @contextlib.contextmanager
 def cluster(n_workers: int) -> Iterator[object]:
-    from distributed import Client, LocalCluster
+    """A LocalCluster as ``emass sweep --workers N`` makes it (emass.sweep.runner.make_client)."""
+    from emass.sweep.runner import make_client
 
-    with LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                      host="127.0.0.1") as c, Client(c) as client:
+    client = make_client(n_workers)
+    try:
         yield client
+    finally:
+        c = client.cluster
+        client.close()
+        c.close()
 
 
 def sweep_rates(client, raw: dict, tmp: Path, repeats: int, tag: str, batch: Batch,
