@@ -257,6 +257,11 @@ def _wait_run(session: Any, run_id: str, timeout_s: float, label: str, status: _
         status.done()
 
 
+def _rrd_line(session: Any) -> str:
+    """Where the session's recording is: complete once the session is closed (the view waits for it)."""
+    return f"\nrrd {session.rrd_path}" if session.rrd_path else ""
+
+
 def _result_text(r: Any, label: str) -> str:
     parts = [f"{label}: {r.status.upper()} ({r.reason})"]
     if r.settle_time_s is not None:
@@ -355,7 +360,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     _emit(
         args,
         {**result.as_dict(), "log": str(s.log_path), "rrd": str(s.rrd_path) if s.rrd_path else None},
-        _result_text(result, scen.name) + f"\nlog {s.log_path}",
+        _result_text(result, scen.name) + f"\nlog {s.log_path}" + _rrd_line(s),
     )
     return 0 if result.status == "success" else 1
 
@@ -513,7 +518,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
         {"plan": plan.name, "runs": results, "succeeded": ok, "stopped": stopped, "log": str(s.log_path)},
         f"plan {plan.name!r}: {ok}/{len(results)} runs succeeded"
         + (f"; stopped at {stopped}" if stopped else "")
-        + f"\nlog {s.log_path}",
+        + f"\nlog {s.log_path}" + _rrd_line(s),
     )
     return 0 if ok == len(results) and not stopped else 1
 
