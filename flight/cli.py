@@ -48,6 +48,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="take the magnets' angles from this coil driver (sim://?clock=virtual, emu://, a "
                    "serial port): its scenario for --motor starts at the switch (overrides --emass)")
     s.add_argument("--data-dir", metavar="DIR", help="where the coil driver's run log goes (with --port)")
+    s.add_argument("--mav", metavar="URL",
+                   help="the closed loop over MAVLink: be the vehicle's autopilot on this link to `emass "
+                   "mavlink` (e.g. udpout:127.0.0.1:14560 to its --mav udpin:...; it needs "
+                   "--enable-injection and a --telemetry-rate of 20 or more), send MAV_CMD_INJECT_FAILURE "
+                   "at the switch, take the magnets from its EMASS_A1/A2 telemetry; paced to the wall clock")
     s.add_argument("--json", action="store_true", help="one JSON document on stdout")
     s.set_defaults(func=cmd_sim)
     p.set_defaults(func=lambda args: _usage(p))
@@ -97,7 +102,19 @@ def cmd_sim(args: argparse.Namespace) -> int:
     spec = FlightSpec(motor=args.motor, fail_at_s=args.fail_at, duration_s=args.duration,
                       controller=args.controller, emass=args.emass, detect_delay_s=args.detect_delay,
                       law=args.law)
-    if args.port:
+    if args.port and args.mav:
+        raise SystemExit("emass flight sim: --port and --mav exclude each other")
+    if args.mav:
+        from .mavlink_loop import MavlinkMagnets
+
+        start = args.fail_at + args.detect_delay
+        with MavlinkMagnets(args.mav, args.motor, start, tuple(cfg.mechanics.initial_deg)) as mav:
+            out = fly(cfg, spec, _vehicle(args), magnets=mav)
+        summary = out.summary()
+        summary.update({"emass": f"mavlink {args.mav}", "inject_failure_sent": mav.sent,
+                        "inject_failure_ack": mav.ack_result, "telemetry_values": mav.telemetry,
+                        "max_lag_s": round(mav.max_lag_s, 3)})
+    elif args.port:
         from .device import DeviceMagnets
 
         start = args.fail_at + args.detect_delay

@@ -44,3 +44,49 @@ def test_the_firmware_in_the_emulator_moves_the_cog(tmp_path: Path,
     out = _fly("emu://?clock=virtual&seed=1", tmp_path, capsys, 1.6)
     assert out["device_run_id"]
     assert float(np.hypot(*out["final_cog_mm"])) == pytest.approx(5.73, abs=0.5)
+
+
+def _free_udp_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("port", [
+    "sim://",
+    pytest.param("emu://", marks=pytest.mark.xfail(
+        reason="emass mavlink on emu:// ACCEPTs and starts the scenario but sends no EMASS_A1/A2 telemetry "
+        "(its snapshot's angles stay NaN on the wall-clock emulator)", strict=False)),
+])
+def test_the_closed_loop_over_mavlink(port: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The flight model as the autopilot sends MAV_CMD_INJECT_FAILURE to `emass mavlink`; the bridge runs the
+    motor's scenario on the coil driver behind --port and its EMASS_A1/A2 telemetry moves the flight's CoG."""
+    import subprocess
+    import sys
+
+    if port.startswith("emu") and not (REPO / "firmware_arduino" / "build" / "emass_fw.elf").exists():
+        pytest.skip("firmware not built (make firmware)")
+    udp = _free_udp_port()
+    bridge = subprocess.Popen(
+        [sys.executable, "-m", "emass", "mavlink", "--mav", f"udpin:127.0.0.1:{udp}", "--port", port,
+         "--enable-injection", "--telemetry-rate", "50", "--duration", "60", "--data-dir", str(tmp_path),
+         "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert bridge.stdout is not None
+        first = json.loads(bridge.stdout.readline())
+        assert first["event"] == "ready", first
+        rc = main(["flight", "sim", "--motor", "II", "--fail-at", "0.5", "--duration", "3.0",
+                   "--max-thrust-n", "12", "--mav", f"udpout:127.0.0.1:{udp}", "--json"])
+        out = json.loads(capsys.readouterr().out)
+    finally:
+        bridge.terminate()
+        bridge.wait(timeout=30)
+    assert rc in (0, 1)
+    assert out["inject_failure_ack"] == 0  # MAV_RESULT_ACCEPTED
+    assert out["telemetry_values"] > 20
+    # motor II off: the bridge's quad-X map sends autopilot motor 4; the CoG ends ~5.7 mm towards motor IV
+    assert out["final_cog_mm"][0] == pytest.approx(-5.73, abs=0.4)
+    assert out["final_cog_mm"][1] == pytest.approx(0.0, abs=0.4)
