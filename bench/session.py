@@ -321,6 +321,7 @@ class _Run:
     law_ran: int | None = None  # SCENARIO_STATUS.law: the law the device runs (its default resolved)
     failed_status: ScenarioStatus | None = None  # FAILED by a fault whose FAULT frame has not arrived yet
     fault_wait_until_s: float | None = None
+    armed_heartbeats: int = 0  # device HEARTBEATs saying ARMED after the run's last RUNNING status
 
 
 _live_sessions: weakref.WeakSet[Session] = weakref.WeakSet()
@@ -1722,6 +1723,7 @@ class Session:
             resyncs = self.decoder.stats.resyncs
             self._note_loss(resyncs - self._resyncs_seen)
             self._resyncs_seen = resyncs
+            self._check_end_unseen(msg)
         elif t is ParamValue:
             self._on_param_value(msg)
         elif t is HelloReply:
@@ -1748,6 +1750,48 @@ class Session:
             self._on_trip(trip)
         if self._view is not None:
             self._view.submit_message(now, msg)
+
+    def _check_end_unseen(self, hb: DeviceHeartbeat) -> None:
+        """A run whose final SCENARIO_STATUS frames were all lost (three frames on a lossy link): the device
+        HEARTBEAT says ARMED, twice, after the run's last RUNNING status, with no fault latched. By the
+        SPEC's states the scenario then ended SETTLED (the host did not stop it; ABORTED needs that), unless
+        it ran into SCENARIO_TIMEOUT_S; the run ends so, its reason saying that the end was inferred."""
+        run, st = self._run, self.last_status
+        if (
+            run is None
+            or not run.acked
+            or not run.saw_running
+            or run.result is not None
+            or run.failed_status is not None
+            or st is None
+            or run.scenario is None
+            or int(st.scenario) != run.scenario
+            or st.state != ScenarioState.RUNNING
+        ):
+            return
+        after = 0 < ((int(hb.device_time_us) - int(st.device_time_us)) & 0xFFFFFFFF) < 0x80000000
+        if not (after and hb.state == DeviceState.ARMED and int(hb.faults) == 0):
+            run.armed_heartbeats = 0
+            return
+        run.armed_heartbeats += 1
+        if run.armed_heartbeats < 2:
+            return
+        self.counters["run_end_inferred"] += 1
+        timeout_s = self.params.get("SCENARIO_TIMEOUT_S", float("inf"))
+        if st.elapsed_us / 1e6 + 0.5 < timeout_s:
+            self._finish_run(
+                "success",
+                "settled (inferred: the device left RUNNING without a fault, well within SCENARIO_TIMEOUT_S, "
+                "and every SCENARIO_STATUS of the end was lost on the link; settle time unknown)",
+                st,
+            )
+        else:
+            self._finish_run(
+                "fail",
+                "the scenario ended near SCENARIO_TIMEOUT_S and every SCENARIO_STATUS of its end was lost "
+                "on the link: settled or timed out, unknown",
+                st,
+            )
 
     def _valid(self, msg: Message) -> bool:
         """A device message the host acts on (state, faults, a run's end) must hold values the SPEC allows;

@@ -68,6 +68,7 @@ class FakeConfig:
     report_params: dict[int, float] = field(default_factory=dict)  # PARAM_VALUE as sent (inf, NaN too)
     report_after_set: dict[int, float] = field(default_factory=dict)  # PARAM_VALUE replying to SET_PARAM
     status_angle1_cdeg: int | None = None  # SCENARIO_STATUS.angle1_cdeg as sent (any u16)
+    lose_final_status: bool = False  # the SETTLED status is "lost on the link" (not sent)
 
 
 class FakeDevice:
@@ -156,6 +157,8 @@ class FakeDevice:
                           elapsed_us=int((time.monotonic() - run_started) * 1e6) & 0xFFFFFFFF,
                           angle1_cdeg=int(round(angles[0] * 100)) % 36000,
                           angle2_cdeg=int(round(angles[1] * 100)) % 36000)
+            if self.cfg.lose_final_status and st == ScenarioState.SETTLED:
+                return
             if self.cfg.status_angle1_cdeg is None:
                 send(ScenarioStatus(**fields))
             else:  # an impossible angle, as a broken device would send it (no validation)

@@ -557,18 +557,15 @@ def test_a_silent_peer_still_fails_the_handshake_quickly(data_dir: Path) -> None
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_no_spurious_fault_at_2_percent_byte_loss(seed: int, data_dir: Path) -> None:
+def test_the_four_scenarios_complete_at_2_percent_byte_loss(seed: int, data_dir: Path) -> None:
     """The four-scenario plan at 2 % byte loss: no WATCHDOG (the heartbeat doubles its rate while the link
     loses frames), no stream_gap on the coil record (history, not the coils' watch), no lost ACK failing a
-    run the device runs. (A run whose final SCENARIO_STATUS frames are all lost still ends by the host
-    timeout: the simulated driver does not repeat its status while running, see the report.)"""
+    run the device runs, and a run whose final SCENARIO_STATUS frames are all lost ends by the device's
+    HEARTBEAT (inferred, and said so) instead of the host timeout."""
     port = f"sim://?clock=virtual&seed={seed}&loss=0.02"
-    main(["plan", str(PLAN), "--port", port, "--no-rrd", "--json", "--data-dir", str(data_dir)])
+    assert main(["plan", str(PLAN), "--port", port, "--no-rrd", "--json", "--data-dir", str(data_dir)]) == 0
     rows = Catalogue(data_dir, readonly=True).list_runs()
-    assert rows
-    for r in rows:
-        assert r.status == "success" or "host timeout" in (r.reason or ""), (r.number, r.reason)
-    assert sum(r.status == "success" for r in rows) >= len(rows) - 1
+    assert len(rows) == 8 and {r.status for r in rows} == {"success"}, [(r.number, r.reason) for r in rows]
 
 
 # ------------------------------------------------------------------------------------------- kill -9
@@ -645,3 +642,20 @@ def test_a_status_with_an_impossible_angle_is_not_believed(data_dir: Path) -> No
         device.close()
     (ev,) = [ev for _, ev in LogReader(log_path).events("invalid_device_message")][:1]
     assert ev["message"] == "SCENARIO_STATUS" and "angle1_cdeg" in ev["error"]
+
+
+def test_a_run_whose_final_status_is_lost_ends_when_the_heartbeat_says_so(data_dir: Path) -> None:
+    """The SETTLED status never arrives: two device HEARTBEATs saying ARMED after the last RUNNING status
+    end the run (settled, inferred and said so) instead of the host timeout."""
+    device = FakeDevice(FakeConfig(speed_deg_s=400.0, lose_final_status=True))
+    try:
+        with Session(_cfg(device.url, data_dir)) as s:
+            run_id = s.start_scenario(1)
+            t0 = time.monotonic()
+            result = s.wait_for_run(run_id, timeout_s=10.0)
+            took = time.monotonic() - t0
+    finally:
+        device.close()
+    assert result.status == "success" and "inferred" in result.reason, result
+    assert result.settle_time_s is None
+    assert took < 3.0, took
