@@ -101,4 +101,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         rate = f", {outcome.points_per_s:,.0f} points/s" if outcome.points_per_s else ""
         print(f"sweep: {outcome.computed} points computed ({st}), {outcome.already_done} were done, "
               f"{outcome.wall_s:.1f} s{rate}; results in {outcome.out_dir}/points", file=sys.stdout)
+    if outcome.failed_tasks:
+        print(f"sweep: {len(outcome.failed_tasks)} tasks failed (their points are missing; a rerun retries "
+              f"them), the first: {outcome.failed_tasks[0]}", file=sys.stderr)
+        return 1
     return 0

@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import sys
 import time
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -53,6 +54,7 @@ class SweepOutcome:
     task_wall_s_sum: float = 0.0  # the tasks' own time (compute + writing their file), summed
     task_cpu_s_sum: float = 0.0  # their threads' CPU time, summed
     submit_s: float = 0.0  # from the first submission to the last result
+    failed_tasks: list[str] = field(default_factory=list)  # tasks that did not complete: rerun to retry
 
     def as_dict(self) -> dict[str, Any]:
         from dataclasses import asdict
@@ -188,14 +190,23 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int | None = Non
         digest = spec.digest()
         t_submit = time.perf_counter()
         placement = {"workers": only_workers, "allow_other_workers": False} if only_workers else {}
+        run_token = uuid.uuid4().hex[:8]  # a rerun's tasks are new tasks (a failed one's key may linger)
         futures = [client.submit(run_task, spec_dict, t, str(out), pure=False, retries=2,
-                                 key=f"sweep-{digest}-{t[0]}-{t[-1]}-{len(t)}", **placement)
+                                 key=f"sweep-{digest}-{t[0]}-{t[-1]}-{len(t)}-{run_token}", **placement)
                    for t in tasks]
         bar = Progress(sum(map(len, tasks)), log, progress)
         statuses: dict[str, int] = {}
         computes: list[float] = []
         task_walls = task_cpu = 0.0
+        failed: list[str] = []
         for fut in as_completed(futures):
+            if fut.status != "finished":  # raised after its retries, or its workers kept dying
+                try:
+                    fut.result()
+                except Exception as exc:  # noqa: BLE001 - reported with the outcome; its points stay missing
+                    failed.append(f"{fut.key}: {type(exc).__name__}: {exc}"[:300])
+                bar.update(0)
+                continue
             s: TaskSummary = fut.result()
             computes.append(s.compute_s)
             task_walls += s.wall_s
@@ -213,11 +224,12 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int | None = Non
             if cluster is not None:
                 cluster.close()
     wall = time.perf_counter() - t0
-    computed = sum(map(len, tasks))
+    computed = sum(statuses.values())
     return SweepOutcome(str(out), spec.n_points, done, computed, len(tasks), wall, statuses, dash,
                         address, n_workers,
                         computed / wall if computed else None,
-                        sum(computes) / len(computes) if computes else None, task_walls, task_cpu, submit_s)
+                        sum(computes) / len(computes) if computes else None, task_walls, task_cpu, submit_s,
+                        failed)
 
 
 def _remove_stale_temporaries(out: Path, age_s: float = 60.0) -> None:

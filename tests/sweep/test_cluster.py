@@ -172,3 +172,28 @@ def _toml(raw: dict, prefix: str = "") -> str:
     for k, v in tables:
         text += f"[{prefix}{k}]\n" + _toml(v, f"{prefix}{k}.")
     return text
+
+
+def test_failed_task_is_reported_and_retried_by_a_rerun(tmp_path: Path, monkeypatch) -> None:
+    """A task that raises (after Dask's retries) leaves its points missing, the others are written; the
+    outcome names it, the CLI exits 1, and a rerun computes just those points."""
+    from distributed import Client, LocalCluster
+    from emass.sweep import runner
+
+    real = runner.write_part
+
+    def flaky(out_dir, spec, ids, rows):
+        if ids[0] == 80:
+            raise OSError("disk full (test)")
+        return real(out_dir, spec, ids, rows)
+
+    spec = parse_spec(small_spec())
+    out = tmp_path / "sw"
+    with LocalCluster(n_workers=1, processes=False, dashboard_address=None) as cluster, Client(cluster) as c:
+        monkeypatch.setattr(runner, "write_part", flaky)
+        res = run_sweep(spec, out, client=c, progress=False)
+        assert len(res.failed_tasks) == 1 and "disk full (test)" in res.failed_tasks[0]
+        assert res.computed == 200 and sorted(dataset_ids(out)) == [*range(80), *range(120, 240)]
+        monkeypatch.setattr(runner, "write_part", real)
+        again = run_sweep(spec, out, client=c, progress=False)
+    assert again.computed == 40 and not again.failed_tasks and sorted(dataset_ids(out)) == list(range(240))
