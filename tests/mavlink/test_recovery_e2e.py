@@ -20,7 +20,7 @@ from emass.bench.log import LogReader, RecordKind
 from emass.bench.mavlink_dialect import DIALECT_NAME
 from emass.protocol.frames import Decoder
 from emass.protocol.messages import TO_DEVICE, MsgType
-from mavlink_support import Peer, free_udp_port, statustexts
+from mavlink_support import Peer, free_udp_port, mavsdk_inject, statustexts
 from pymavlink import mavutil
 from test_cli_e2e import EMASS, EmassMavlink, diagnosis, scenarios_on_the_link
 
@@ -202,3 +202,35 @@ def test_a_failure_during_the_neutral_return_preempts_it(tmp_path: Path) -> None
         assert abs(m._timestamp - time.time()) < 600  # the tlog's own time stamps (s since the epoch)
     assert seen.count(("COMMAND_LONG", 255)) == 3 and seen.count(("COMMAND_ACK", 1)) == 3
     assert ("HEARTBEAT", 1) in seen and ("STATUSTEXT", 1) in seen
+
+
+def test_mavsdk_sees_the_fault_refusal_and_clears_it(tmp_path: Path) -> None:
+    """MAVSDK-Python (its C++ core) as the ground station: a real OVER_TEMPERATURE refuses the next failure
+    (FAILED), its FAILURE_TYPE_OK for all motors clears the fault (SUCCESS)."""
+    port = free_udp_port()
+    app = EmassMavlink(["--mav", f"udpout:127.0.0.1:{port}", "--port", "sim://?ideal_sensing=1",
+                        "--enable-injection", "--compid", "1", "--autopilot", "generic",
+                        "--param", "COIL_DUTY_LIMIT=0.02", "--param", "DUTY_WINDOW_S=1",
+                        "--param", "WATCHDOG_TIMEOUT_S=3"], tmp_path / "runs")
+    verdicts: list[dict] = []
+    try:
+        app.wait_event("ready")
+        verdicts.append(mavsdk_inject(port, motor=1))  # scenario I runs, overheats a coil: latched
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not any("OVER_TEMPERATURE" in e.get("text", "")
+                                                      for e in app.events):
+            time.sleep(0.05)
+            if app.proc.poll() is not None:
+                break
+        verdicts.append(mavsdk_inject(port, motor=2))  # refused while the fault is latched
+        verdicts.append(mavsdk_inject(port, motor=0, failure_type="OK"))  # clear, neutral
+    finally:
+        summary = app.stop()
+    # MAVSDK 4.1.0's FailureResult has no FAILED: it reports our MAV_RESULT_FAILED as UNKNOWN
+    assert [v["result"] for v in verdicts] == ["SUCCESS", "UNKNOWN", "SUCCESS"], (verdicts,
+                                                                                    diagnosis(summary["log"]))
+    decisions = [e["text"] for e in app.events if e.get("event") == "decision"]
+    assert any("FAILED (motor III: driver fault OVER_TEMPERATURE latched" in t for t in decisions), decisions
+    sent, _, _, events = scenarios_on_the_link(summary["log"])
+    assert sent == [1, 5], sent
+    assert summary["faults_cleared"] == 1
