@@ -1,7 +1,7 @@
 """``emass sweep report DIR``: an HTML page of a sweep (one file, plots inline as PNG).
 
-* Outcomes: points by status; failure rates (status other than ``settled``) by scenario, by law and by each
-  swept link impairment.
+* Outcomes: points by status; failure rates (status other than ``settled``) by scenario, by law, by each
+  swept link impairment, and by their combinations.
 * Pareto front of the settled points of each scenario: repositioning (settle) time, CoG shift, and, where
   the sweep has them, peak current, energy, peak coil temperature and the mechanism's added mass; all
   minimised except the CoG shift. The front's points are listed and drawn over the cloud (settle time
@@ -57,12 +57,13 @@ def pareto_mask(values: np.ndarray) -> np.ndarray:
     return mask
 
 
-def failure_table(df: Any, by: str) -> list[tuple[Any, int, int, float]]:
-    """(value, points, failed, failure rate) for each value of column ``by``."""
+def failure_table(df: Any, by: str | list[str]) -> list[tuple[Any, ...]]:
+    """(value(s), points, failed, failure rate) for each value of column(s) ``by``."""
     out = []
     for value, g in df.groupby(by, dropna=False, sort=True):
         failed = int((g["status"] != "settled").sum())
-        out.append((value, len(g), failed, failed / len(g)))
+        key = value if isinstance(by, list) else (value[0] if isinstance(value, tuple) else value,)
+        out.append((*(key if isinstance(key, tuple) else (key,)), len(g), failed, failed / len(g)))
     return out
 
 
@@ -133,6 +134,8 @@ def analyse(out_dir: Path) -> dict[str, Any]:
     params = list(spec.parameters)
     res: dict[str, Any] = {"points": len(df), "expected_points": spec.n_points, "backend": spec.backend,
                            "statuses": df["status"].value_counts().to_dict() if len(df) else {}}
+    links = [p for p in params if p.startswith("link.")]
+    res["failure_by_combination"] = failure_table(df, ["scenario", "law", *links]) if len(df) else []
     res["failure_by"] = {col: failure_table(df, col) for col in ["scenario", "law"]
                          + [p for p in params if p.startswith("link.")] if len(df)}
     ok = df[df["status"] == "settled"]
@@ -169,6 +172,11 @@ def write_report(out_dir: Path, path: Path | None = None) -> Path:
     for col, rows in a["failure_by"].items():
         parts.append(f"<h3>by {html.escape(col)}</h3>"
                      + _table([col, "points", "failed", "failure rate"], [list(r) for r in rows]))
+    if a["failure_by_combination"]:
+        links = [p for p in params if p.startswith("link.")]
+        parts.append("<h3>by scenario, law" + "".join(f", {html.escape(x)}" for x in links) + "</h3>"
+                     + _table(["scenario", "law", *links, "points", "failed", "failure rate"],
+                              [list(r) for r in a["failure_by_combination"]]))
     parts.append("<h2>Pareto front</h2>")
     if a["objectives"]:
         obj_text = ", ".join(f"{label} ({'max' if d == 'max' else 'min'})" for c, d, label in OBJECTIVES

@@ -95,3 +95,14 @@ def test_cli_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert "--out DIR is required" in capsys.readouterr().err
     assert main(["report", str(tmp_path)]) == 2
     assert "not a sweep directory" in capsys.readouterr().err
+
+
+def test_failure_rates_by_combination(sweep_dir: Path) -> None:
+    a = analyse(sweep_dir)
+    df = a.pop("_df")
+    combo = {(r[0], r[1]): r[2:] for r in a["failure_by_combination"]}
+    assert set(combo) == {(1, "improved"), (1, "eq13"), (2, "improved"), (2, "eq13")}
+    for (sc, law), (n, failed, rate) in combo.items():
+        g = df[(df.scenario == sc) & (df.law == law)]
+        assert n == len(g) == 18 and failed == (g.status != "settled").sum() and rate == failed / n
+    assert combo[(2, "eq13")][1] > 0 == combo[(1, "improved")][1]  # eq. 13 does not settle malfunction II
