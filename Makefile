@@ -13,7 +13,7 @@ APT_PACKAGES := gcc-avr avr-libc arduino-core-avr simavr libsimavr-dev libelf-de
                 clang libclang-rt-14-dev libgtest-dev cmake g++ make socat avrdude python3-venv
 
 .PHONY: all help deps apt venv demo test test-py test-cpp test-slow test-sitl lint firmware emulator cpp \
-        fuzz fuzz-short bench clean
+        fuzz fuzz-short bench clean wheel-check
 
 all: test
 
@@ -75,6 +75,7 @@ test: deps cpp firmware emulator
 	$(MAKE) -s fuzz-short || fail="$$fail fuzz"; \
 	echo "== pytest"; $(VENV)/bin/pytest -q -m "not slow" -p no:cacheprovider || fail="$$fail pytest"; \
 	echo "== ruff"; $(VENV)/bin/ruff check . || fail="$$fail ruff"; \
+	tests/tools/wheel_check.sh || fail="$$fail wheel"; \
 	if [ -n "$$fail" ]; then echo "FAILED:$$fail"; exit 1; fi; echo "make test: all passed"
 
 test-slow: deps cpp firmware emulator
@@ -88,6 +89,10 @@ test-sitl: venv
 
 lint: venv
 	$(VENV)/bin/ruff check .
+
+# A wheel of the repository in a fresh virtualenv outside it runs sim:// and the reproduction (part of make test).
+wheel-check: venv
+	@tests/tools/wheel_check.sh
 
 FUZZ_BIN := $(BUILD)/fuzz/fuzz_frame_decoder
 $(FUZZ_BIN): apt $(wildcard protocol/cpp/*.cpp protocol/cpp/*.h tests/protocol/fuzz/*.cpp)
