@@ -55,6 +55,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "at the switch, take the magnets from its EMASS_A1/A2 telemetry; paced to the wall clock")
     s.add_argument("--json", action="store_true", help="one JSON document on stdout")
     s.set_defaults(func=cmd_sim)
+    r = fsub.add_parser("report", help="HTML + rerun report: the paper's magnets, sized for 60 mm, for d*")
+    r.add_argument("--out", required=True, metavar="DIR", help="output directory (created)")
+    r.add_argument("--config", metavar="FILE", help="mechanism config TOML")
+    r.add_argument("--no-flights", action="store_true", help="trims only (seconds instead of minutes)")
+    r.add_argument("--duration", type=float, default=8.0, metavar="S", help="length of each flight (s)")
+    r.add_argument("--no-rrd", action="store_true", help="do not write flight.rrd")
+    r.set_defaults(func=cmd_report)
     p.set_defaults(func=lambda args: _usage(p))
 
 
@@ -134,3 +141,14 @@ def cmd_sim(args: argparse.Namespace) -> int:
         for k, v in summary.items():
             print(f"{k:>28}: {v}")
     return 0 if summary.get("held_altitude") else 1
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from emass.sim_backend.physics.config import load_config
+
+    from .report import write_report
+
+    metrics = write_report(load_config(args.config), args.out, flights=not args.no_flights,
+                           duration_s=args.duration, rrd=not args.no_rrd)
+    print(f"{args.out}/report.html: {len(metrics['trims'])} designs, {len(metrics['flights'])} flights")
+    return 0

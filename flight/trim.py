@@ -302,13 +302,16 @@ def analyse(cfg: MechanismConfig, vehicle: S500 | None = None, shifts_m: tuple[f
         e_shift = float(emp.cog_m @ u)
         limit = hover_static(v, shifted(neutral, d_star * u), k)
         mt = MotorTrim(k, OPPOSITE[k], angles, emp.cog_m.tolist(), e_shift, d_star, limit.thrusts_n)
-        points = sorted({*grid, e_shift})
+        # the E-MASS point replaces a grid point within a micrometre of it (its row has the magnets' inertia)
+        points = sorted({g for g in grid if abs(g - e_shift) > 1e-6} | {e_shift})
         for d in points:
             label = "E-MASS (Table 2)" if d == e_shift else ("d* = L/2" if d == d_star else "")
+            if d == e_shift and abs(d - d_star) < 1e-6:
+                label = "E-MASS (Table 2) = d*"
             mp = emp if d == e_shift else shifted(neutral, d * u)
             st = hover_static(v, mp, k)
             ax = hover_axial(v, mp, k)
-            rl = hover_relaxed(v, mp, k, ax) if relaxed and d < d_star else None
+            rl = hover_relaxed(v, mp, k, ax) if relaxed and d < d_star - 1e-6 else None
             mt.rows.append(ShiftRow(d, label, st, ax, rl))
         out["motors"].append(mt.as_dict())
     return out
