@@ -106,3 +106,18 @@ def test_failure_rates_by_combination(sweep_dir: Path) -> None:
         g = df[(df.scenario == sc) & (df.law == law)]
         assert n == len(g) == 18 and failed == (g.status != "settled").sum() and rate == failed / n
     assert combo[(2, "eq13")][1] > 0 == combo[(1, "improved")][1]  # eq. 13 does not settle malfunction II
+
+
+def test_cli_sweep_on_its_own_local_cluster(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``emass sweep SPEC --out DIR --workers 1``: the cluster it makes, the dashboard's address, the progress
+    bar, the summary; then --json of a rerun with nothing left."""
+    spec = tmp_path / "s.toml"
+    spec.write_text('version = 1\nscenarios = [1]\npoints_per_task = 5\n[grid]\n'
+                    'mechanics.friction_coefficient = [0.03, 0.04, 0.05, 0.06, 0.07, 0.08]\n')
+    assert main([str(spec), "--out", str(tmp_path / "o"), "--workers", "1"]) == 0
+    cap = capsys.readouterr()
+    assert "on 1 workers" in cap.err and "Dask dashboard at http://127.0.0.1:" in cap.err
+    assert "[" + "#" * 30 + "] 6/6 points" in cap.err
+    assert "sweep: 6 points computed (settled 6)" in cap.out
+    assert main([str(spec), "--out", str(tmp_path / "o"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["already_done"] == 6
