@@ -223,6 +223,9 @@ def run_benchmark(cycles: int, workdir: Path, watcher_cycles: int = 100,
                                                     failure_enabled=True, telemetry_rate_hz=4.0,
                                                     watchers=WatcherConfig.parse("esc-status,motor-output")),
                                       target).start()
+            refusals: list[str] = []  # triggers not ACCEPTED, with the endpoint's reason
+            endpoint.on_decision = lambda source, result, text: refusals.append(
+                f"{source}: {result} {text}") if result != MAV_RESULT_ACCEPTED else None
             gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{mav_port}", source_system=255,
                                              source_component=190, dialect=DIALECT_NAME)
             failures = 0
@@ -369,6 +372,7 @@ def run_benchmark(cycles: int, workdir: Path, watcher_cycles: int = 100,
         "watcher_detection_ms_p50": {w: summary(v)["p50"] for w, v in detection_ms.items() if v},
         "watcher_detection_ms_p99": {w: summary(v)["p99"] for w, v in detection_ms.items() if v},
         "watcher_cycles_missed": watcher_misses,
+        "refusals": refusals[:20],
         "watcher_telemetry_hz": telemetry_hz,
         "cycles": attempts,
         "failed_triggers": failures,
