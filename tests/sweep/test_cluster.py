@@ -17,7 +17,8 @@ from emass.sweep.runner import run_sweep
 from emass.sweep.spec import parse_spec, points
 from sweep_helpers import TcpCluster, dataset_ids, small_spec
 
-pytestmark = pytest.mark.filterwarnings("ignore::ResourceWarning", "ignore::DeprecationWarning")
+pytestmark = pytest.mark.filterwarnings("ignore::ResourceWarning", "ignore::DeprecationWarning",
+                                         "ignore:Port .* is already in use:UserWarning")
 
 
 def heavy_spec(n: int = 50, per_task: int = 50) -> dict:
