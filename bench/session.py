@@ -767,12 +767,42 @@ class Session:
                     "the device refused ARM: a latched fault is active; clear it with "
                     "--clear-faults (session.clear_faults()) after fixing the cause"
                 )
-            raise _rejected(Arm(), reply)
+            if reply.error != ErrorCode.BAD_STATE or self._fresh_device_state() != DeviceState.ARMED:
+                raise _rejected(Arm(), reply)
+            # armed already (our mirror was stale, or a retransmitted ARM was executed twice): fine
         self._wait(
             lambda: self.device_state in (DeviceState.ARMED, DeviceState.RUNNING),
             2.0,
             "the device to report ARMED",
         )
+
+    def _fresh_device_state(self) -> DeviceState | int | None:
+        """The device state of the next device HEARTBEAT (up to 1 s): after a BAD_STATE NACK our mirror
+        of it (heartbeats and the states ACKs imply) may be stale on a lossy or busy link."""
+        hb0 = self.counters["heartbeats"]
+        try:
+            self._wait(lambda: self.counters["heartbeats"] > hb0, 1.0, "a device HEARTBEAT")
+        except DeviceTimeout:
+            return None
+        return self.device_state
+
+    def _send_run_command(self, run: _Run, msg: Message) -> None:
+        """A run's command; on a BAD_STATE NACK with the device found IDLE (our mirror said ARMED) or ARMED
+        (a retransmission executed twice), armed if needed and sent once more as a new command."""
+        try:
+            self._command(msg, on_sent=lambda: self._announce_run(run))
+            return
+        except CommandRejected as exc:
+            if exc.error != ErrorCode.BAD_STATE:
+                raise
+            state = self._fresh_device_state()
+            if state not in (DeviceState.IDLE, DeviceState.ARMED):
+                raise
+        self.counters["run_command_resent"] += 1
+        self._event("run_command_resent", False, command=msg.NAME, device_state=_name(state))
+        if state == DeviceState.IDLE:
+            self.arm()
+        self._command(msg)
 
     def disarm(self) -> None:
         self.command(Disarm(), check=False)
@@ -816,7 +846,7 @@ class Session:
         )
         run.max_settle_time_s = max_settle_time_s
         try:
-            self._command(msg, on_sent=lambda: self._announce_run(run))
+            self._send_run_command(run, msg)
         except BaseException as exc:
             self._finish_run("fail", f"RUN_SCENARIO not accepted: {exc}")
             raise

@@ -69,6 +69,7 @@ class FakeConfig:
     report_after_set: dict[int, float] = field(default_factory=dict)  # PARAM_VALUE replying to SET_PARAM
     status_angle1_cdeg: int | None = None  # SCENARIO_STATUS.angle1_cdeg as sent (any u16)
     lose_final_status: bool = False  # the SETTLED status is "lost on the link" (not sent)
+    ignore_first_arm: bool = False  # ACK the first ARM but stay IDLE (the host's mirror goes stale)
 
 
 class FakeDevice:
@@ -85,6 +86,7 @@ class FakeDevice:
         self.executed: list[tuple[int, int]] = []  # (type, seq) of every command executed
         self.received: list[tuple[int, int]] = []  # (type, seq) of every command frame received
         self.connections = 0
+        self.arms_ignored = 0
         self.sent = bytearray()  # every byte sent to the host, all connections
         self.sent_at: list[tuple[float, int]] = []  # (time.monotonic(), len(sent)) after each write
         self._stop = threading.Event()
@@ -205,7 +207,10 @@ class FakeDevice:
                     params[msg.param] = msg.value
                     replies = [ack, ParamValue(param=msg.param, value=msg.value)]
                 elif isinstance(msg, Arm):
-                    state = DeviceState.ARMED
+                    if self.cfg.ignore_first_arm and not self.arms_ignored:
+                        self.arms_ignored += 1
+                    else:
+                        state = DeviceState.ARMED
                     replies = [ack]
                 elif isinstance(msg, Disarm | Estop):
                     if targets is not None:

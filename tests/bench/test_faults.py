@@ -659,3 +659,19 @@ def test_a_run_whose_final_status_is_lost_ends_when_the_heartbeat_says_so(data_d
     assert result.status == "success" and "inferred" in result.reason, result
     assert result.settle_time_s is None
     assert took < 3.0, took
+
+
+def test_a_run_command_nacked_for_a_stale_state_is_armed_and_sent_again(data_dir: Path) -> None:
+    """The host's mirror says ARMED, the device is IDLE: RUN_SCENARIO gets BAD_STATE; the next device
+    HEARTBEAT says IDLE, so the host arms and sends the command again instead of failing the run."""
+    device = FakeDevice(FakeConfig(speed_deg_s=400.0, ignore_first_arm=True))
+    try:
+        with Session(_cfg(device.url, data_dir)) as s:
+            run_id = s.start_scenario(1)
+            result = s.wait_for_run(run_id, timeout_s=10.0)
+            assert s.counters["run_command_resent"] == 1
+    finally:
+        device.close()
+    assert result.status == "success", result
+    ex = device.executed_types()
+    assert ex.count(MsgType.ARM) == 2 and ex.count(MsgType.RUN_SCENARIO) == 2
