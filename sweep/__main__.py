@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import sys
 
-from emass.bench.cli import CliError
 from emass.protocol.errors import EmassError
 
 from .cli import register
@@ -20,7 +19,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv if argv[:1] == ["design"] else ["sweep", *argv])
     try:
         return int(args.func(args) or 0)
-    except (CliError, EmassError) as exc:
+    except EmassError as exc:
         print(f"emass: error: {exc}", file=sys.stderr)
         return 2
 

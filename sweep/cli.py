@@ -69,7 +69,7 @@ def cmd_design(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from emass.bench.cli import CliError
+    from emass.protocol.errors import UsageError as CliError
 
     if args.spec == "report":
         if not args.report_dir:
