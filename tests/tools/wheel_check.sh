@@ -25,10 +25,10 @@ import emass
 assert emass.__file__.startswith(sys.prefix), f"emass imported from {emass.__file__}, not the wheel"
 PY
 echo "== wheel check: emass run 1 --port sim://"
-"$work/venv/bin/emass" run 1 --port sim:// --no-rrd --json > run.json
+timeout 300 "$work/venv/bin/emass" run 1 --port sim:// --no-rrd --json > run.json
 "$work/venv/bin/python" -c 'import json; r = json.load(open("run.json")); assert r["status"] == "success", r; print("   ", r["status"], r["settle_time_s"], "s")'
 ls "$work"/cache/emass_fw_sitl_*.so "$work"/cache/emass_kernel_*.so >/dev/null  # built from the wheel's sources
 echo "== wheel check: emass sim reproduce"
-"$work/venv/bin/emass" sim reproduce --out repro > /dev/null
+timeout 600 "$work/venv/bin/emass" sim reproduce --out repro > /dev/null
 test -s repro/reproduction.json
 echo "wheel check: passed"
