@@ -1,9 +1,13 @@
 #!/usr/bin/env python3
-"""The README's figure table, generated from the benchmarks' outputs (build/bench/*.json).
+"""The README's figure table, generated from the benchmarks' outputs.
 
+    make figures                                                 # make bench, keep its JSONs, write it
     .venv/bin/python tests/benchmarks/figure_table.py            # print the table
     .venv/bin/python tests/benchmarks/figure_table.py --write    # replace it in README.md
-    .venv/bin/python tests/benchmarks/figure_table.py --check    # exit 1 if README.md differs
+    .venv/bin/python tests/benchmarks/figure_table.py --check    # exit 1 if README.md differs (make test)
+
+The JSONs are the kept copies in docs/figures/ (``make figures`` copies build/bench/*.json there), so the
+table regenerates identically on a fresh clone; ``--bench-dir build/bench`` shows the latest runs instead.
 
 The table sits between ``<!-- figures:begin -->`` and ``<!-- figures:end -->`` in the file. Values and
 targets both come from the JSONs (a benchmark's ``targets`` are the ones it checks); a figure that is null
@@ -56,13 +60,36 @@ ROWS = (
                   f"integrating every step)",
         (("batch_runs_per_s", 1, "runs/s"),)),
     Row("physics: one run against scipy solve_ivp", "sim", lambda f: f"{_n(f['scipy_ratio'])}x faster"),
+    Row("sim:// session through the protocol (the firmware core against the physics, 115200 baud)", "sim",
+        lambda f: f"{f['lockstep_sim_s_per_wall_s']:.1f} simulated s per wall s (best of 5; median "
+                  f"{f['lockstep_sim_s_per_wall_s_median']:.1f}; "
+                  f"{f['lockstep_sim_s_per_cpu_s']:.1f} per CPU s)",
+        (("lockstep_sim_s_per_wall_s", 1, ""),)),
+    Row("Monte Carlo: Table 2 scenarios from power-on through the bench session, default law / eq. 13 "
+        "(I, III)", "montecarlo",
+        lambda f: f"sim:// {f['sim_default_settled']}/{f['sim_default_runs']} and "
+                  f"{f['sim_eq13_I_III_settled']}/{f['sim_eq13_I_III_runs']} settled, emu:// "
+                  f"{f['emu_default_settled']}/{f['emu_default_runs']} and "
+                  f"{f['emu_eq13_I_III_settled']}/{f['emu_eq13_I_III_runs']}; "
+                  f"{f['sim_default_aborts'] + f['emu_default_aborts']} aborts, "
+                  f"{f['sim_default_faults'] + f['emu_default_faults']} faults"),
     Row("firmware flash / static RAM", "firmware",
         lambda f: f"{_n(f['flash_bytes'])} B ({f['flash_pct']:.1f} %) / {_n(f['ram_bytes'])} B "
                   f"({f['ram_pct']:.1f} %)",
         (("flash_pct", 1, "%"), ("ram_pct", 1, "%"))),
-    Row("firmware main loop, worst / mean (emulated cycles)", "firmware",
+    Row("firmware main loop, worst / mean (emulated cycles), eq. 13", "firmware",
         lambda f: f"{_n(f['loop_cycles_max'])} / {_n(f['loop_cycles_mean'])} cycles",
         (("loop_cycles_max", 1, "cycles"),)),
+    Row("firmware main loop, worst / mean, improved law (the default)", "firmware",
+        lambda f: f"{_n(f['loop_cycles_max_improved'])} / {_n(f['loop_cycles_mean_improved'])} cycles",
+        (("loop_cycles_max_improved", 1, "cycles"),)),
+    Row("firmware frame decoding (Device::on_byte)", "firmware",
+        lambda f: f"{f['decode_cycles_per_byte']:.0f} cycles per received byte"),
+    Row("coil record, worst link use at 115200 / 9600 baud, dropped changes", "firmware",
+        lambda f: f"{f['coil_record_worst_link_pct_115200']:.1f} % / "
+                  f"{f['coil_record_worst_link_pct_9600']:.1f} % (buffered), "
+                  f"{f['coil_record_dropped_changes_115200'] + f['coil_record_dropped_changes_9600']}",
+        (("coil_record_dropped_changes_115200", 1, "dropped"),)),
     Row("gate timestamp error / gate edge to GATE_EVENT", "firmware",
         lambda f: f"{f['gate_timestamp_error_us_max']:.1f} us / {f['gate_to_event_us_max'] / 1e3:.2f} ms",
         (("gate_timestamp_error_us_max", 1, "us"), ("gate_to_event_us_max", 1e-3, "ms"))),
@@ -75,6 +102,13 @@ ROWS = (
     Row("MAVLink trigger to RUN_SCENARIO on the link, p50 / p99", "mavlink",
         lambda f: f"{f['trigger_to_command_ms_p50']:.2f} / {f['trigger_to_command_ms_p99']:.2f} ms",
         (("trigger_to_command_ms_p99", 1, "ms (p99)"),)),
+    Row("emass --help / emass run 1 --port sim:// (with its .rrd) / emass sim reproduce", "cli",
+        lambda f: f"{f['help_wall_s']:.2f} / {f['run_wall_s']:.2f} / {f['reproduce_wall_s']:.1f} s wall",
+        (("help_wall_s", 1, "s"), ("run_wall_s", 1, "s"), ("reproduce_wall_s", 1, "s"))),
+    Row("sweeps on Dask: physics points per worker vs the batch, scaling 1 -> 2 workers", "sweep",
+        lambda f: f"{f['physics_per_worker_vs_batch']:.2f}, {f['scaling_efficiency_1_to_2']:.2f} "
+                  f"({f['scaling_efficiency_1_to_2_per_cpu_s']:.2f} per CPU s)",
+        (("physics_per_worker_vs_batch", 1, ""), ("scaling_efficiency_1_to_2", 1, ""))),
     Row("analysis of an hour of log", "analysis", lambda f: f"{f['analyze_s_per_hour_of_log']:.1f} s",
         (("analyze_s_per_hour_of_log", 1, "s"),)),
     Row("model identification self-check (mu, b, force scale, gate latency)", "analysis",
@@ -160,7 +194,7 @@ def replace_block(text: str, block: str, name: str = "README.md") -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--bench-dir", type=Path, default=ROOT / "build" / "bench")
+    ap.add_argument("--bench-dir", type=Path, default=ROOT / "docs" / "figures")
     ap.add_argument("--file", type=Path, default=ROOT / "README.md", help="the file holding the table")
     mode = ap.add_mutually_exclusive_group()
     mode.add_argument("--write", action="store_true", help="replace the table in --file")

@@ -31,7 +31,7 @@ def _row(table: str, label: str) -> list[str]:
 def test_values_and_targets_come_from_the_json(tmp_path: Path) -> None:
     _firmware(tmp_path)
     table = figure_table.table(figure_table.load(tmp_path))
-    assert _row(table, "firmware main loop, worst / mean (emulated cycles)")[1:] == [
+    assert _row(table, "firmware main loop, worst / mean (emulated cycles), eq. 13")[1:] == [
         "3,881 / 1,377 cycles", "< 4,000 cycles", "`make bench-firmware`"]
     assert _row(table, "gate timestamp error / gate edge to GATE_EVENT")[1:3] == [
         "11.8 us / 2.56 ms", "<= 20 us / <= 3 ms"]
@@ -43,7 +43,7 @@ def test_values_and_targets_come_from_the_json(tmp_path: Path) -> None:
 def test_a_missed_target_and_an_unmeasured_figure_show(tmp_path: Path) -> None:
     _firmware(tmp_path, loop_cycles_max=5031, gate_to_event_us_max=None)
     table = figure_table.table(figure_table.load(tmp_path))
-    assert _row(table, "firmware main loop, worst / mean (emulated cycles)")[1] == (
+    assert _row(table, "firmware main loop, worst / mean (emulated cycles), eq. 13")[1] == (
         "5,031 / 1,377 cycles (target NOT met)")
     assert _row(table, "gate timestamp error / gate edge to GATE_EVENT")[1] == "not measured"
 
@@ -67,7 +67,7 @@ def test_write_then_check_and_check_fails_when_a_figure_changes(tmp_path: Path,
     capsys.readouterr()
     assert figure_table.main([*args, "--check"]) == 1
     diff = capsys.readouterr().out
-    assert "+| firmware main loop, worst / mean (emulated cycles) | 3,900 / 1,377 cycles" in diff
+    assert "+| firmware main loop, worst / mean (emulated cycles), eq. 13 | 3,900 / 1,377 cycles" in diff
 
 
 def test_a_file_without_the_markers_is_refused(tmp_path: Path) -> None:
