@@ -167,3 +167,24 @@ def test_mavproxy_gets_the_parameters_at_once_and_sets_the_gate(tmp_path) -> Non
     finally:
         peer.close()
         endpoint.stop()
+
+
+def test_mavproxy_shows_the_chunked_fault_text_and_clears_the_fault(mavproxy_rig) -> None:
+    """MAVProxy reassembles our MAVLink 2 STATUSTEXT chunks into one line; its `long INJECT_FAILURE 101 0 0`
+    clears the latched fault after OFF was refused."""
+    from dataclasses import replace
+
+    peer, endpoint, target = mavproxy_rig
+    endpoint.set_signing_key(None)  # the signing test before may have left a key
+    mark = peer.mark()
+    target._set(replace(target.snapshot(), faults=1, device_state=3))  # WATCHDOG latched
+    line = peer.wait_line("driver fault WATCHDOG latched", mark)
+    assert peer.lines[line].endswith("clear: INJECT_FAILURE OK (101 0 0)"), peer.lines[line]  # one line
+    mark = peer.mark()
+    peer.cmd("long INJECT_FAILURE 101 1 2")
+    peer.wait_line("Got COMMAND_ACK: INJECT_FAILURE: FAILED", mark)
+    mark = peer.mark()
+    peer.cmd("long INJECT_FAILURE 101 0 0")
+    peer.wait_line("Got COMMAND_ACK: INJECT_FAILURE: ACCEPTED", mark)
+    assert len(target.cleared) == 1
+    peer.wait_line("AP: EMASS: coil driver ready", mark)
