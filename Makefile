@@ -13,7 +13,7 @@ APT_PACKAGES := gcc-avr avr-libc arduino-core-avr simavr libsimavr-dev libelf-de
                 clang libclang-rt-14-dev libgtest-dev cmake g++ make socat avrdude python3-venv
 
 .PHONY: all help deps apt venv demo test test-py test-cpp test-slow test-sitl lint firmware emulator cpp \
-        fuzz fuzz-short bench clean wheel-check
+        fuzz fuzz-short bench clean wheel-check venv-test test-deps
 
 all: test
 
@@ -43,15 +43,22 @@ $(APT_STAMP):
 	@touch $@
 apt: $(APT_STAMP)
 
-VENV_STAMP := $(VENV)/.stamp
+# The product's dependencies (make demo), then the test extras on top (make test: MAVProxy, MAVSDK, RotorPy, ...)
+VENV_STAMP := $(VENV)/.stamp-product
+TEST_STAMP := $(VENV)/.stamp-test
 $(VENV_STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	@$(PIP) install -q --upgrade pip >/dev/null
+	$(PIP) install -q -e .
+	@touch $@
+$(TEST_STAMP): $(VENV_STAMP)
 	$(PIP) install -q -e '.[test]'
 	@touch $@
 venv: $(VENV_STAMP)
+venv-test: $(TEST_STAMP)
 
 deps: apt venv
+test-deps: apt venv-test
 
 # ---------------------------------------------------------------- builds
 CPP_BUILD := $(BUILD)/host
@@ -69,7 +76,7 @@ emulator: apt firmware
 # ---------------------------------------------------------------- tests
 # Every step runs even if an earlier one failed, so one run shows every failure; the exit status is
 # non-zero if any failed.
-test: deps cpp firmware emulator
+test: test-deps cpp firmware emulator
 	@fail=""; \
 	echo "== C++ tests (ctest)"; (cd $(CPP_BUILD) && ctest --output-on-failure -j $(JOBS)) || fail="$$fail ctest"; \
 	$(MAKE) -s fuzz-short || fail="$$fail fuzz"; \
@@ -78,16 +85,16 @@ test: deps cpp firmware emulator
 	tests/tools/wheel_check.sh || fail="$$fail wheel"; \
 	if [ -n "$$fail" ]; then echo "FAILED:$$fail"; exit 1; fi; echo "make test: all passed"
 
-test-slow: deps cpp firmware emulator
+test-slow: test-deps cpp firmware emulator
 	$(VENV)/bin/pytest -q -m slow -p no:cacheprovider
 
 # A real autopilot in the loop (not part of make test): PX4 SITL in SIH mode, built once (cached) by
 # tests/mavlink/sitl/build_px4.sh, against emass mavlink --follow-autopilot and the simulated coil driver.
-test-sitl: venv
+test-sitl: venv-test
 	tests/mavlink/sitl/build_px4.sh
 	$(VENV)/bin/pytest -v -s -p no:cacheprovider tests/mavlink/sitl_px4.py
 
-lint: venv
+lint: venv-test
 	$(VENV)/bin/ruff check .
 
 # A wheel of the repository in a fresh virtualenv outside it runs sim:// and the reproduction (part of make test).
@@ -118,7 +125,7 @@ fuzz: $(FUZZ_BIN)
 # those logged runs with the simulation, then a small sweep on Dask and its report.
 DEMO_DIR := $(BUILD)/demo
 DEMO_PORT := sim://?clock=virtual&seed=1
-demo: deps
+demo: deps firmware
 	@$(PY) -m emass.sim_backend.demo
 	@rm -rf $(DEMO_DIR); mkdir -p $(DEMO_DIR)
 	@echo; echo "== test plan through the bench session (logged to $(DEMO_DIR))"
@@ -140,7 +147,7 @@ demo: deps
 BENCHES := $(patsubst tests/benchmarks/bench_%.py,%,$(wildcard tests/benchmarks/bench_*.py))
 # Every benchmark runs even if an earlier one missed a target or failed; the exit status is non-zero if any
 # did (each prints its targets as met / NOT met). bench-NAME runs one.
-bench: deps cpp firmware emulator
+bench: test-deps cpp firmware emulator
 	@mkdir -p $(BUILD)/bench; fail=""; \
 	for b in $(BENCHES); do \
 	  echo "== bench-$$b"; $(PY) tests/benchmarks/bench_$$b.py --out $(BUILD)/bench/$$b.json || fail="$$fail bench-$$b"; \
@@ -148,7 +155,7 @@ bench: deps cpp firmware emulator
 	echo "figures in $(BUILD)/bench/"; \
 	if [ -n "$$fail" ]; then echo "FAILED (a target missed or not measured):$$fail"; exit 1; fi
 
-bench-%: deps cpp firmware emulator
+bench-%: test-deps cpp firmware emulator
 	@mkdir -p $(BUILD)/bench
 	$(PY) tests/benchmarks/bench_$*.py --out $(BUILD)/bench/$*.json
 

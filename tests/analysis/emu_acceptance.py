@@ -1,6 +1,7 @@
 """How well `emass analyze` explains emu:// runs from their logs alone: gate edges matched, settle times.
 
     .venv/bin/python tests/analysis/emu_acceptance.py OUT [--seeds 1-5] [--laws default,improved] [--chain]
+                                                      [--port-options step_us=25]
 
 Runs `emass run` for each scenario, law and seed on emu://?clock=virtual (the firmware in simavr, lockstep
 with the physics), then `emass analyze` on each log, and prints per run the gate edges matched and the settle
@@ -62,13 +63,14 @@ def main() -> int:
     ap.add_argument("--laws", default="default,improved")
     ap.add_argument("--scenarios", default="1,2,3,4")
     ap.add_argument("--chain", action="store_true")
+    ap.add_argument("--port-options", default="", help="more emu:// options, e.g. step_us=25")
     a = ap.parse_args()
     lo, _, hi = a.seeds.partition("-")
     a.out.mkdir(parents=True, exist_ok=True)
     rows = []
     for law in a.laws.split(","):
         for seed in range(int(lo), int(hi or lo) + 1):
-            port = f"emu://?clock=virtual&seed={seed}"
+            port = f"emu://?clock=virtual&seed={seed}" + (f"&{a.port_options}" if a.port_options else "")
             for log in _logs(a.out, law, seed, a.scenarios.split(","), a.chain, port):
                 out = str(a.out / ("an_" + Path(log).stem))
                 m = json.loads(_emass(["analyze", log, "--out", out, "--no-rrd", "--json"]))
