@@ -419,6 +419,7 @@ class Session:
         # are off already; every wait but those of the coils-off commands raises it
         self._failure: EmassError | None = None
         self._last_requests: list[_Pending] = []  # of _handshake_commands
+        self._operator_estop = False  # estop() was called and no disarm() since
         self._lossy_until_s = -1.0  # heartbeats go faster until then (the link was losing frames)
         self._device_rx_errors: int | None = None  # the device's count of bad host frames (its HEARTBEAT)
         self._resyncs_seen = 0  # our decoder's count of bad device frames, when last looked at
@@ -767,9 +768,19 @@ class Session:
                     "the device refused ARM: a latched fault is active; clear it with "
                     "--clear-faults (session.clear_faults()) after fixing the cause"
                 )
-            if reply.error != ErrorCode.BAD_STATE or self._fresh_device_state() != DeviceState.ARMED:
+            state = self._fresh_device_state() if reply.error == ErrorCode.BAD_STATE else None
+            if state == DeviceState.ESTOP and self._operator_estop:
+                raise DeviceError(
+                    "the device is in ESTOP (session.estop()): disarm it (session.disarm()) before a new run"
+                )
+            if state == DeviceState.ESTOP:  # the DISARM after our coils-off ESTOP was lost: send it again
+                self.command(Disarm(), check=False)
+                reply = self.command(Arm(), check=False)
+                state = DeviceState.ARMED if isinstance(reply, Ack) else self._fresh_device_state()
+            if state != DeviceState.ARMED:
+                assert isinstance(reply, Nack)  # an ACKed second ARM left it ARMED
                 raise _rejected(Arm(), reply)
-            # armed already (our mirror was stale, or a retransmitted ARM was executed twice): fine
+            # armed (our mirror was stale, or a retransmitted ARM was executed twice): fine
         self._wait(
             lambda: self.device_state in (DeviceState.ARMED, DeviceState.RUNNING),
             2.0,
@@ -806,8 +817,11 @@ class Session:
 
     def disarm(self) -> None:
         self.command(Disarm(), check=False)
+        self._operator_estop = False
 
     def estop(self) -> None:
+        """ESTOP by the caller: the device stays in ESTOP until :meth:`disarm` (never left automatically)."""
+        self._operator_estop = True
         self.command(Estop(), check=False, priority=True)
 
     def clear_faults(self) -> None:

@@ -27,7 +27,7 @@ from emass.bench.log import LogReader, RecordKind, reserve_path_of, verify
 from emass.bench.session import Session, SessionConfig
 from emass.protocol.errors import EmassError
 from emass.protocol.frames import Decoder
-from emass.protocol.messages import PARAM_SPECS, TO_DEVICE, MsgType
+from emass.protocol.messages import PARAM_SPECS, TO_DEVICE, DeviceState, Estop, MsgType
 
 sys.path.insert(0, str(Path(__file__).parent))
 from fake_device import FakeConfig, FakeDevice  # noqa: E402
@@ -675,3 +675,23 @@ def test_a_run_command_nacked_for_a_stale_state_is_armed_and_sent_again(data_dir
     assert result.status == "success", result
     ex = device.executed_types()
     assert ex.count(MsgType.ARM) == 2 and ex.count(MsgType.RUN_SCENARIO) == 2
+
+
+def test_an_estop_whose_disarm_was_lost_is_left_before_arming_but_an_operator_estop_is_not(
+    data_dir: Path,
+) -> None:
+    """On the simulated driver (the firmware: only DISARM leaves ESTOP)."""
+    with Session(_cfg(SIM, data_dir)) as s:
+        # as after coils-off commands whose DISARM never reached the device: it is in ESTOP
+        s.command(Estop(), check=False)
+        s.device_state = DeviceState.IDLE  # what the host's mirror believed
+        run_id = s.start_scenario(1)
+        assert s.wait_for_run(run_id, timeout_s=30.0).status == "success"
+        s.estop()  # the operator's: never left automatically
+        with pytest.raises(DeviceError, match="ESTOP"):
+            s.start_scenario(1)
+        log_path = s.log_path
+    tx = [_types(r.data)[0] for r in LogReader(log_path) if r.kind == RecordKind.TX_FRAME]
+    tx = [t for t in tx if t != MsgType.HEARTBEAT]
+    i = tx.index(MsgType.ESTOP)
+    assert tx[i + 1 : i + 5] == [MsgType.ARM, MsgType.DISARM, MsgType.ARM, MsgType.RUN_SCENARIO], tx
