@@ -1,6 +1,6 @@
 """Co-simulation: the emulated firmware and the physics Plant advanced together, step by step.
 
-Each step of ``step_s`` (default 100 us of AVR time):
+Each step of ``step_s`` (default 25 us of AVR time):
 
 1. the coil currents the plant sees are those the coil pins commanded during the previous step (zero-order
    hold, time-weighted, so a PWM'd pin gives its mean current): current = ``coil_on_current_a`` x fraction of
@@ -9,8 +9,11 @@ Each step of ``step_s`` (default 100 us of AVR time):
    the configured sensor latency); each edge is scheduled on its gate's input pin at the exact AVR cycle;
 3. the AVR runs to the end of the step, so it sees every edge at the right cycle.
 
-The coils therefore act one step (100 us) late, far below a coil's electrical time constant, while gate
-timing, which the firmware timestamps, is exact. The tilt is written into the MPU-6050 registers every
+The coils therefore act one step (25 us) late, while gate timing, which the firmware timestamps, is exact.
+The step is that short because the lag adds up: with 100 us steps, the analysis of runs that start where
+the previous one ended (its replay switches the coils at their logged instants, as the rig does) was off the
+device's settle time by up to 10.2 %, with 25 us by at most 5.5 % (tests/analysis/emu_acceptance.py
+--chain); an emulated run then takes about twice the wall time. The tilt is written into the MPU-6050 registers every
 ``imu_period_s`` (accelerometer at +-2 g: 16384 LSB/g; roll about the paper's x axis, pitch about y:
 a = (-sin pitch, sin roll cos pitch, cos roll cos pitch) g, so roll = atan2(a_y, a_z),
 pitch = atan2(-a_x, hypot(a_y, a_z))).
@@ -51,7 +54,7 @@ class PlantLike(Protocol):
 class CoSimConfig:
     """Lockstep settings; ``coil_on_current_a`` None takes the plant's drive.max_current_a (paper: 10 A)."""
 
-    step_s: float = 100e-6
+    step_s: float = 25e-6
     coil_on_current_a: float | None = None
     imu_period_s: float = 1e-3
 

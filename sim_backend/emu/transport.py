@@ -3,7 +3,7 @@
 URL form (every option optional but ``elf``)::
 
     emu://?elf=firmware_arduino/build/emass_fw.elf&clock=virtual&seed=0&imu=1&physics=1
-          &pinmap=firmware_arduino/docs/pinmap.json&config=PATH.toml&step_us=100&uart=0
+          &pinmap=firmware_arduino/docs/pinmap.json&config=PATH.toml&step_us=25&uart=0
 
 * ``clock=virtual`` (default): lockstep. ``transport.clock`` is a :class:`VirtualClock` whose time is the
 AVR's   (cycle / 16 MHz); the board and the plant advance only while the host sleeps on that clock or waits in
@@ -65,7 +65,7 @@ def parse_emu_url(url: str, **overrides: Any) -> dict[str, Any]:
         raise ConfigError(f"emu:// clock={opts['clock']!r}: expected virtual or wall")
     try:
         opts["seed"] = int(raw.get("seed", "0"))
-        opts["step_s"] = float(raw.get("step_us", "100")) * 1e-6
+        opts["step_s"] = float(raw.get("step_us", "25")) * 1e-6
         opts["uart"] = int(raw.get("uart", "0"))
     except ValueError as exc:
         raise ConfigError(f"emu:// option is not a number: {exc}") from exc
