@@ -13,10 +13,11 @@ The coils therefore act one step (25 us) late, while gate timing, which the firm
 The step is that short because the lag adds up: with 100 us steps, the analysis of runs that start where
 the previous one ended (its replay switches the coils at their logged instants, as the rig does) was off the
 device's settle time by up to 10.2 %, with 25 us by at most 5.5 % (tests/analysis/emu_acceptance.py
---chain); an emulated run then takes about twice the wall time. The tilt is written into the MPU-6050 registers every
-``imu_period_s`` (accelerometer at +-2 g: 16384 LSB/g; roll about the paper's x axis, pitch about y:
-a = (-sin pitch, sin roll cos pitch, cos roll cos pitch) g, so roll = atan2(a_y, a_z),
-pitch = atan2(-a_x, hypot(a_y, a_z))).
+--chain); an emulated run then takes about twice the wall time.
+
+The tilt is written into the MPU-6050 registers every ``imu_period_s`` (accelerometer at +-2 g: 16384 LSB/g;
+roll about the paper's x axis, pitch about y: a = (-sin pitch, sin roll cos pitch, cos roll cos pitch) g, so
+roll = atan2(a_y, a_z), pitch = atan2(-a_x, hypot(a_y, a_z))).
 """
 
 from __future__ import annotations
