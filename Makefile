@@ -13,7 +13,7 @@ APT_PACKAGES := gcc-avr avr-libc arduino-core-avr simavr libsimavr-dev libelf-de
                 clang libclang-rt-14-dev libgtest-dev cmake g++ make socat avrdude python3-venv
 
 .PHONY: all help deps apt venv demo test test-py test-cpp test-slow test-sitl lint firmware emulator cpp \
-        fuzz fuzz-short bench clean wheel-check venv-test test-deps
+        fuzz fuzz-short bench clean wheel-check venv-test test-deps figures
 
 all: test
 
@@ -154,6 +154,14 @@ bench: test-deps cpp firmware emulator
 	done; \
 	echo "figures in $(BUILD)/bench/"; \
 	if [ -n "$$fail" ]; then echo "FAILED (a target missed or not measured):$$fail"; exit 1; fi
+
+# Every benchmark, then their JSONs kept in docs/figures/ and the README's figure table written from them
+# (make test checks the table against the kept JSONs).
+figures: test-deps cpp firmware emulator
+	-@$(MAKE) -s bench
+	@mkdir -p docs/figures && cp $(BUILD)/bench/*.json docs/figures/
+	@$(PY) tests/benchmarks/figure_table.py --write
+	@echo "README.md figure table written from docs/figures/*.json"
 
 bench-%: test-deps cpp firmware emulator
 	@mkdir -p $(BUILD)/bench

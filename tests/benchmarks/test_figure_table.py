@@ -75,3 +75,8 @@ def test_a_file_without_the_markers_is_refused(tmp_path: Path) -> None:
     readme.write_text("# no table here\n")
     with pytest.raises(SystemExit, match="figures:begin"):
         figure_table.main(["--bench-dir", str(tmp_path), "--file", str(readme), "--check"])
+
+
+def test_the_readme_table_is_what_the_kept_figures_give() -> None:
+    """README.md's table regenerates identically from docs/figures/*.json (make figures writes both)."""
+    assert figure_table.main(["--check"]) == 0
