@@ -12,7 +12,7 @@ Each step of ``step_s`` (default 25 us of AVR time):
 The coils therefore act one step (25 us) late, while gate timing, which the firmware timestamps, is exact.
 The step is that short because the lag adds up: with 100 us steps, the analysis of runs that start where
 the previous one ended (its replay switches the coils at their logged instants, as the rig does) was off the
-device's settle time by up to 10.2 %, with 25 us by at most 5.5 % (tests/analysis/emu_acceptance.py
+device's settle time by up to 10.2 %, with 25 us by at most 6.1 % (tests/analysis/emu_acceptance.py
 --chain); an emulated run then takes about twice the wall time.
 
 The tilt is written into the MPU-6050 registers every ``imu_period_s`` (accelerometer at +-2 g: 16384 LSB/g;
