@@ -135,7 +135,6 @@ from emass.protocol.messages import (
 
 from emass import __version__
 
-LATCHING_FAULTS = {1, 2, 3, 4, 6, 7}  # SPEC §3.6
 READ_TIMEOUT_S = 0.02
 HANDSHAKE_ATTEMPTS = 3  # PARAM_VALUE requests of a SET_PARAM
 HANDSHAKE_BUDGET = 5.0  # the handshake retries for up to this many handshake_timeout_s on a lossy link
@@ -1940,7 +1939,7 @@ class Session:
             self.interlocks.reset_streams()
             if self._run is not None and self._run.acked:
                 self._finish_run("fail", f"the device reset during the run (cause 0x{int(f.detail):02x})")
-        if int(f.code) in LATCHING_FAULTS:
+        if isinstance(f.code, FaultCode) and f.code.latches:  # SPEC §3.6
             self._last_fault = _fault_text(f)
             self.device_faults |= 1 << (int(f.code) - 1)
             self.device_state = DeviceState.FAULT  # latched: do not wait for the next heartbeat to know it
