@@ -142,7 +142,8 @@ def parse_sim_url(url: str, **overrides: Any) -> SimOptions:
         try:
             return kind(value)
         except ValueError:
-            raise ConfigError(f"sim:// option {key}={value!r}: not a {kind.__name__}") from None
+            what = "a whole number" if kind is int else "a number"
+            raise ConfigError(f"sim:// option {key}={value!r} must be {what}") from None
 
     def flag(key: str, default: bool) -> bool:
         if key not in raw:
