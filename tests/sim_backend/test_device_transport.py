@@ -200,3 +200,10 @@ def test_a_scenario_completes_at_9600_baud_with_streams_saturating_the_line() ->
         # periodic frames wait for a quiet transmitter: replies and statuses get through
         assert end is not None and end.result == ScenarioResult.OK
         assert link.tracker.seq.lost == tr.device.status().tx_dropped
+
+
+@pytest.mark.parametrize(("url", "said"), [("sim://?seed=abc", "seed='abc' must be a whole number"),
+                                           ("sim://?loss=x", "loss='x' must be a number")])
+def test_a_bad_option_value_says_what_it_must_be(url: str, said: str) -> None:
+    with pytest.raises(ConfigError, match=said):
+        open_transport(url)
