@@ -5,6 +5,8 @@ URL form (every option optional but ``elf``)::
     emu://?elf=firmware_arduino/build/emass_fw.elf&clock=virtual&seed=0&imu=1&physics=1
           &pinmap=firmware_arduino/docs/pinmap.json&config=PATH.toml&step_us=25&uart=0
 
+``step_us`` defaults to 25 with ``clock=virtual`` and to 100 with ``clock=wall``.
+
 * ``clock=virtual`` (default): lockstep. ``transport.clock`` is a :class:`VirtualClock` whose time is the
 AVR's   (cycle / 16 MHz); the board and the plant advance only while the host sleeps on that clock or waits in
   ``read(timeout=...)``; a read returns as soon as the firmware has sent bytes. Bytes the host writes enter
@@ -65,7 +67,10 @@ def parse_emu_url(url: str, **overrides: Any) -> dict[str, Any]:
         raise ConfigError(f"emu:// clock={opts['clock']!r}: expected virtual or wall")
     try:
         opts["seed"] = int(raw.get("seed", "0"))
-        opts["step_s"] = float(raw.get("step_us", "25")) * 1e-6
+        # lockstep: the finer step (the coils act at most 25 us late); paced to the wall clock: the step that
+        # keeps the emulation near real time on this class of machine (falling behind is the larger error)
+        default_step = "25" if opts["clock"] == "virtual" else "100"
+        opts["step_s"] = float(raw.get("step_us", default_step)) * 1e-6
         opts["uart"] = int(raw.get("uart", "0"))
     except ValueError as exc:
         raise ConfigError(f"emu:// option is not a number: {exc}") from exc
