@@ -174,8 +174,9 @@ def parse_params(items: list[str]) -> dict[str, float]:
 
 def coil_driver_url(port: str) -> str:
     """The session URL for ``--port``: MAVLink peers live on the wall clock, so a simulated coil driver must
-    too (``sim://`` defaults to the lockstep virtual clock, which only advances while the host waits)."""
-    if not port.startswith("sim://"):
+    too (``sim://`` and ``emu://`` default to the lockstep virtual clock, which only advances while the host
+    waits)."""
+    if not port.startswith(("sim://", "emu://")):
         return port
     query = port.split("?", 1)[1] if "?" in port else ""
     options = dict(item.split("=", 1) for item in query.split("&") if "=" in item)
@@ -183,7 +184,7 @@ def coil_driver_url(port: str) -> str:
         return port
     if "clock" in options:
         raise _cli_error(f"--port {port}: MAVLink peers run on the wall clock; use clock=wall "
-                         "(e.g. sim://?clock=wall)")
+                         f"(e.g. {port.split('://', 1)[0]}://?clock=wall)")
     return port + ("&" if "?" in port else "?") + "clock=wall"
 
 

@@ -57,9 +57,7 @@ def _free_udp_port() -> int:
 @pytest.mark.slow
 @pytest.mark.parametrize("port", [
     "sim://",
-    pytest.param("emu://", marks=pytest.mark.xfail(
-        reason="emass mavlink on emu:// ACCEPTs and starts the scenario but sends no EMASS_A1/A2 telemetry "
-        "(its snapshot's angles stay NaN on the wall-clock emulator)", strict=False)),
+    "emu://",  # the bridge runs a simulated coil driver on the wall clock (mavlink_cli.coil_driver_url)
 ])
 def test_the_closed_loop_over_mavlink(port: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """The flight model as the autopilot sends MAV_CMD_INJECT_FAILURE to `emass mavlink`; the bridge runs the

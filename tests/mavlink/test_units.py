@@ -169,3 +169,15 @@ def test_follower_pairs_commands_and_acks_in_either_order_and_drops_refused_ones
     assert f.ack((0, 0), t + 30 * ms) is None  # an ACK whose command never comes ...
     assert f.command(gcs, "COMMAND_LONG", off1, t + 500 * ms) is None  # ... does not pair 470 ms later
     assert f.unmatched_acks == 1
+
+
+def test_a_simulated_coil_driver_runs_on_the_wall_clock_behind_the_bridge() -> None:
+    from emass.bench.cli import CliError
+    from emass.bench.mavlink_cli import coil_driver_url
+
+    assert coil_driver_url("sim://") == "sim://?clock=wall"
+    assert coil_driver_url("emu://?seed=2") == "emu://?seed=2&clock=wall"
+    assert coil_driver_url("emu://?clock=wall") == "emu://?clock=wall"
+    assert coil_driver_url("/dev/ttyUSB0") == "/dev/ttyUSB0"
+    with pytest.raises(CliError, match=r"emu://\?clock=wall"):
+        coil_driver_url("emu://?clock=virtual")
