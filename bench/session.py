@@ -1,6 +1,6 @@
 """The bench session: one link to a coil driver, logged losslessly, with runs, interlocks and a live view.
 
-Length: over 1,900 lines; the seams are the connection (reconnect), the device mirror, the run recorder
+Length: over 2,400 lines; the seams are the connection (reconnect), the device mirror, the run recorder
 with the catalogue worker and the lifecycle facade, with one host protocol client shared with the
 simulated-driver tools: the split is not yet made.
 

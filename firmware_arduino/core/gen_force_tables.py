@@ -12,7 +12,6 @@ stale; ``tests/firmware/test_force_tables.py`` runs that).
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 from pathlib import Path
@@ -20,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from emass.sim_backend.physics.config import load_config
 from emass.sim_backend.physics.forces import force_tables
+from gen_header import write_or_check  # (beside this script: its folder is on sys.path)
 
 HEADER = Path(__file__).with_name("fw_force_tables.h")
 COIL_SHIFT = 11  # coil table index = |dz| (1e-4 deg) >> 11: 0.2048 deg (0.71 mm) per entry
@@ -118,20 +118,7 @@ const int32_t kDampingQ16 = {round(damping_q16)};
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--check", action="store_true",
-                    help="exit 1 if fw_force_tables.h differs from a fresh one")
-    args = ap.parse_args(argv)
-    text = render()
-    if args.check:
-        current = HEADER.read_text() if HEADER.exists() else ""
-        if current != text:
-            print(f"{HEADER} is stale: rerun {Path(__file__).name}", file=sys.stderr)
-            return 1
-        return 0
-    HEADER.write_text(text)
-    print(f"wrote {HEADER}")
-    return 0
+    return write_or_check(HEADER, render(), __doc__.splitlines()[0], argv)
 
 
 if __name__ == "__main__":

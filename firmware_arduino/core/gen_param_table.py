@@ -7,12 +7,12 @@ stale; ``tests/firmware/test_param_table.py`` runs that in make test).
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 import numpy as np
 from emass.protocol.messages import PARAM_SPECS, to_f32
+from gen_header import write_or_check  # (beside this script: its folder is on sys.path)
 
 HEADER = Path(__file__).with_name("fw_param_table.h")
 
@@ -65,18 +65,7 @@ const uint8_t kInteger[kParamTableCount] FW_PROGMEM = {{
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--check", action="store_true", help="exit 1 if the header differs from what it would be")
-    args = ap.parse_args(argv)
-    text = render()
-    if args.check:
-        if not HEADER.exists() or HEADER.read_text() != text:
-            print(f"{HEADER} is stale: run {Path(__file__).name}", file=sys.stderr)
-            return 1
-        return 0
-    HEADER.write_text(text)
-    print(f"wrote {HEADER}")
-    return 0
+    return write_or_check(HEADER, render(), __doc__.splitlines()[0], argv)
 
 
 if __name__ == "__main__":
